@@ -1,0 +1,92 @@
+"""Throughput of the batched simulator with observations and rewards, beside raw mujoco.rollout physics.
+
+The env runs first (zero actions on reference-anchored targets, so worlds fall and reset as they would
+early in training); every physics call's start states and controls are recorded, then bare
+mujoco.rollout replays exactly those calls. Same model, N, steps and process; the ratio is env / raw.
+
+    python benchmarks/sim_throughput.py [--num-envs 64 256] [--steps 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import rollout
+
+from bfm.motion.library import MotionLibrary
+from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.randomization import RandomizationConfig
+
+
+class RecordingBackend:
+    """Wraps the env's backend and records each rollout's start states and controls."""
+
+    def __init__(self, env: TrackingEnv):
+        self.env = env
+        self.records: list[tuple[np.ndarray, np.ndarray]] = []
+        self._step = env.backend.step
+
+    def __call__(self, ctrl, qfrc, nstep):
+        self.records.append((self.env.backend.state.copy(), np.array(ctrl)))
+        return self._step(ctrl, qfrc, nstep)
+
+
+def raw_rollout(env: TrackingEnv, records) -> float:
+    """Control steps per second of bare mujoco.rollout over the exact states and controls the env saw."""
+    model = env.backend.model
+    n, nthread, decimation = env.num_envs, env.backend.nthread, env.cfg.physics.decimation
+    runner = rollout.Rollout(nthread=nthread)
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    out_state = np.zeros((n, decimation, records[0][0].shape[1]))
+    out_sens = np.zeros((n, decimation, model.nsensordata))
+    controls = [np.ascontiguousarray(np.repeat(ctrl[:, None], decimation, axis=1)) for _, ctrl in records]
+    start = time.perf_counter()
+    for (state, _), ctrl in zip(records, controls):
+        runner.rollout([model] * n, datas, state, ctrl, nstep=decimation, skip_checks=True,
+                       state=out_state, sensordata=out_sens)
+    elapsed = time.perf_counter() - start
+    runner.close()
+    return n * len(records) / elapsed
+
+
+def env_steps(env: TrackingEnv, steps: int) -> float:
+    """Control steps per second of the env: physics, reward, termination, resets and all observations."""
+    action = torch.zeros(env.num_envs, 23)
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.step(action)
+        env.privileged_observation()
+        env.real_proprio()
+        env.control_goal()
+    elapsed = time.perf_counter() - start
+    return env.num_envs * steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[64, 256])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--randomize", action="store_true", help="domain randomisation on in the env")
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # the physics threads own the cores; tensor ops are small
+    lib = MotionLibrary.from_split("train")
+    print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {args.steps} steps per run")
+    print(f"{'N':>5s} {'raw rollout steps/s':>20s} {'env steps/s':>12s} {'ratio':>6s}")
+    for n in args.num_envs:
+        cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=args.randomize))
+        env = TrackingEnv(cfg, lib)
+        recorder = RecordingBackend(env)
+        env.backend.step = recorder
+        full = env_steps(env, args.steps)
+        raw = raw_rollout(env, recorder.records)
+        print(f"{n:5d} {raw:20.0f} {full:12.0f} {full / raw:6.2f}")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""The paper's control interface (section IV.C): root, keypoint and joint-angle targets, and masks over it.
+
+The interface is a flat goal vector made of named *elements*. A mask has one bit per element (the
+paper's Bernoulli trials are per element); ``expand`` turns it into a per-dimension mask. Element names:
+
+- ``root.pos.{x,y,z}``: target root translation. x, y: the reference root relative to the robot's
+  current root, in the robot's heading frame; z: the reference root height above the floor.
+- ``root.rpy.{roll,pitch,yaw}``: reference roll and pitch; yaw relative to the robot's current heading.
+- ``root.lin_vel.{x,y,z}``, ``root.ang_vel.{x,y,z}``: reference root velocities in the reference's own
+  heading frame, so (lin_vel.x, lin_vel.y, ang_vel.z) is a locomotion command (vx, vy, yaw rate).
+- ``keypoints.<body>``: a link position (3) relative to the reference root, in the reference's heading
+  frame ("rotated to the local frame of the reference pose"). Bodies: G1.tracked_bodies but the pelvis.
+- ``joints.<joint>``: target joint angle of each of the 23 controlled joints.
+
+Heading frames (yaw only) rather than the full root rotation keep roll and pitch observable through the
+rpy elements and are what PHC/OmniH2O-style trackers use; the paper does not say which it used.
+
+Selection by name: an exact element name, a prefix at a dot boundary (``root``, ``root.lin_vel``,
+``keypoints``) or an axis shorthand (``root.lin_vel.xy``, ``root.pos.xyz``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cached_property
+
+import numpy as np
+import torch
+
+from bfm.robot import G1, short_body_name
+from bfm.rotations import quat_rotate_inverse, quat_to_rpy, wrap_angle, yaw_quat
+
+_AXES = "xyz"
+
+
+class MaskError(ValueError):
+    """A mask of the wrong shape or type, or a name that is not an element of the interface."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Element:
+    name: str
+    start: int
+    width: int
+
+    @property
+    def slice(self) -> slice:
+        return slice(self.start, self.start + self.width)
+
+
+def _element_specs() -> list[tuple[str, int]]:
+    specs = [(f"root.pos.{a}", 1) for a in _AXES]
+    specs += [(f"root.rpy.{a}", 1) for a in ("roll", "pitch", "yaw")]
+    specs += [(f"root.lin_vel.{a}", 1) for a in _AXES]
+    specs += [(f"root.ang_vel.{a}", 1) for a in _AXES]
+    specs += [(f"keypoints.{short_body_name(b)}", 3) for b in G1.tracked_bodies if b != G1.root_body]
+    specs += [(f"joints.{j.removesuffix('_joint')}", 1) for j in G1.joint_names]
+    return specs
+
+
+class ControlInterface:
+    """Names, slices and sizes of the goal vector; the one definition masks, goals and networks use."""
+
+    def __init__(self) -> None:
+        elements, start = [], 0
+        for name, width in _element_specs():
+            elements.append(Element(name, start, width))
+            start += width
+        self.elements: tuple[Element, ...] = tuple(elements)
+        self.goal_dim = start
+        self.keypoint_bodies = tuple(b for b in G1.tracked_bodies if b != G1.root_body)
+        self._by_name = {e.name: e for e in self.elements}
+        self._segments: dict[str, slice] = {}
+
+    @property
+    def num_elements(self) -> int:
+        return len(self.elements)
+
+    @property
+    def element_names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.elements)
+
+    @cached_property
+    def element_of_dim(self) -> torch.Tensor:
+        """For each goal dimension, the index of its element."""
+        return torch.as_tensor(np.repeat(np.arange(self.num_elements), [e.width for e in self.elements]))
+
+    def segment(self, prefix: str) -> slice:
+        """Contiguous goal slice of a group such as 'root', 'keypoints' or 'joints'."""
+        if prefix not in self._segments:
+            self._segments[prefix] = self._segment(prefix)
+        return self._segments[prefix]
+
+    def _segment(self, prefix: str) -> slice:
+        idx = np.flatnonzero(self.select([prefix]))
+        first, last = self.elements[idx[0]], self.elements[idx[-1]]
+        return slice(first.start, last.start + last.width)
+
+    def groups(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for e in self.elements:
+            out.setdefault(e.name.split(".")[0], []).append(e.name)
+        return out
+
+    # --- masks ------------------------------------------------------------------------------------
+    def _match(self, pattern: str) -> list[int]:
+        if pattern in self._by_name:
+            return [self.element_names.index(pattern)]
+        hits = [i for i, e in enumerate(self.elements) if e.name.startswith(pattern + ".")]
+        if hits:
+            return hits
+        head, _, axes = pattern.rpartition(".")
+        if head and axes and set(axes) <= set(_AXES):
+            names = [f"{head}.{a}" for a in axes]
+            if all(n in self._by_name for n in names):
+                return [self.element_names.index(n) for n in names]
+        raise MaskError(
+            f"'{pattern}' is not an element or group of the control interface; groups are "
+            f"{sorted(self.groups())}, e.g. 'root.lin_vel.xy', 'keypoints.left_hand', 'joints.left_knee'"
+        )
+
+    def select(self, patterns: list[str] | tuple[str, ...]) -> np.ndarray:
+        """Element mask (bool, num_elements) with the named elements on."""
+        mask = np.zeros(self.num_elements, dtype=bool)
+        for pattern in patterns:
+            mask[self._match(pattern)] = True
+        return mask
+
+    def names_of(self, mask: np.ndarray | torch.Tensor) -> list[str]:
+        mask = self.check_mask(mask)
+        if mask.ndim != 1:
+            raise MaskError("names_of takes one mask, not a batch")
+        return [n for n, on in zip(self.element_names, mask.tolist()) if on]
+
+    def check_mask(self, mask, num_envs: int | None = None) -> torch.Tensor:
+        """Validate a mask at a boundary: bool or 0/1 values, shape (E,) or (N, E)."""
+        tensor = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
+        if tensor.dtype != torch.bool:
+            if not torch.all((tensor == 0) | (tensor == 1)):
+                raise MaskError("mask values must be 0 or 1 (or booleans)")
+            tensor = tensor.to(torch.bool)
+        if tensor.ndim not in (1, 2) or tensor.shape[-1] != self.num_elements:
+            raise MaskError(
+                f"mask must have shape ({self.num_elements},) or (N, {self.num_elements}) - one bit per "
+                f"element of the control interface - got {tuple(tensor.shape)}"
+            )
+        if num_envs is not None and tensor.ndim == 2 and tensor.shape[0] not in (1, num_envs):
+            raise MaskError(f"mask batch {tensor.shape[0]} does not match {num_envs} environments")
+        return tensor
+
+    def expand(self, element_mask: torch.Tensor) -> torch.Tensor:
+        """Per-element mask (..., E) -> per-dimension mask (..., goal_dim), same dtype."""
+        return element_mask.index_select(-1, self.element_of_dim.to(element_mask.device))
+
+    def sample_masks(self, n: int, p: float, generator: torch.Generator | None = None,
+                     device: str | torch.device = "cpu") -> torch.Tensor:
+        """Each element on with probability p, independently (the paper's Bernoulli mask)."""
+        return torch.rand((n, self.num_elements), generator=generator, device=device) < p
+
+    # --- goals ------------------------------------------------------------------------------------
+    def goal_from_reference(self, ref, robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor) -> torch.Tensor:
+        """Full goal (N, goal_dim) for a reference state, as seen from the robot's current root."""
+        n = ref.root_pos.shape[0]
+        goal = torch.zeros((n, self.goal_dim), dtype=ref.root_pos.dtype, device=ref.root_pos.device)
+        robot_heading = yaw_quat(robot_root_quat)
+        ref_heading = yaw_quat(ref.root_quat)
+        delta = quat_rotate_inverse(robot_heading, ref.root_pos - robot_root_pos)
+        goal[:, self._by_name["root.pos.x"].start] = delta[:, 0]
+        goal[:, self._by_name["root.pos.y"].start] = delta[:, 1]
+        goal[:, self._by_name["root.pos.z"].start] = ref.root_pos[:, 2]
+        ref_rpy = quat_to_rpy(ref.root_quat)
+        robot_yaw = quat_to_rpy(robot_root_quat)[:, 2]
+        rpy = self.segment("root.rpy")
+        goal[:, rpy] = torch.stack((ref_rpy[:, 0], ref_rpy[:, 1], wrap_angle(ref_rpy[:, 2] - robot_yaw)), -1)
+        goal[:, self.segment("root.lin_vel")] = quat_rotate_inverse(ref_heading, ref.root_lin_vel)
+        goal[:, self.segment("root.ang_vel")] = quat_rotate_inverse(ref_heading, ref.root_ang_vel)
+        keypoints = ref.body_pos[:, 1:] - ref.root_pos[:, None]
+        keypoints = quat_rotate_inverse(ref_heading[:, None].expand(-1, keypoints.shape[1], -1), keypoints)
+        goal[:, self.segment("keypoints")] = keypoints.reshape(n, -1)
+        goal[:, self.segment("joints")] = ref.joint_pos
+        return goal
+
+    def masked(self, goal: torch.Tensor, element_mask: torch.Tensor) -> torch.Tensor:
+        """Goal with masked-out dimensions set to zero."""
+        return goal * self.expand(element_mask).to(goal.dtype)
+
+
+INTERFACE = ControlInterface()

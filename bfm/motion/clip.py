@@ -1,0 +1,263 @@
+"""The project's clip format: one npz per clip, validated on load.
+
+Keys: ``format`` (version), ``name``, ``source``, ``fps`` (scalar), ``root_pos`` (T, 3, metres, world, z up),
+``root_quat`` (T, 4, w x y z), ``joint_names`` (J,), ``joint_pos`` (T, J, radians) and optionally
+``root_lin_vel`` (T, 3, world), ``root_ang_vel`` (T, 3, world) and ``joint_vel`` (T, J). Missing
+velocities are derived by finite differences. Joints may be any subset of the G1's 29 that includes the
+23 controlled ones, in any order; absent wrist joints are taken as frozen at zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from bfm.robot import JOINT_NAMES, JOINT_NAMES_29
+
+FORMAT_VERSION = 1
+_MIN_FRAMES = 2
+
+
+class ClipError(ValueError):
+    """A clip file or array that cannot be used; the message names the problem and the clip."""
+
+
+@dataclasses.dataclass
+class MotionClip:
+    name: str
+    fps: float
+    root_pos: np.ndarray  # (T, 3)
+    root_quat: np.ndarray  # (T, 4) wxyz
+    joint_pos: np.ndarray  # (T, 29) in JOINT_NAMES_29 order
+    root_lin_vel: np.ndarray | None = None  # (T, 3) world
+    root_ang_vel: np.ndarray | None = None  # (T, 3) world
+    joint_vel: np.ndarray | None = None  # (T, 29)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        self.validate()
+        if self.joint_vel is None:
+            self.joint_vel = finite_difference(self.joint_pos, self.fps)
+        if self.root_lin_vel is None:
+            self.root_lin_vel = finite_difference(self.root_pos, self.fps)
+        if self.root_ang_vel is None:
+            self.root_ang_vel = quat_finite_difference(self.root_quat, self.fps)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.root_pos.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return (self.num_frames - 1) / self.fps
+
+    def validate(self) -> None:
+        where = f"clip '{self.name}'"
+        if not np.isfinite(self.fps) or self.fps <= 0:
+            raise ClipError(f"{where}: fps must be a positive number, got {self.fps}")
+        shapes = {"root_pos": (3,), "root_quat": (4,), "joint_pos": (len(JOINT_NAMES_29),)}
+        optional = {"root_lin_vel": (3,), "root_ang_vel": (3,), "joint_vel": (len(JOINT_NAMES_29),)}
+        frames = None
+        for key, tail in {**shapes, **optional}.items():
+            value = getattr(self, key)
+            if value is None:
+                if key in shapes:
+                    raise ClipError(f"{where}: missing '{key}'")
+                continue
+            value = np.asarray(value, dtype=np.float64)
+            setattr(self, key, value)
+            if value.ndim != 2 or value.shape[1:] != tail:
+                raise ClipError(f"{where}: '{key}' must have shape (T, {tail[0]}), got {value.shape}")
+            if frames is None:
+                frames = value.shape[0]
+            elif value.shape[0] != frames:
+                raise ClipError(f"{where}: '{key}' has {value.shape[0]} frames, expected {frames}")
+            if not np.all(np.isfinite(value)):
+                bad = int(np.argwhere(~np.isfinite(value))[0, 0])
+                raise ClipError(f"{where}: '{key}' has a NaN or infinite value (first at frame {bad})")
+        if frames < _MIN_FRAMES:
+            raise ClipError(f"{where}: needs at least {_MIN_FRAMES} frames, got {frames}")
+        norms = np.linalg.norm(self.root_quat, axis=1)
+        if np.any(np.abs(norms - 1.0) > 1e-2):
+            bad = int(np.argmax(np.abs(norms - 1.0)))
+            raise ClipError(f"{where}: root_quat is not unit length (norm {norms[bad]:.3f} at frame {bad})")
+        self.root_quat = self.root_quat / norms[:, None]
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            path,
+            format=np.int64(FORMAT_VERSION),
+            name=np.str_(self.name),
+            source=np.str_(self.source),
+            fps=np.float64(self.fps),
+            root_pos=self.root_pos.astype(np.float32),
+            root_quat=self.root_quat.astype(np.float32),
+            joint_names=np.array(JOINT_NAMES_29),
+            joint_pos=self.joint_pos.astype(np.float32),
+            joint_vel=self.joint_vel.astype(np.float32),
+            root_lin_vel=self.root_lin_vel.astype(np.float32),
+            root_ang_vel=self.root_ang_vel.astype(np.float32),
+        )
+        return path
+
+    def slice(self, start: int, stop: int) -> "MotionClip":
+        sl = slice(start, stop)
+        return MotionClip(
+            name=self.name, fps=self.fps, root_pos=self.root_pos[sl], root_quat=self.root_quat[sl],
+            joint_pos=self.joint_pos[sl], root_lin_vel=self.root_lin_vel[sl],
+            root_ang_vel=self.root_ang_vel[sl], joint_vel=self.joint_vel[sl], source=self.source,
+        )
+
+
+def reorder_joints(values: np.ndarray, names: list[str], where: str) -> np.ndarray:
+    """Map (T, J) values in the order ``names`` onto (T, 29); absent wrists become zero (frozen)."""
+    unknown = [n for n in names if n not in JOINT_NAMES_29]
+    if unknown:
+        raise ClipError(f"{where}: unknown joint names {unknown[:5]} (the G1's joints are listed in bfm.robot)")
+    if len(set(names)) != len(names):
+        raise ClipError(f"{where}: joint names are repeated")
+    missing = [n for n in JOINT_NAMES if n not in names]
+    if missing:
+        raise ClipError(f"{where}: controlled joints missing from the clip: {missing[:5]}")
+    if values.ndim != 2 or values.shape[1] != len(names):
+        raise ClipError(f"{where}: joint_pos must have shape (T, {len(names)}) for its {len(names)} joint names, "
+                        f"got {values.shape}")
+    out = np.zeros((values.shape[0], len(JOINT_NAMES_29)))
+    out[:, [JOINT_NAMES_29.index(n) for n in names]] = values
+    return out
+
+
+def load_clip(path: str | Path) -> MotionClip:
+    """Load a clip in the project's format, or raise ClipError naming what is wrong."""
+    path = Path(path)
+    where = f"clip file {path}"
+    if not path.exists():
+        raise ClipError(f"{where}: no such file")
+    try:
+        data = np.load(path, allow_pickle=False)
+        keys = set(data.files)
+    except Exception as exc:  # zip or npy corruption
+        raise ClipError(f"{where}: not a readable npz file ({exc})") from exc
+    if "body_pos_w" in keys and "root_pos" not in keys:
+        return import_mjlab_clip(path)
+    required = {"fps", "root_pos", "root_quat", "joint_pos"}
+    if not required <= keys:
+        raise ClipError(f"{where}: missing keys {sorted(required - keys)}")
+    names = [str(n) for n in data["joint_names"]] if "joint_names" in keys else list(JOINT_NAMES_29)
+    fps = float(np.asarray(data["fps"]).reshape(-1)[0])
+    joint_pos = reorder_joints(np.asarray(data["joint_pos"], dtype=np.float64), names, where)
+    joint_vel = None
+    if "joint_vel" in keys:
+        joint_vel = reorder_joints(np.asarray(data["joint_vel"], dtype=np.float64), names, where)
+    name = str(data["name"]) if "name" in keys else path.stem
+    return MotionClip(
+        name=name,
+        fps=fps,
+        root_pos=np.asarray(data["root_pos"]),
+        root_quat=np.asarray(data["root_quat"]),
+        joint_pos=joint_pos,
+        root_lin_vel=np.asarray(data["root_lin_vel"]) if "root_lin_vel" in keys else None,
+        root_ang_vel=np.asarray(data["root_ang_vel"]) if "root_ang_vel" in keys else None,
+        joint_vel=joint_vel,
+        source=str(data["source"]) if "source" in keys else str(path),
+    )
+
+
+def import_mjlab_clip(path: str | Path, name: str | None = None) -> MotionClip:
+    """Read a clip in the mjlab / BeyondMimic layout (joint_pos, joint_vel, body_*_w; body 0 = pelvis)."""
+    path = Path(path)
+    where = f"mjlab clip {path}"
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise ClipError(f"{where}: not a readable npz file ({exc})") from exc
+    required = {"fps", "joint_pos", "body_pos_w", "body_quat_w"}
+    if not required <= set(data.files):
+        raise ClipError(f"{where}: missing keys {sorted(required - set(data.files))}")
+    body_pos = np.asarray(data["body_pos_w"], dtype=np.float64)
+    body_quat = np.asarray(data["body_quat_w"], dtype=np.float64)
+    if body_pos.ndim != 3 or body_pos.shape[-1] != 3 or body_quat.shape[:2] != body_pos.shape[:2]:
+        raise ClipError(f"{where}: body_pos_w / body_quat_w must be (T, B, 3) / (T, B, 4)")
+    joint_pos = np.asarray(data["joint_pos"], dtype=np.float64)
+    if joint_pos.ndim != 2 or joint_pos.shape[1] != len(JOINT_NAMES_29):
+        raise ClipError(f"{where}: joint_pos must be (T, 29) in the G1's MJCF joint order, got {joint_pos.shape}")
+    has_vel = "body_lin_vel_w" in data.files and "body_ang_vel_w" in data.files
+    return MotionClip(
+        name=name or path.stem,
+        fps=float(np.asarray(data["fps"]).reshape(-1)[0]),
+        root_pos=body_pos[:, 0],
+        root_quat=body_quat[:, 0],
+        joint_pos=joint_pos,
+        joint_vel=np.asarray(data["joint_vel"], dtype=np.float64) if "joint_vel" in data.files else None,
+        root_lin_vel=np.asarray(data["body_lin_vel_w"], dtype=np.float64)[:, 0] if has_vel else None,
+        root_ang_vel=np.asarray(data["body_ang_vel_w"], dtype=np.float64)[:, 0] if has_vel else None,
+        source=f"mjlab layout: {path.name}",
+    )
+
+
+def export_mjlab_clip(clip: MotionClip, path: str | Path) -> Path:
+    """Write a clip in the mjlab / BeyondMimic layout, with all 30 bodies by forward kinematics."""
+    from bfm.kinematics import G1Kinematics
+
+    kin = G1Kinematics.from_assets(freeze_wrists=False)
+    body_pos, body_quat = kin.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
+    body_lin_vel = finite_difference(body_pos.reshape(clip.num_frames, -1), clip.fps).reshape(body_pos.shape)
+    body_ang_vel = np.stack(
+        [quat_finite_difference(body_quat[:, b], clip.fps) for b in range(body_quat.shape[1])], axis=1
+    )
+    body_lin_vel[:, 0] = clip.root_lin_vel
+    body_ang_vel[:, 0] = clip.root_ang_vel
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path,
+        fps=np.array([clip.fps]),
+        joint_pos=clip.joint_pos.astype(np.float32),
+        joint_vel=clip.joint_vel.astype(np.float32),
+        body_pos_w=body_pos.astype(np.float32),
+        body_quat_w=body_quat.astype(np.float32),
+        body_lin_vel_w=body_lin_vel.astype(np.float32),
+        body_ang_vel_w=body_ang_vel.astype(np.float32),
+    )
+    return path
+
+
+def finite_difference(x: np.ndarray, fps: float) -> np.ndarray:
+    """Central differences inside, one-sided at the ends (numpy.gradient), per second."""
+    return np.gradient(np.asarray(x, dtype=np.float64), 1.0 / fps, axis=0)
+
+
+def quat_finite_difference(q: np.ndarray, fps: float) -> np.ndarray:
+    """World angular velocity from a (T, 4) wxyz sequence, by central differences."""
+    q = np.asarray(q, dtype=np.float64)
+    # Make the sequence sign-continuous so differences do not flip through the double cover.
+    q = q.copy()
+    for i in range(1, len(q)):
+        if np.dot(q[i], q[i - 1]) < 0:
+            q[i] = -q[i]
+    prev = np.concatenate([q[:1], q[:-1]])
+    nxt = np.concatenate([q[1:], q[-1:]])
+    steps = np.full((len(q), 1), 2.0)
+    steps[0] = steps[-1] = 1.0
+    dq = _quat_mul_np(nxt, _quat_conj_np(prev))
+    dq = np.where(dq[:, :1] < 0, -dq, dq)
+    sin_half = np.linalg.norm(dq[:, 1:], axis=1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, dq[:, :1])
+    axis = np.where(sin_half > 1e-12, dq[:, 1:] / np.maximum(sin_half, 1e-12), 0.0)
+    return axis * angle * fps / steps
+
+
+def _quat_conj_np(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def _quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw), axis=-1)

@@ -1,0 +1,194 @@
+"""A library of reference clips held as flat tensors, sampled in batch at continuous times.
+
+Per frame it stores what rewards, goals and resets need: root pose and velocities, the 23 controlled
+joints and their velocities, and world poses and velocities of the tracked bodies (forward kinematics with
+the wrists frozen, as on the simulated robot). Sampling interpolates linearly between frames, with slerp
+for rotations. Per-clip sampling weights are what hard-negative mining updates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bfm.motion.clip import ClipError, MotionClip, finite_difference, load_clip, quat_finite_difference
+from bfm.robot import G1
+from bfm.rotations import quat_slerp
+
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+SPLITS_FILE = _REPO_ROOT / "motions" / "splits.json"
+
+
+@dataclasses.dataclass
+class ReferenceState:
+    """A batch of reference frames; world frame, quaternions wxyz, tracked bodies in G1.tracked_bodies order."""
+
+    root_pos: torch.Tensor  # (N, 3)
+    root_quat: torch.Tensor  # (N, 4)
+    root_lin_vel: torch.Tensor  # (N, 3)
+    root_ang_vel: torch.Tensor  # (N, 3)
+    joint_pos: torch.Tensor  # (N, 23)
+    joint_vel: torch.Tensor  # (N, 23)
+    body_pos: torch.Tensor  # (N, B, 3)
+    body_quat: torch.Tensor  # (N, B, 4)
+    body_lin_vel: torch.Tensor  # (N, B, 3)
+    body_ang_vel: torch.Tensor  # (N, B, 3)
+
+    def index(self, idx: torch.Tensor | slice) -> "ReferenceState":
+        return ReferenceState(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+
+
+_LINEAR_FIELDS = ("root_pos", "root_lin_vel", "root_ang_vel", "joint_pos", "joint_vel",
+                  "body_pos", "body_lin_vel", "body_ang_vel")
+_ROTATION_FIELDS = ("root_quat", "body_quat")
+
+
+def reference_frames(clip: MotionClip, kinematics) -> dict[str, np.ndarray]:
+    """Per-frame arrays of one clip (numpy, float64) for the library."""
+    body_pos, body_quat = kinematics.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
+    tracked = G1.body_index(G1.tracked_bodies)
+    body_pos, body_quat = body_pos[:, tracked], body_quat[:, tracked]
+    frames = clip.num_frames
+    body_lin_vel = finite_difference(body_pos.reshape(frames, -1), clip.fps).reshape(body_pos.shape)
+    body_ang_vel = np.stack(
+        [quat_finite_difference(body_quat[:, b], clip.fps) for b in range(body_quat.shape[1])], axis=1
+    )
+    controlled = G1.controlled_in_29
+    return {
+        "root_pos": clip.root_pos, "root_quat": clip.root_quat,
+        "root_lin_vel": clip.root_lin_vel, "root_ang_vel": clip.root_ang_vel,
+        "joint_pos": clip.joint_pos[:, controlled], "joint_vel": clip.joint_vel[:, controlled],
+        "body_pos": body_pos, "body_quat": body_quat,
+        "body_lin_vel": body_lin_vel, "body_ang_vel": body_ang_vel,
+    }
+
+
+class MotionLibrary:
+    def __init__(self, clips: list[MotionClip], kinematics=None, device: str | torch.device = "cpu"):
+        if not clips:
+            raise ClipError("a motion library needs at least one clip")
+        names = [c.name for c in clips]
+        if len(set(names)) != len(names):
+            raise ClipError(f"clip names must be unique, got repeats in {names}")
+        if kinematics is None:
+            from bfm.kinematics import G1Kinematics
+
+            kinematics = G1Kinematics.from_assets(freeze_wrists=True)
+        self.device = torch.device(device)
+        self.clips = clips
+        self.names = names
+        per_clip = [reference_frames(c, kinematics) for c in clips]
+        frames = {key: np.concatenate([p[key] for p in per_clip]) for key in per_clip[0]}
+        total = frames["root_pos"].shape[0]
+        # Two packed tables so that sampling is one gather and one interpolation for each kind.
+        self._shapes = {key: frames[key].shape[1:] for key in frames}
+        linear = [frames[key].reshape(total, -1) for key in _LINEAR_FIELDS]
+        self._linear_sizes = [a.shape[1] for a in linear]
+        self._linear = torch.as_tensor(np.concatenate(linear, 1), dtype=torch.float32, device=self.device)
+        rot = [frames[key].reshape(total, -1, 4) for key in _ROTATION_FIELDS]
+        self._rot_sizes = [a.shape[1] for a in rot]
+        self._rot = torch.as_tensor(np.concatenate(rot, 1), dtype=torch.float32, device=self.device)
+        counts = np.array([c.num_frames for c in clips])
+        self.num_frames = torch.as_tensor(counts, device=self.device)
+        self.start = torch.as_tensor(np.concatenate([[0], np.cumsum(counts)[:-1]]), device=self.device)
+        self.fps = torch.as_tensor([c.fps for c in clips], dtype=torch.float32, device=self.device)
+        self.duration = torch.as_tensor([c.duration for c in clips], dtype=torch.float32, device=self.device)
+        self.weights = torch.ones(len(clips), dtype=torch.float32, device=self.device)
+
+    # --- construction -----------------------------------------------------------------------------
+    @classmethod
+    def from_files(cls, paths: list[str | Path], **kwargs) -> "MotionLibrary":
+        return cls([load_clip(p) for p in paths], **kwargs)
+
+    @classmethod
+    def from_split(cls, split: str = "train", motion_dir: str | Path | None = None, **kwargs) -> "MotionLibrary":
+        paths = split_paths(split, motion_dir)
+        return cls.from_files(paths, **kwargs)
+
+    @property
+    def num_clips(self) -> int:
+        return len(self.clips)
+
+    def clip_index(self, name: str) -> int:
+        if name not in self.names:
+            raise KeyError(f"unknown clip '{name}'; the library has {self.names}")
+        return self.names.index(name)
+
+    # --- sampling ---------------------------------------------------------------------------------
+    def sample_clips(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        probs = self.weights / self.weights.sum()
+        return torch.multinomial(probs, n, replacement=True, generator=generator)
+
+    def sample_times(self, clip_ids: torch.Tensor, generator: torch.Generator | None = None,
+                     end_margin: float = 0.0) -> torch.Tensor:
+        """Uniform start times in [0, duration - end_margin] (reference state initialisation)."""
+        u = torch.rand(clip_ids.shape, generator=generator, device=self.device)
+        return u * (self.duration[clip_ids] - end_margin).clamp_min(0.0)
+
+    def state(self, clip_ids: torch.Tensor, times: torch.Tensor) -> ReferenceState:
+        """Reference at continuous times (clamped to each clip's end), interpolated between frames."""
+        frame = (times * self.fps[clip_ids]).clamp_min(0.0)
+        last = (self.num_frames[clip_ids] - 1).to(frame.dtype)
+        frame = torch.minimum(frame, last)
+        f0 = frame.floor().long()
+        f1 = torch.minimum(f0 + 1, self.num_frames[clip_ids] - 1)
+        blend = (frame - f0.to(frame.dtype)).unsqueeze(-1)
+        i0 = self.start[clip_ids] + f0
+        i1 = self.start[clip_ids] + f1
+        n = clip_ids.shape[0]
+        lin0, lin1 = self._linear[i0], self._linear[i1]
+        linear = lin0 + (lin1 - lin0) * blend
+        rot = quat_slerp(self._rot[i0], self._rot[i1], blend.unsqueeze(-1))
+        out = {}
+        for key, part in zip(_LINEAR_FIELDS, torch.split(linear, self._linear_sizes, dim=1)):
+            out[key] = part.reshape(n, *self._shapes[key])
+        for key, part in zip(_ROTATION_FIELDS, torch.split(rot, self._rot_sizes, dim=1)):
+            out[key] = part.reshape(n, *self._shapes[key])
+        return ReferenceState(**out)
+
+    def ended(self, clip_ids: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        return times >= self.duration[clip_ids]
+
+    # --- hard-negative mining ---------------------------------------------------------------------
+    def update_weights(self, failed: torch.Tensor, up: float = 2.0, down: float = 0.5,
+                       floor: float = 0.05, ceiling: float = 50.0) -> None:
+        """Multiply a failed clip's weight by ``up`` and a tracked one's by ``down`` (paper III.C)."""
+        failed = failed.to(self.device, torch.bool)
+        factor = torch.where(failed, torch.full_like(self.weights, up), torch.full_like(self.weights, down))
+        self.weights = (self.weights * factor).clamp(floor, ceiling)
+
+    def set_enabled(self, enabled: torch.Tensor) -> None:
+        """Filtered clips get weight zero (they stay in the library and in the record)."""
+        self.weights = torch.where(enabled.to(self.device, torch.bool), self.weights, torch.zeros_like(self.weights))
+        if self.weights.sum() <= 0:
+            raise ValueError("every clip has been filtered out; nothing left to sample")
+
+
+def load_splits(path: Path = SPLITS_FILE) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def split_paths(split: str, motion_dir: str | Path | None = None) -> list[Path]:
+    """Clip files of a named split of the fetched clips: 'train', 'test' or 'all'."""
+    from bfm.assets import require_assets
+
+    directory = Path(motion_dir) if motion_dir is not None else require_assets().motion_dir
+    files = sorted(directory.glob("*.npz"))
+    if not files:
+        raise ClipError(f"no clips in {directory}: run `bfm assets fetch`")
+    if split == "all":
+        return files
+    test = set(load_splits()["test"])
+    if split == "test":
+        chosen = [f for f in files if f.stem in test]
+    elif split == "train":
+        chosen = [f for f in files if f.stem not in test]
+    else:
+        raise ValueError(f"unknown split '{split}': use train, test or all")
+    if not chosen:
+        raise ClipError(f"split '{split}' has no clips in {directory}")
+    return chosen

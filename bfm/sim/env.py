@@ -1,0 +1,306 @@
+"""The batched G1 motion-tracking environment: N worlds stepping a motion library's clips together.
+
+Per control step (50 Hz): joint targets go to the PD actuators for ``decimation`` physics steps, with
+torque injection and pushes from the randomiser; then the robot state is read back as tensors, compared
+with the reference at the new time (reward, termination on mean link distance only, as the paper argues),
+worlds that ended are reset by reference state initialisation, and observations are built for the next
+step. Everything is batched over worlds; Python loops over worlds happen only inside resets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bfm.interface import INTERFACE, ControlInterface
+from bfm.motion.library import MotionLibrary, ReferenceState
+from bfm.robot import G1
+from bfm.rotations import quat_rotate, quat_rotate_inverse
+from bfm.sim import observations as obs_terms
+from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
+from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
+from bfm.sim.randomization import DomainRandomizer, RandomizationConfig
+from bfm.sim.rewards import (
+    CurriculumConfig, PenaltyCurriculum, RewardConfig, RewardInputs, RobotState, compute_reward,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    num_envs: int = 64
+    physics: PhysicsConfig = PhysicsConfig()
+    randomization: RandomizationConfig = RandomizationConfig()
+    reward: RewardConfig = RewardConfig()
+    curriculum: CurriculumConfig = CurriculumConfig()
+    termination_distance: float = 0.25  # m, mean over tracked links (PHC's tolerance)
+    max_episode_s: float = 20.0
+    # Joint targets = anchor + action_scale * action. "reference" anchors at the reference's next joint
+    # positions (the policy learns a correction; far cheaper to learn on a CPU budget), "default" at the
+    # standing pose. Either way the simulator receives absolute target joint positions, as in the paper.
+    action_anchor: Literal["reference", "default"] = "reference"
+    action_scale: float = 0.25
+    action_clip: float = 10.0
+    history_length: int = 25  # steps of real proprioception (paper IV.B)
+    rsi_end_margin_s: float = 0.5  # RSI never starts this close to a clip's end
+    nthread: int | None = None
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class StepResult:
+    reward: torch.Tensor  # (N,)
+    terminated: torch.Tensor  # (N,) bool: tracking failed (or the physics became unstable)
+    truncated: torch.Tensor  # (N,) bool: clip or episode ended
+    reward_terms: dict[str, torch.Tensor]
+    unstable: torch.Tensor  # (N,) bool
+    robot: RobotState  # state the reward was computed on (before resets)
+    ref: ReferenceState
+
+    @property
+    def done(self) -> torch.Tensor:
+        return self.terminated | self.truncated
+
+
+def mean_link_distance(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
+    return (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1)
+
+
+class TrackingEnv:
+    def __init__(self, config: EnvConfig, library: MotionLibrary, backend: PhysicsBackend | None = None,
+                 interface: ControlInterface = INTERFACE):
+        self.cfg = config
+        self.library = library
+        self.interface = interface
+        self.num_envs = config.num_envs
+        self.dt = config.physics.control_dt
+        self.device = library.device
+        if backend is None:
+            model = build_model(config.physics)
+            backend = MujocoRolloutBackend(
+                model, config.num_envs, nthread=config.nthread,
+                per_env_models=config.randomization.enabled and config.randomization.randomize_dynamics,
+            )
+        self.backend = backend
+        self.layout = sensor_layout()
+        self.randomizer = DomainRandomizer(config.randomization, backend.model, seed=config.seed)
+        self.curriculum = PenaltyCurriculum(config.curriculum)
+        self.generator = torch.Generator(device="cpu").manual_seed(config.seed)
+
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.default_joint_pos = torch.as_tensor(G1.default_joint_pos, **f32)
+        self._static = dict(
+            joint_lower=torch.as_tensor(G1.joint_lower, **f32), joint_upper=torch.as_tensor(G1.joint_upper, **f32),
+            torque_limit=torch.as_tensor(G1.torque_limit, **f32),
+            velocity_limit=torch.as_tensor(G1.velocity_limit, **f32),
+            feet=torch.as_tensor(G1.tracked_index(G1.feet)),
+            selected=torch.as_tensor(G1.tracked_index(G1.selected_keypoints)),
+            hip_joints=torch.as_tensor(G1.joint_index(G1.hip_joints)),
+        )
+        n, nj = self.num_envs, G1.num_joints
+        self.clip_ids = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.times = torch.zeros(n, **f32)
+        self.episode_steps = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.action = torch.zeros(n, nj, **f32)
+        self.last_action = torch.zeros(n, nj, **f32)
+        self.last_target_normalized = torch.zeros(n, nj, **f32)
+        self.air_time = torch.zeros(n, 2, **f32)
+        self.foot_contact = torch.zeros(n, 2, dtype=torch.bool, device=self.device)
+        self.push_timer = np.zeros(n)
+        self.frame_dim = obs_terms.real_proprio_frame_dim(nj)
+        self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
+        self.finished_episode_steps: list[int] = []
+        self.robot = self._read_robot()
+        self.reset()
+
+    # --- state ------------------------------------------------------------------------------------
+    def _read_robot(self) -> RobotState:
+        lay, b = self.layout, self.backend
+        n, nb = self.num_envs, self.layout.num_tracked
+        qpos = torch.from_numpy(b.qpos).to(self.device, torch.float32)
+        qvel = torch.from_numpy(b.qvel).to(self.device, torch.float32)
+        sens = torch.from_numpy(b.sensordata).to(self.device, torch.float32)
+        sens_mean = torch.from_numpy(b.sensor_mean[:, lay.actuator_force]).to(self.device, torch.float32)
+        root_quat = qpos[:, 3:7]
+        return RobotState(
+            root_pos=qpos[:, :3], root_quat=root_quat, root_lin_vel=qvel[:, :3],
+            root_ang_vel=quat_rotate(root_quat, qvel[:, 3:6]),
+            joint_pos=qpos[:, 7:], joint_vel=qvel[:, 6:],
+            body_pos=sens[:, lay.body_pos].reshape(n, nb, 3),
+            body_quat=sens[:, lay.body_quat].reshape(n, nb, 4),
+            body_lin_vel=sens[:, lay.body_lin_vel].reshape(n, nb, 3),
+            body_ang_vel=sens[:, lay.body_ang_vel].reshape(n, nb, 3),
+            foot_force=sens[:, lay.foot_force], joint_torque=sens_mean,
+        )
+
+    def reference(self, offset_s: float = 0.0) -> ReferenceState:
+        return self.library.state(self.clip_ids, self.times + offset_s)
+
+    def _refresh_reference(self) -> None:
+        # The next control step's reference, computed once and shared by actions, observations, goals
+        # and the next reward (one library lookup per step).
+        self.ref_next = self.reference(self.dt)
+
+    # --- resets -----------------------------------------------------------------------------------
+    def reset(self, env_ids: torch.Tensor | None = None) -> None:
+        """Reference state initialisation at clips and times sampled by the library's weights."""
+        if env_ids is None:
+            env_ids = torch.arange(self.num_envs, device=self.device)
+        if len(env_ids) == 0:
+            return
+        clips = self.library.sample_clips(len(env_ids), self.generator)
+        times = self.library.sample_times(clips, self.generator, end_margin=self.cfg.rsi_end_margin_s)
+        self.reset_to(env_ids, clips, times)
+
+    def reset_to(self, env_ids: torch.Tensor, clip_ids: torch.Tensor, times: torch.Tensor) -> None:
+        """Place worlds exactly on the reference of the given clips at the given times."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        self.clip_ids[env_ids] = torch.as_tensor(clip_ids, device=self.device).long()
+        self.times[env_ids] = torch.as_tensor(times, device=self.device, dtype=torch.float32)
+        ref = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
+        qpos = torch.cat((ref.root_pos, ref.root_quat, ref.joint_pos), -1).double().cpu().numpy()
+        ang_local = quat_rotate_inverse(ref.root_quat, ref.root_ang_vel)
+        qvel = torch.cat((ref.root_lin_vel, ang_local, ref.joint_vel), -1).double().cpu().numpy()
+        ids = env_ids.cpu().numpy()
+        if self.randomizer.dynamics_on:
+            for env_id in ids:
+                self.randomizer.randomize_world(self.backend.env_model(int(env_id)))
+        self.backend.set_state(ids, qpos, qvel)
+        self.push_timer[ids] = self.randomizer.next_push_delay(len(ids))
+        self.episode_steps[env_ids] = 0
+        self.action[env_ids] = 0.0
+        self.last_action[env_ids] = 0.0
+        self.last_target_normalized[env_ids] = (ref.joint_pos - self.default_joint_pos) / self.cfg.action_scale
+        self.air_time[env_ids] = 0.0
+        self.robot = self._read_robot()
+        self.foot_contact[env_ids] = self.robot.foot_force[env_ids] > self.cfg.reward.contact_force
+        frame = obs_terms.real_proprio_frame(self._robot_subset(env_ids), self.last_target_normalized[env_ids],
+                                             self.default_joint_pos)
+        self.history[env_ids] = frame[:, None].expand(-1, self.cfg.history_length, -1)
+        self._refresh_reference()
+
+    def _robot_subset(self, env_ids: torch.Tensor) -> RobotState:
+        return RobotState(**{f.name: getattr(self.robot, f.name)[env_ids] for f in dataclasses.fields(RobotState)})
+
+    # --- stepping ---------------------------------------------------------------------------------
+    def action_to_target(self, action: torch.Tensor) -> torch.Tensor:
+        """Absolute joint targets (N, 23) for policy actions, as the simulator will receive them."""
+        action = action.clamp(-self.cfg.action_clip, self.cfg.action_clip)
+        if self.cfg.action_anchor == "reference":
+            anchor = self.ref_next.joint_pos
+        else:
+            anchor = self.default_joint_pos.expand_as(action)
+        return anchor + self.cfg.action_scale * action
+
+    def step(self, action: torch.Tensor, auto_reset: bool = True) -> StepResult:
+        """One control step from policy actions (see ``action_to_target``)."""
+        action = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        if action.shape != (self.num_envs, G1.num_joints):
+            raise ValueError(f"action must have shape ({self.num_envs}, {G1.num_joints}), got {tuple(action.shape)}")
+        return self.step_targets(self.action_to_target(action), action=action, auto_reset=auto_reset)
+
+    def step_targets(self, targets: torch.Tensor, action: torch.Tensor | None = None,
+                     auto_reset: bool = True) -> StepResult:
+        """One control step from absolute joint targets (N, 23); ``action`` is what the policy emitted
+        (for the action-rate term), by default the normalised targets."""
+        targets = torch.as_tensor(targets, dtype=torch.float32, device=self.device)
+        if targets.shape != (self.num_envs, G1.num_joints):
+            raise ValueError(f"targets must have shape ({self.num_envs}, {G1.num_joints}), got {tuple(targets.shape)}")
+        normalized = (targets - self.default_joint_pos) / self.cfg.action_scale
+        if action is None:
+            action = normalized
+        if not torch.all(torch.isfinite(targets)):
+            raise ValueError("joint targets contain NaN or infinite values")
+        self.last_action, self.action = self.action, action
+        self._apply_pushes()
+        qfrc = self.randomizer.torque_injection(self.num_envs, self.backend.model.nv)
+        unstable = torch.from_numpy(
+            self.backend.step(targets.double().cpu().numpy(), qfrc, self.cfg.physics.decimation)
+        ).to(self.device)
+        self.times += self.dt
+        self.episode_steps += 1
+        robot = self._read_robot()
+        ref = self.ref_next
+
+        contact = robot.foot_force > self.cfg.reward.contact_force
+        first_contact = contact & ~self.foot_contact
+        self.air_time += self.dt
+        air_time = self.air_time.clone()
+        self.air_time = torch.where(contact, torch.zeros_like(self.air_time), self.air_time)
+        self.foot_contact = contact
+
+        distance = mean_link_distance(robot, ref)
+        distance = torch.where(torch.isfinite(distance), distance, torch.full_like(distance, float("inf")))
+        terminated = (distance > self.cfg.termination_distance) | unstable
+        max_steps = int(round(self.cfg.max_episode_s / self.dt))
+        truncated = ~terminated & (self.library.ended(self.clip_ids, self.times) | (self.episode_steps >= max_steps))
+        inputs = RewardInputs(
+            robot=robot, ref=ref, action=self.action, last_action=self.last_action, terminated=terminated,
+            foot_contact=contact, first_contact=first_contact, air_time=air_time, **self._static,
+        )
+        reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
+        reward = torch.where(unstable, torch.full_like(reward, self.cfg.reward.termination), reward)
+        reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
+
+        self.last_target_normalized = normalized
+        self.robot = robot
+        frame = obs_terms.real_proprio_frame(robot, normalized, self.default_joint_pos)
+        self.history = torch.cat((self.history[:, 1:], frame[:, None]), dim=1)
+        result = StepResult(reward, terminated, truncated, terms, unstable, robot, ref)
+        done = result.done
+        if done.any():
+            self.finished_episode_steps.extend(self.episode_steps[done].tolist())
+            if auto_reset:
+                self.reset(torch.nonzero(done).squeeze(-1))
+                return result
+        self._refresh_reference()
+        return result
+
+    def _apply_pushes(self) -> None:
+        if not self.randomizer.pushes_on:
+            return
+        self.push_timer -= self.dt
+        due = np.flatnonzero(self.push_timer <= 0.0)
+        if len(due):
+            self.backend.qvel[due, :2] += self.randomizer.push_velocity(len(due))
+            self.push_timer[due] = self.randomizer.next_push_delay(len(due))
+
+    def update_curriculum(self) -> float:
+        """Advance the penalty curriculum on the mean length of episodes finished since the last call."""
+        if self.finished_episode_steps:
+            self.curriculum.update(float(np.mean(self.finished_episode_steps)))
+            self.finished_episode_steps.clear()
+        return self.curriculum.scale
+
+    # --- observations -----------------------------------------------------------------------------
+    def privileged_observation(self) -> torch.Tensor:
+        """[s^{p,sim}, s^{g,sim}] for the proxy agent (and the BFM's encoder)."""
+        return torch.cat(
+            (
+                obs_terms.privileged_proprio(self.robot, self.last_target_normalized, self.default_joint_pos),
+                obs_terms.privileged_goal(self.robot, self.ref_next),
+            ),
+            dim=-1,
+        )
+
+    def real_proprio(self) -> torch.Tensor:
+        """s^{p,real}: the last ``history_length`` frames, flattened (N, H * frame_dim)."""
+        return self.history.reshape(self.num_envs, -1)
+
+    def control_goal(self) -> torch.Tensor:
+        """The full control-interface goal (N, goal_dim) for the next reference frame."""
+        return self.interface.goal_from_reference(self.ref_next, self.robot.root_pos, self.robot.root_quat)
+
+    @property
+    def privileged_dim(self) -> int:
+        nb, nj = len(G1.tracked_bodies), G1.num_joints
+        return obs_terms.privileged_proprio_dim(nb, nj) + obs_terms.privileged_goal_dim(nb, nj)
+
+    @property
+    def real_proprio_dim(self) -> int:
+        return self.cfg.history_length * self.frame_dim
+
+    def close(self) -> None:
+        self.backend.close()

@@ -1,0 +1,120 @@
+"""Domain randomisation of the paper's Table II: dynamics per episode, perturbations during it.
+
+Dynamics (resampled for a world each time it resets): base CoM offset U(-0.1, 0.1) m per axis, link
+masses U(0.9, 1.1) x default, friction U(0.5, 1.2), P and D gains U(0.9, 1.1) x default. Torque RFI
+(random force injection, Campanaro et al.): a joint torque U(-1, 1) x 0.05 x torque limit, resampled each
+control step. Pushes: every U(5, 10) s a world's root gets a random planar velocity change of up to 1 m/s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from bfm.robot import G1
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    enabled: bool = True
+    com_offset: tuple[float, float] = (-0.1, 0.1)  # metres, per axis, base (pelvis) only
+    link_mass_scale: tuple[float, float] = (0.9, 1.1)
+    friction: tuple[float, float] = (0.5, 1.2)
+    kp_scale: tuple[float, float] = (0.9, 1.1)
+    kd_scale: tuple[float, float] = (0.9, 1.1)
+    torque_rfi: float = 0.05  # fraction of each joint's torque limit
+    push_interval_s: tuple[float, float] = (5.0, 10.0)
+    push_max_velocity: float = 1.0  # m/s
+    randomize_dynamics: bool = True
+    randomize_torque: bool = True
+    randomize_pushes: bool = True
+
+    @classmethod
+    def off(cls) -> "RandomizationConfig":
+        return cls(enabled=False)
+
+
+@dataclasses.dataclass
+class DynamicsSample:
+    com_offset: np.ndarray  # (3,)
+    mass_scale: np.ndarray  # (nbody,)
+    friction: float
+    kp_scale: np.ndarray  # (nu,)
+    kd_scale: np.ndarray  # (nu,)
+
+
+class DomainRandomizer:
+    def __init__(self, config: RandomizationConfig, nominal: mujoco.MjModel, seed: int = 0):
+        self.config = config
+        self.nominal = nominal
+        self.rng = np.random.default_rng(seed)
+        self.root_body = nominal.body(G1.root_body).id
+        self.robot_bodies = np.arange(1, nominal.nbody)
+        floor = nominal.geom("floor").id
+        self.contact_geoms = np.array(
+            [g for g in range(nominal.ngeom) if g != floor and (nominal.geom_contype[g] or nominal.geom_conaffinity[g])]
+        )
+        self.torque_limit = G1.torque_limit
+        # qvel index of each actuated joint, for torque injection.
+        self.actuated_dofs = np.array([nominal.jnt_dofadr[nominal.actuator_trnid[a, 0]] for a in range(nominal.nu)])
+
+    @property
+    def dynamics_on(self) -> bool:
+        return self.config.enabled and self.config.randomize_dynamics
+
+    def sample_dynamics(self) -> DynamicsSample:
+        c, u = self.config, self.rng.uniform
+        nu = self.nominal.nu
+        return DynamicsSample(
+            com_offset=u(*c.com_offset, size=3),
+            mass_scale=u(*c.link_mass_scale, size=self.nominal.nbody),
+            friction=float(u(*c.friction)),
+            kp_scale=u(*c.kp_scale, size=nu),
+            kd_scale=u(*c.kd_scale, size=nu),
+        )
+
+    def apply(self, model: mujoco.MjModel, sample: DynamicsSample) -> None:
+        """Write a dynamics sample into a world's model copy, starting from the nominal values."""
+        nom = self.nominal
+        model.body_mass[self.robot_bodies] = nom.body_mass[self.robot_bodies] * sample.mass_scale[self.robot_bodies]
+        model.body_inertia[self.robot_bodies] = (
+            nom.body_inertia[self.robot_bodies] * sample.mass_scale[self.robot_bodies, None]
+        )
+        model.body_ipos[self.root_body] = nom.body_ipos[self.root_body] + sample.com_offset
+        model.geom_friction[self.contact_geoms, 0] = sample.friction
+        kp = nom.actuator_gainprm[:, 0] * sample.kp_scale
+        kd = -nom.actuator_biasprm[:, 2] * sample.kd_scale
+        model.actuator_gainprm[:, 0] = kp
+        model.actuator_biasprm[:, 1] = -kp
+        model.actuator_biasprm[:, 2] = -kd
+
+    def randomize_world(self, model: mujoco.MjModel) -> DynamicsSample | None:
+        if not self.dynamics_on:
+            return None
+        sample = self.sample_dynamics()
+        self.apply(model, sample)
+        return sample
+
+    def torque_injection(self, num_envs: int, nv: int) -> np.ndarray | None:
+        if not (self.config.enabled and self.config.randomize_torque and self.config.torque_rfi > 0):
+            return None
+        qfrc = np.zeros((num_envs, nv))
+        qfrc[:, self.actuated_dofs] = self.rng.uniform(-1.0, 1.0, (num_envs, len(self.actuated_dofs))) * (
+            self.config.torque_rfi * self.torque_limit
+        )
+        return qfrc
+
+    def next_push_delay(self, n: int) -> np.ndarray:
+        return self.rng.uniform(*self.config.push_interval_s, size=n)
+
+    def push_velocity(self, n: int) -> np.ndarray:
+        """Planar velocity changes with norm at most push_max_velocity."""
+        angle = self.rng.uniform(0.0, 2 * np.pi, n)
+        speed = self.rng.uniform(0.0, self.config.push_max_velocity, n)
+        return np.stack((speed * np.cos(angle), speed * np.sin(angle)), axis=1)
+
+    @property
+    def pushes_on(self) -> bool:
+        return self.config.enabled and self.config.randomize_pushes and self.config.push_max_velocity > 0

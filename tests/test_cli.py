@@ -1,0 +1,40 @@
+import subprocess
+import sys
+
+import pytest
+
+from bfm.cli import _registry, main
+
+
+def test_every_subcommand_has_help(capsys):
+    for group, commands in _registry().items():
+        for name in commands:
+            with pytest.raises(SystemExit) as exc:
+                main([group, name, "--help"])
+            assert exc.value.code == 0
+            assert "usage" in capsys.readouterr().out.lower()
+
+
+def test_top_level_help_lists_commands(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "bfm motions show" in out and "bfm assets fetch" in out
+
+
+def test_motions_list_and_show(assets, capsys):
+    assert main(["motions", "list"]) == 0
+    assert "18 clips" in capsys.readouterr().out
+    assert main(["motions", "show", "idle_turn_360_001__A047"]) == 0
+    assert "duration_s" in capsys.readouterr().out
+
+
+def test_unknown_clip_is_a_clear_error(assets, capsys):
+    assert main(["motions", "show", "no_such_clip"]) == 1
+    assert "no clip named 'no_such_clip'" in capsys.readouterr().err
+
+
+def test_demo_runs_as_a_process(assets):
+    out = subprocess.run([sys.executable, "-m", "bfm.cli", "demo", "track", "--seconds", "1", "--num-envs", "2"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "world-steps" in out.stdout

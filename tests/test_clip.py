@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+
+from bfm.motion.clip import ClipError, MotionClip, export_mjlab_clip, import_mjlab_clip, load_clip
+from bfm.robot import JOINT_NAMES, JOINT_NAMES_29
+
+from conftest import synthetic_clip
+
+
+def test_round_trip(tmp_path, clip):
+    path = clip.save(tmp_path / "c.npz")
+    back = load_clip(path)
+    assert back.name == clip.name and back.fps == clip.fps
+    for key in ("root_pos", "root_quat", "joint_pos", "joint_vel", "root_lin_vel", "root_ang_vel"):
+        np.testing.assert_allclose(getattr(back, key), getattr(clip, key), atol=1e-5)
+
+
+def test_derived_velocities(clip):
+    np.testing.assert_allclose(clip.root_lin_vel[5:-5, 0], 0.3, atol=1e-6)
+    np.testing.assert_allclose(clip.root_ang_vel[5:-5, 2], 0.2, atol=1e-4)
+
+
+def test_mjlab_export_import_round_trip(tmp_path, assets, clip):
+    path = export_mjlab_clip(clip, tmp_path / "mjlab.npz")
+    data = np.load(path)
+    assert data["body_pos_w"].shape == (clip.num_frames, 30, 3)
+    back = import_mjlab_clip(path, name=clip.name)
+    np.testing.assert_allclose(back.root_pos, clip.root_pos, atol=1e-5)
+    np.testing.assert_allclose(back.joint_pos, clip.joint_pos, atol=1e-5)
+
+
+def test_subset_and_reordered_joints(tmp_path, clip):
+    names = list(reversed(JOINT_NAMES))  # the 23 controlled joints only, reversed
+    order = [JOINT_NAMES_29.index(n) for n in names]
+    np.savez(tmp_path / "c.npz", fps=50.0, root_pos=clip.root_pos, root_quat=clip.root_quat,
+             joint_pos=clip.joint_pos[:, order], joint_names=np.array(names))
+    back = load_clip(tmp_path / "c.npz")
+    controlled = [JOINT_NAMES_29.index(n) for n in JOINT_NAMES]
+    np.testing.assert_allclose(back.joint_pos[:, controlled], clip.joint_pos[:, controlled], atol=1e-6)
+
+
+def _write(tmp_path, **overrides):
+    c = synthetic_clip()
+    fields = dict(fps=50.0, root_pos=c.root_pos, root_quat=c.root_quat, joint_pos=c.joint_pos,
+                  joint_names=np.array(JOINT_NAMES_29))
+    fields.update(overrides)
+    fields = {k: v for k, v in fields.items() if v is not None}
+    np.savez(tmp_path / "bad.npz", **fields)
+    return tmp_path / "bad.npz"
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(root_pos=np.zeros((101, 2))), "root_pos' must have shape"),
+        (dict(joint_pos=np.zeros((50, 29))), "joint_pos' has 50 frames"),
+        (dict(fps=0.0), "fps must be a positive"),
+        (dict(fps=-5.0), "fps must be a positive"),
+        (dict(joint_names=np.array(["knee"] + list(JOINT_NAMES_29[1:]))), "unknown joint names"),
+        (dict(root_quat=np.full((101, 4), 2.0)), "not unit length"),
+        (dict(joint_pos=None), "missing keys"),
+    ],
+)
+def test_bad_clips_say_what_is_wrong(tmp_path, overrides, message):
+    with pytest.raises(ClipError, match=message):
+        load_clip(_write(tmp_path, **overrides))
+
+
+def test_nan_is_located(tmp_path):
+    joints = synthetic_clip().joint_pos.copy()
+    joints[17, 3] = np.nan
+    with pytest.raises(ClipError, match="NaN or infinite value \\(first at frame 17\\)"):
+        load_clip(_write(tmp_path, joint_pos=joints))
+
+
+def test_corrupt_and_missing_files(tmp_path):
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ClipError, match="not a readable npz"):
+        load_clip(tmp_path / "junk.npz")
+    with pytest.raises(ClipError, match="no such file"):
+        load_clip(tmp_path / "absent.npz")
+
+
+def test_missing_controlled_joint(tmp_path, clip):
+    names = [n for n in JOINT_NAMES_29 if n != "left_knee_joint"]
+    order = [JOINT_NAMES_29.index(n) for n in names]
+    with pytest.raises(ClipError, match="controlled joints missing"):
+        load_clip(_write(tmp_path, joint_pos=clip.joint_pos[:, order], joint_names=np.array(names)))
+
+
+def test_too_short():
+    c = synthetic_clip()
+    with pytest.raises(ClipError, match="at least 2 frames"):
+        MotionClip(name="x", fps=50, root_pos=c.root_pos[:1], root_quat=c.root_quat[:1], joint_pos=c.joint_pos[:1])

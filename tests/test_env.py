@@ -1,0 +1,188 @@
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from bfm.motion.library import MotionLibrary
+from bfm.robot import G1
+from bfm.sim.env import EnvConfig, TrackingEnv, mean_link_distance
+from bfm.sim.model import PhysicsConfig, build_model
+from bfm.sim.randomization import DomainRandomizer, RandomizationConfig
+from bfm.sim.rewards import (
+    REGULARIZATION_TERMS, RewardConfig, RewardInputs, RobotState, TASK_TERMS, compute_reward, max_task_reward,
+)
+
+from conftest import synthetic_clip
+
+NO_DR = RandomizationConfig.off()
+
+
+@pytest.fixture(scope="module")
+def small_lib(assets):
+    return MotionLibrary([synthetic_clip("a", seconds=4.0), synthetic_clip("b", seconds=3.0, speed=0.0)])
+
+
+def make_env(lib, n=4, **kw):
+    return TrackingEnv(EnvConfig(num_envs=n, randomization=kw.pop("randomization", NO_DR), nthread=2, **kw), lib)
+
+
+def test_reset_puts_robot_on_reference(train_library):
+    env = make_env(train_library, n=8)
+    clip_ids = torch.arange(8) % train_library.num_clips
+    times = torch.tensor([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5])
+    env.reset_to(torch.arange(8), clip_ids, times)
+    ref = train_library.state(clip_ids, times)
+    error = (env.robot.body_pos - ref.body_pos).norm(dim=-1)  # MuJoCo's own sensors after mj_forward
+    assert error.max().item() < 1e-3
+    env.close()
+
+
+def test_unactuated_robot_falls_and_is_terminated(small_lib):
+    env = make_env(small_lib, n=2)
+    model = env.backend.model
+    model.actuator_gainprm[:, 0] = 0.0
+    model.actuator_biasprm[:, 1:3] = 0.0
+    env.reset_to(torch.arange(2), torch.tensor([1, 1]), torch.zeros(2))
+    start_height = env.robot.root_pos[:, 2].clone()
+    terminated_at = None
+    for k in range(150):
+        result = env.step(torch.zeros(2, 23), auto_reset=False)
+        if result.terminated.all():
+            terminated_at = k
+            break
+    assert terminated_at is not None and terminated_at < 100
+    assert (result.robot.root_pos[:, 2] < start_height - 0.1).all()
+    assert (mean_link_distance(result.robot, result.ref) > env.cfg.termination_distance).all()
+    env.close()
+
+
+def _robot_from_reference(ref) -> RobotState:
+    n = ref.root_pos.shape[0]
+    return RobotState(
+        root_pos=ref.root_pos, root_quat=ref.root_quat, root_lin_vel=ref.root_lin_vel, root_ang_vel=ref.root_ang_vel,
+        joint_pos=ref.joint_pos, joint_vel=ref.joint_vel, body_pos=ref.body_pos, body_quat=ref.body_quat,
+        body_lin_vel=ref.body_lin_vel, body_ang_vel=ref.body_ang_vel, foot_force=torch.zeros(n, 2),
+        joint_torque=torch.zeros(n, 23),
+    )
+
+
+def test_perfect_tracking_scores_the_maximal_task_reward(train_library):
+    env = make_env(train_library, n=3)
+    ref = train_library.state(torch.tensor([0, 1, 2]), torch.tensor([1.0, 2.0, 0.5]))
+    inputs = RewardInputs(
+        robot=_robot_from_reference(ref), ref=ref, action=torch.zeros(3, 23), last_action=torch.zeros(3, 23),
+        terminated=torch.zeros(3, dtype=torch.bool), foot_contact=torch.zeros(3, 2, dtype=torch.bool),
+        first_contact=torch.zeros(3, 2, dtype=torch.bool), air_time=torch.zeros(3, 2), **env._static,
+    )
+    cfg = RewardConfig()
+    total, terms = compute_reward(inputs, cfg, curriculum_scale=1.0)
+    task = sum(terms[name] for name in TASK_TERMS)
+    torch.testing.assert_close(task, torch.full((3,), max_task_reward(cfg)), atol=1e-4, rtol=0)
+    assert max_task_reward(cfg) == pytest.approx(1.0 + 1.6 + 2.1 + 0.5 * 3 + 0.75 + 0.5)
+    # A worse pose scores less on every positional term.
+    worse = dataclasses.replace(inputs.robot, body_pos=inputs.robot.body_pos + 0.05)
+    _, worse_terms = compute_reward(dataclasses.replace(inputs, robot=worse), cfg, 1.0)
+    assert (worse_terms["body_pos"] < terms["body_pos"]).all()
+    env.close()
+
+
+def test_curriculum_scales_penalties_only(train_library):
+    env = make_env(train_library, n=2)
+    result = env.step(torch.zeros(2, 23))
+    for scale in (0.1, 1.0):
+        env.curriculum.scale = scale
+    env.curriculum.scale = 0.1
+    env.finished_episode_steps = [500] * 10
+    assert env.update_curriculum() > 0.1
+    env.finished_episode_steps = [5] * 10
+    env.curriculum.scale = 0.5
+    assert env.update_curriculum() < 0.5
+    assert set(REGULARIZATION_TERMS) <= set(result.reward_terms)
+    env.close()
+
+
+def test_partial_reset_touches_only_ended_worlds(small_lib):
+    env = make_env(small_lib, n=3)
+    env.reset_to(torch.arange(3), torch.tensor([0, 0, 0]), torch.tensor([1.0, 1.0, 1.0]))
+    env.backend.qpos[0, 0] += 2.0  # teleport world 0 two metres away from its reference
+    result = env.step(torch.zeros(3, 23))
+    assert result.terminated.tolist() == [True, False, False]
+    assert env.episode_steps.tolist() == [0, 1, 1]
+    assert torch.allclose(env.times[1:], torch.tensor([1.02, 1.02]))
+    env.close()
+
+
+def test_nan_in_the_simulation_is_caught_and_reset(small_lib):
+    env = make_env(small_lib, n=2)
+    env.backend.qvel[1, 3] = np.nan
+    result = env.step(torch.zeros(2, 23))
+    assert result.unstable.tolist() == [False, True] and bool(result.terminated[1])
+    assert torch.isfinite(result.reward).all()
+    assert np.isfinite(env.backend.state).all()
+    assert torch.isfinite(env.privileged_observation()).all()
+    env.close()
+
+
+def test_bad_actions_are_refused(small_lib):
+    env = make_env(small_lib, n=2)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(3, 23))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step_targets(torch.full((2, 23), float("nan")))
+    env.close()
+
+
+def test_observation_sizes(small_lib):
+    env = make_env(small_lib, n=2)
+    assert env.privileged_observation().shape == (2, env.privileged_dim)
+    assert env.real_proprio().shape == (2, 25 * (3 * 23 + 6))
+    assert env.control_goal().shape == (2, env.interface.goal_dim)
+    env.step(torch.zeros(2, 23))
+    # The history shifts: the newest frame is last.
+    assert not torch.equal(env.history[:, -1], env.history[:, 0])
+    env.close()
+
+
+def test_randomization_ranges(assets):
+    cfg = RandomizationConfig()
+    nominal = build_model(PhysicsConfig())
+    dr = DomainRandomizer(cfg, nominal, seed=1)
+    model = mujoco.MjModel.from_xml_string(nominal.to_xml()) if hasattr(nominal, "to_xml") else None
+    import copy
+
+    model = copy.copy(nominal)
+    for _ in range(200):
+        s = dr.sample_dynamics()
+        assert np.all(np.abs(s.com_offset) <= 0.1)
+        assert np.all((s.mass_scale >= 0.9) & (s.mass_scale <= 1.1))
+        assert 0.5 <= s.friction <= 1.2
+        assert np.all((s.kp_scale >= 0.9) & (s.kp_scale <= 1.1)) and np.all((s.kd_scale >= 0.9) & (s.kd_scale <= 1.1))
+        dr.apply(model, s)
+        ratio = model.body_mass[1:] / nominal.body_mass[1:]
+        assert np.all((ratio >= 0.9 - 1e-9) & (ratio <= 1.1 + 1e-9))
+        kp_ratio = model.actuator_gainprm[:, 0] / nominal.actuator_gainprm[:, 0]
+        assert np.all((kp_ratio >= 0.9 - 1e-9) & (kp_ratio <= 1.1 + 1e-9))
+        np.testing.assert_allclose(model.actuator_biasprm[:, 1], -model.actuator_gainprm[:, 0])
+    qfrc = dr.torque_injection(64, nominal.nv)
+    limits = np.zeros(nominal.nv)
+    limits[dr.actuated_dofs] = 0.05 * G1.torque_limit
+    assert np.all(np.abs(qfrc) <= limits + 1e-12) and np.all(qfrc[:, :6] == 0)
+    assert np.all(np.linalg.norm(dr.push_velocity(500), axis=1) <= 1.0 + 1e-12)
+    delays = dr.next_push_delay(500)
+    assert delays.min() >= 5.0 and delays.max() <= 10.0
+    off = DomainRandomizer(RandomizationConfig(randomize_torque=False, randomize_pushes=False,
+                                               randomize_dynamics=False), nominal)
+    assert off.torque_injection(4, nominal.nv) is None and not off.pushes_on and not off.dynamics_on
+    assert DomainRandomizer(RandomizationConfig.off(), nominal).randomize_world(model) is None
+
+
+def test_randomized_env_runs(small_lib):
+    env = make_env(small_lib, n=3, randomization=RandomizationConfig())
+    masses = {env.backend.env_model(i).body_mass[1] for i in range(3)}
+    assert len(masses) == 3  # each world got its own dynamics
+    for _ in range(5):
+        result = env.step(torch.zeros(3, 23))
+    assert torch.isfinite(result.reward).all()
+    env.close()
