@@ -1,0 +1,107 @@
+"""Roll a policy over every clip of a library from its start and report the paper's metrics per clip.
+
+A policy here is any callable ``policy(env) -> joint targets (N, 23)``, so the proxy agent, the BFM in
+any control mode and the baselines are all measured by the same runner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import torch
+
+from bfm.metrics import METRIC_NAMES, MetricAccumulator, frame_errors
+from bfm.motion.library import MotionLibrary
+from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.randomization import RandomizationConfig
+
+Policy = Callable[[TrackingEnv], torch.Tensor]
+
+
+@dataclasses.dataclass
+class ClipResult:
+    clip: str
+    success: float  # share of repeats tracked to the clip's end without termination
+    steps: float  # mean control steps survived
+    metrics: dict[str, float]
+
+
+@dataclasses.dataclass
+class EvalResult:
+    clips: list[ClipResult]
+
+    @property
+    def success_rate(self) -> float:
+        return sum(c.success for c in self.clips) / max(len(self.clips), 1)
+
+    def mean(self, metric: str) -> float:
+        return sum(c.metrics[metric] for c in self.clips) / max(len(self.clips), 1)
+
+    def subset(self, names: set[str]) -> "EvalResult":
+        return EvalResult([c for c in self.clips if c.clip in names])
+
+    def table(self, title: str = "") -> str:
+        head = f"{'clip':40s} {'success':>7s} {'steps':>6s} " + " ".join(f"{m:>9s}" for m in METRIC_NAMES)
+        rows = [title, head] if title else [head]
+        for c in self.clips:
+            rows.append(f"{c.clip:40s} {c.success:7.2f} {c.steps:6.0f} "
+                        + " ".join(f"{c.metrics[m]:9.4f}" for m in METRIC_NAMES))
+        rows.append(f"{'overall':40s} {self.success_rate:7.2f} {'':6s} "
+                    + " ".join(f"{self.mean(m):9.4f}" for m in METRIC_NAMES))
+        return "\n".join(rows)
+
+    def to_dict(self) -> dict:
+        return {"success_rate": self.success_rate, "mean": {m: self.mean(m) for m in METRIC_NAMES},
+                "clips": [dataclasses.asdict(c) for c in self.clips]}
+
+
+def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
+                  seed: int = 1234) -> TrackingEnv:
+    randomization = env_config.randomization if randomize else RandomizationConfig.off()
+    if randomize and not randomization.enabled:
+        randomization = RandomizationConfig()
+    cfg = dataclasses.replace(env_config, num_envs=library.num_clips * repeats, randomization=randomization,
+                              seed=seed, max_episode_s=1.0e9)
+    return TrackingEnv(cfg, library)
+
+
+@torch.no_grad()
+def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: float | None = None,
+             on_step: Callable[[TrackingEnv, object], None] | None = None) -> EvalResult:
+    """Every clip from t=0 (``repeats`` worlds each) until its end or termination; no resets."""
+    lib = env.library
+    n = lib.num_clips * repeats
+    if env.num_envs != n:
+        raise ValueError(f"the eval env must have {n} worlds (clips x repeats), has {env.num_envs}")
+    clip_ids = torch.arange(lib.num_clips).repeat(repeats)
+    env.reset_to(torch.arange(n), clip_ids, torch.zeros(n))
+    alive = torch.ones(n, dtype=torch.bool)
+    success = torch.zeros(n, dtype=torch.bool)
+    steps = torch.zeros(n)
+    acc = MetricAccumulator(n)
+    durations = lib.duration[clip_ids]
+    if max_seconds is not None:
+        durations = durations.clamp(max=max_seconds)
+    horizon = int(torch.ceil(durations.max() / env.dt).item())
+    for _ in range(horizon):
+        targets = policy(env)
+        result = env.step_targets(targets, auto_reset=False)
+        if on_step is not None:
+            on_step(env, result)
+        acc.add(frame_errors(result.robot, result.ref), alive)
+        steps += alive.float()
+        reached_end = env.times >= durations - 1e-6
+        success |= alive & reached_end & ~result.terminated
+        alive &= ~result.terminated & ~reached_end
+        if not alive.any():
+            break
+    means = acc.means()
+    clips = []
+    for c, name in enumerate(lib.names):
+        idx = clip_ids == c
+        clips.append(ClipResult(
+            clip=name, success=float(success[idx].float().mean()), steps=float(steps[idx].mean()),
+            metrics={m: float(means[m][idx].mean()) for m in METRIC_NAMES},
+        ))
+    return EvalResult(clips)

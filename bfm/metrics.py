@@ -1,0 +1,55 @@
+"""The paper's tracking metrics (section V.A), accumulated per world over a rollout.
+
+- MPJPE (rad): mean absolute joint-angle error over the 23 controlled joints.
+- MPKPE (mm): mean per-keypoint position error over the tracked links, in the world frame.
+- E_lin (m/s), E_ang (rad/s): norm of the root linear / angular velocity error (world frame).
+- E_lin,xy (m/s), E_ang,z (rad/s): the locomotion metrics: planar root velocity error in the heading frame
+  and yaw-rate error.
+Each is averaged over the frames a world was alive (up to and including its termination).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from bfm.motion.library import ReferenceState
+from bfm.rotations import quat_rotate_inverse, yaw_quat
+from bfm.sim.rewards import RobotState
+
+METRIC_NAMES = ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")
+
+
+def frame_errors(robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
+    heading = yaw_quat(robot.root_quat)
+    ref_heading = yaw_quat(ref.root_quat)
+    vel_xy = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
+    ref_vel_xy = quat_rotate_inverse(ref_heading, ref.root_lin_vel)[:, :2]
+    return {
+        "mpjpe": (robot.joint_pos - ref.joint_pos).abs().mean(-1),
+        "mpkpe": (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1) * 1000.0,
+        "e_lin": (robot.root_lin_vel - ref.root_lin_vel).norm(dim=-1),
+        "e_ang": (robot.root_ang_vel - ref.root_ang_vel).norm(dim=-1),
+        "e_lin_xy": (vel_xy - ref_vel_xy).norm(dim=-1),
+        "e_ang_z": (robot.root_ang_vel[:, 2] - ref.root_ang_vel[:, 2]).abs(),
+    }
+
+
+@dataclasses.dataclass
+class MetricAccumulator:
+    num_envs: int
+
+    def __post_init__(self) -> None:
+        self.sums = {name: torch.zeros(self.num_envs, dtype=torch.float64) for name in METRIC_NAMES}
+        self.frames = torch.zeros(self.num_envs, dtype=torch.float64)
+
+    def add(self, errors: dict[str, torch.Tensor], alive: torch.Tensor) -> None:
+        weight = alive.to(torch.float64)
+        for name in METRIC_NAMES:
+            self.sums[name] += torch.nan_to_num(errors[name].to(torch.float64), nan=0.0) * weight
+        self.frames += weight
+
+    def means(self) -> dict[str, torch.Tensor]:
+        frames = self.frames.clamp_min(1.0)
+        return {name: self.sums[name] / frames for name in METRIC_NAMES}

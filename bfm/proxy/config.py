@@ -1,0 +1,59 @@
+"""Typed configuration of proxy-agent training."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from bfm.sim.env import EnvConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """rsl-rl PPO settings; defaults follow BeyondMimic / mjlab's G1 tracking configuration."""
+
+    num_steps_per_env: int = 24
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    learning_rate: float = 1.0e-3
+    schedule: str = "adaptive"  # adaptive to the KL target, as in rsl-rl
+    desired_kl: float = 0.01
+    clip_param: float = 0.2
+    gamma: float = 0.99
+    lam: float = 0.95
+    entropy_coef: float = 0.005
+    value_loss_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    init_noise_std: float = 1.0
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    activation: str = "elu"
+    obs_normalization: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class MiningConfig:
+    """Hard-negative mining over clips (paper III.C): periodic evaluation of every training clip."""
+
+    enabled: bool = True
+    interval: int = 50  # iterations between evaluations
+    up: float = 1.5  # weight factor for a clip the policy failed
+    down: float = 0.8  # weight factor for a clip it tracked to the end
+    min_weight: float = 0.1
+    max_weight: float = 20.0
+    max_eval_seconds: float = 30.0  # long clips are judged on their first part
+    plateau_patience: int = 5  # evaluations without a better success rate before filtering
+    plateau_tolerance: float = 0.01
+    filter_after_failures: int = 5  # consecutive failed evaluations that mark a clip implausible
+
+
+@dataclasses.dataclass(frozen=True)
+class ProxyTrainConfig:
+    env: EnvConfig = EnvConfig(num_envs=256)
+    ppo: PPOConfig = PPOConfig()
+    mining: MiningConfig = MiningConfig()
+    split: str = "train"
+    max_iterations: int = 100_000
+    save_interval: int = 25
+    curriculum_interval: int = 1  # iterations between penalty-curriculum updates
+    torch_threads: int = 1  # the physics threads own the cores; small tensor ops gain nothing from more
+    seed: int = 0

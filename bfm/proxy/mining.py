@@ -1,0 +1,90 @@
+"""Hard-negative mining and motion filtering (paper III.C).
+
+Periodically every training clip is tracked from its start; a clip the policy fails gets its sampling
+weight multiplied up, a tracked one down. Once the success rate over the whole set stops improving, clips
+that have failed ``filter_after_failures`` evaluations in a row are filtered: their weight goes to zero and
+they are recorded (name, iteration, last metrics) - never dropped silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from bfm.evaluation import EvalResult
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import MiningConfig
+
+
+@dataclasses.dataclass
+class FilteredClip:
+    clip: str
+    iteration: int
+    consecutive_failures: int
+    last_mpkpe_mm: float
+
+
+class HardNegativeMiner:
+    def __init__(self, config: MiningConfig, library: MotionLibrary):
+        self.config = config
+        self.library = library
+        self.consecutive_failures = torch.zeros(library.num_clips, dtype=torch.long)
+        self.history: list[dict] = []  # one entry per evaluation
+        self.best_success = -1.0
+        self.evals_since_best = 0
+        self.filtered: list[FilteredClip] = []
+
+    @property
+    def enabled_clips(self) -> torch.Tensor:
+        filtered = {f.clip for f in self.filtered}
+        return torch.tensor([name not in filtered for name in self.library.names])
+
+    def update(self, result: EvalResult, iteration: int) -> list[FilteredClip]:
+        """Apply one evaluation: reweight clips; filter persistent failures on a plateau. Returns new filters."""
+        by_name = {c.clip: c for c in result.clips}
+        failed = torch.tensor([by_name[n].success < 1.0 for n in self.library.names])
+        enabled = self.enabled_clips
+        self.consecutive_failures = torch.where(failed, self.consecutive_failures + 1,
+                                                torch.zeros_like(self.consecutive_failures))
+        c = self.config
+        self.library.update_weights(failed, up=c.up, down=c.down, floor=c.min_weight, ceiling=c.max_weight)
+        success = float((~failed[enabled]).float().mean()) if enabled.any() else 0.0
+        if success > self.best_success + c.plateau_tolerance:
+            self.best_success, self.evals_since_best = success, 0
+        else:
+            self.evals_since_best += 1
+        new: list[FilteredClip] = []
+        if self.evals_since_best >= c.plateau_patience:
+            for i, name in enumerate(self.library.names):
+                if enabled[i] and self.consecutive_failures[i] >= c.filter_after_failures:
+                    new.append(FilteredClip(name, iteration, int(self.consecutive_failures[i]),
+                                            by_name[name].metrics["mpkpe"]))
+            if len(new) == int(enabled.sum()):
+                new = []  # never filter the whole set: it means the policy is not there yet
+            self.filtered.extend(new)
+        self.library.set_enabled(self.enabled_clips)
+        self.history.append({
+            "iteration": iteration, "success_rate": success,
+            "failed": [n for n, f in zip(self.library.names, failed.tolist()) if f],
+            "weights": dict(zip(self.library.names, self.library.weights.tolist())),
+            "mpkpe_mm": result.mean("mpkpe"),
+        })
+        return new
+
+    def state_dict(self) -> dict:
+        return {
+            "weights": self.library.weights.clone(), "consecutive_failures": self.consecutive_failures.clone(),
+            "history": self.history, "best_success": self.best_success, "evals_since_best": self.evals_since_best,
+            "filtered": [dataclasses.asdict(f) for f in self.filtered], "clip_names": list(self.library.names),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if list(state["clip_names"]) != list(self.library.names):
+            raise ValueError("the checkpoint's clips differ from the library's; resume with the same split")
+        self.library.weights = state["weights"].clone()
+        self.consecutive_failures = state["consecutive_failures"].clone()
+        self.history = list(state["history"])
+        self.best_success = state["best_success"]
+        self.evals_since_best = state["evals_since_best"]
+        self.filtered = [FilteredClip(**f) for f in state["filtered"]]

@@ -1,0 +1,75 @@
+"""The trained proxy agent as an inference object: privileged observation -> action -> joint targets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+
+from bfm.configs import from_dict
+from bfm.proxy.config import PPOConfig, ProxyTrainConfig
+from bfm.robot import G1
+from bfm.sim.env import TrackingEnv
+
+CHECKPOINT_KIND = "bfm.proxy"
+
+
+def build_actor(obs_dim: int, ppo: PPOConfig) -> MLPModel:
+    obs = TensorDict({"policy": torch.zeros(1, obs_dim)}, batch_size=[1])
+    return MLPModel(
+        obs, {"actor": ["policy"]}, "actor", G1.num_joints, hidden_dims=ppo.actor_hidden_dims,
+        activation=ppo.activation, obs_normalization=ppo.obs_normalization,
+        distribution_cfg={"class_name": "GaussianDistribution", "init_std": ppo.init_noise_std},
+    )
+
+
+def build_critic(obs_dim: int, ppo: PPOConfig) -> MLPModel:
+    obs = TensorDict({"policy": torch.zeros(1, obs_dim)}, batch_size=[1])
+    return MLPModel(obs, {"critic": ["policy"]}, "critic", 1, hidden_dims=ppo.critic_hidden_dims,
+                    activation=ppo.activation, obs_normalization=ppo.obs_normalization)
+
+
+class ProxyPolicy:
+    """Deterministic (mean) actions of a trained proxy actor."""
+
+    def __init__(self, actor: MLPModel, config: ProxyTrainConfig, obs_dim: int):
+        self.actor = actor.eval()
+        self.config = config
+        self.obs_dim = obs_dim
+
+    @torch.no_grad()
+    def act(self, privileged_obs: torch.Tensor) -> torch.Tensor:
+        if privileged_obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"proxy expects observations of size {self.obs_dim}, got {privileged_obs.shape[-1]}")
+        obs = TensorDict({"policy": privileged_obs}, batch_size=[privileged_obs.shape[0]])
+        return self.actor(obs)
+
+    def __call__(self, env: TrackingEnv) -> torch.Tensor:
+        """Joint targets for the env's current state (the evaluation runner's policy signature)."""
+        return env.action_to_target(self.act(env.privileged_observation()))
+
+    def save(self, path: str | Path, card: dict | None = None) -> Path:
+        """A small deployable file: actor weights (with its normaliser) and the config that made it."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        from bfm.configs import to_dict
+
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+                    "actor": self.actor.state_dict(), "card": card or {}}, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ProxyPolicy":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no proxy checkpoint at {path}")
+        data = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(data, dict) or data.get("kind") not in (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"):
+            raise ValueError(f"{path} is not a proxy checkpoint (kind {data.get('kind') if isinstance(data, dict) else type(data)})")
+        config = from_dict(ProxyTrainConfig, data["config"])
+        actor = build_actor(data["obs_dim"], config.ppo)
+        state = data["actor"] if "actor" in data else data["alg"]["actor_state_dict"]
+        actor.load_state_dict(state)
+        return cls(actor, config, data["obs_dim"])

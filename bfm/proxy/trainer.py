@@ -1,0 +1,205 @@
+"""PPO training of the proxy agent on rsl-rl's PPO, with the curriculum, mining, logs and resumable checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rsl_rl.algorithms import PPO
+from rsl_rl.storage import RolloutStorage
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from bfm.configs import from_dict, to_dict
+from bfm.evaluation import evaluate, make_eval_env
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import ProxyTrainConfig
+from bfm.proxy.mining import HardNegativeMiner
+from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, build_actor, build_critic
+from bfm.proxy.vecenv import ProxyVecEnv
+from bfm.robot import G1
+from bfm.sim.env import TrackingEnv
+
+
+class ProxyTrainer:
+    def __init__(self, config: ProxyTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None):
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(config.seed)
+        self.config = config
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.library = library if library is not None else MotionLibrary.from_split(config.split)
+        self.env = TrackingEnv(config.env, self.library)
+        self.vec = ProxyVecEnv(self.env)
+        obs = self.vec.get_observations()
+        self.obs_dim = obs["policy"].shape[-1]
+        ppo = config.ppo
+        storage = RolloutStorage("rl", self.env.num_envs, ppo.num_steps_per_env, obs, [G1.num_joints], "cpu")
+        self.alg = PPO(
+            build_actor(self.obs_dim, ppo), build_critic(self.obs_dim, ppo), storage,
+            num_learning_epochs=ppo.num_learning_epochs, num_mini_batches=ppo.num_mini_batches,
+            clip_param=ppo.clip_param, gamma=ppo.gamma, lam=ppo.lam, value_loss_coef=ppo.value_loss_coef,
+            entropy_coef=ppo.entropy_coef, learning_rate=ppo.learning_rate, max_grad_norm=ppo.max_grad_norm,
+            schedule=ppo.schedule, desired_kl=ppo.desired_kl, device="cpu",
+        )
+        self.miner = HardNegativeMiner(config.mining, self.library)
+        self._eval_env: TrackingEnv | None = None
+        self.iteration = 0
+        self.env_steps = 0
+        self.wall_time = 0.0
+        self.writer = SummaryWriter(str(self.log_dir / "tb"))
+        self._episode_return = torch.zeros(self.env.num_envs)
+        self._finished_returns: list[float] = []
+
+    # --- checkpoints ------------------------------------------------------------------------------
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.log_dir / "checkpoints"
+
+    def save(self) -> Path:
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        state = {
+            "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+            "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+            "alg": self.alg.save(), "learning_rate": self.alg.learning_rate, "miner": self.miner.state_dict(),
+            "curriculum_scale": self.env.curriculum.scale, "torch_rng": torch.get_rng_state(),
+            "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
+        }
+        path = self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+        latest = self.checkpoint_dir / "latest.pt"
+        torch.save(state, latest.with_suffix(".tmp"))
+        latest.with_suffix(".tmp").replace(latest)
+        for old in sorted(self.checkpoint_dir.glob("model_*.pt"))[:-3]:
+            old.unlink()  # keep the last three
+        return path
+
+    def load(self, path: str | Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state.get("kind") != CHECKPOINT_KIND + ".train":
+            raise ValueError(f"{path} is not a proxy training checkpoint")
+        saved = from_dict(ProxyTrainConfig, state["config"])
+        if saved.ppo != self.config.ppo or state["obs_dim"] != self.obs_dim:
+            raise ValueError("the checkpoint's network config differs from this run's; resume with its config")
+        self.alg.load(state["alg"], None, strict=True)
+        self.alg.learning_rate = state["learning_rate"]
+        for group in self.alg.optimizer.param_groups:
+            group["lr"] = self.alg.learning_rate
+        self.miner.load_state_dict(state["miner"])
+        self.env.curriculum.scale = state["curriculum_scale"]
+        self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env.generator.set_state(state["env_rng"])
+        self.env.randomizer.rng.bit_generator.state = state["randomizer_rng"]
+
+    def resume_latest(self) -> bool:
+        latest = self.checkpoint_dir / "latest.pt"
+        if latest.exists():
+            self.load(latest)
+            return True
+        return False
+
+    def policy(self) -> ProxyPolicy:
+        actor = build_actor(self.obs_dim, self.config.ppo)
+        actor.load_state_dict(self.alg.get_policy().state_dict())
+        return ProxyPolicy(actor, self.config, self.obs_dim)
+
+    # --- training ---------------------------------------------------------------------------------
+    def _collect(self, obs):
+        steps = self.config.ppo.num_steps_per_env
+        t_env = 0.0
+        with torch.inference_mode():
+            for _ in range(steps):
+                actions = self.alg.act(obs)
+                t0 = time.perf_counter()
+                obs, rewards, dones, extras = self.vec.step(actions)
+                t_env += time.perf_counter() - t0
+                self.alg.process_env_step(obs, rewards, dones, extras)
+                self._episode_return += rewards
+                if dones.any():
+                    done_idx = torch.nonzero(dones).squeeze(-1)
+                    self._finished_returns.extend(self._episode_return[done_idx].tolist())
+                    self._episode_return[done_idx] = 0.0
+            self.alg.compute_returns(obs)
+        return obs, t_env
+
+    def train(self, iterations: int, progress: bool = True) -> None:
+        cfg = self.config
+        obs = self.vec.get_observations()
+        target = min(self.iteration + iterations, cfg.max_iterations)
+        bar = tqdm(total=target - self.iteration, desc="proxy PPO", disable=not progress, dynamic_ncols=True)
+        while self.iteration < target:
+            start = time.perf_counter()
+            lengths_before = len(self.env.finished_episode_steps)
+            obs, t_env = self._collect(obs)
+            episode_lengths = list(self.env.finished_episode_steps[lengths_before:])
+            t_collect = time.perf_counter() - start
+            losses, _ = self.alg.update()
+            t_learn = time.perf_counter() - start - t_collect
+            self.iteration += 1
+            self.env_steps += self.env.num_envs * cfg.ppo.num_steps_per_env
+            if self.iteration % cfg.curriculum_interval == 0:
+                self.env.update_curriculum()
+            elapsed = time.perf_counter() - start
+            self.wall_time += elapsed
+            stats = self._log(losses, episode_lengths, t_env, t_collect, t_learn, elapsed)
+            bar.update(1)
+            bar.set_postfix(rew=f"{stats['reward']:.2f}", len=f"{stats['episode_length']:.0f}",
+                            fps=f"{stats['fps']:.0f}", lr=f"{self.alg.learning_rate:.1e}")
+            if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
+                self.mine()
+            if self.iteration % cfg.save_interval == 0 or self.iteration == target:
+                self.save()
+        bar.close()
+
+    def _log(self, losses, episode_lengths, t_env, t_collect, t_learn, elapsed) -> dict:
+        returns = self._finished_returns or [float("nan")]
+        self._finished_returns = []
+        samples = self.env.num_envs * self.config.ppo.num_steps_per_env
+        stats = {
+            "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+            "reward": float(np.mean(returns)) / max(float(np.mean(episode_lengths)) if episode_lengths else 1.0, 1.0),
+            "episode_return": float(np.mean(returns)),
+            "episode_length": float(np.mean(episode_lengths)) if episode_lengths else float("nan"),
+            "fps": samples / elapsed, "time_env_share": t_env / elapsed, "time_learn_share": t_learn / elapsed,
+            "learning_rate": self.alg.learning_rate, "curriculum_scale": self.env.curriculum.scale,
+            "action_std": float(self.alg.get_policy().distribution.std_param.detach().mean()),
+            **{f"loss/{k}": float(v) for k, v in losses.items()},
+        }
+        result = self.vec.last_result
+        if result is not None:
+            for name, value in result.reward_terms.items():
+                stats[f"reward_terms/{name}"] = float(value.mean())
+        for key, value in stats.items():
+            if key not in ("iteration",) and np.isfinite(value):
+                self.writer.add_scalar(key if "/" in key else f"train/{key}", value, self.iteration)
+        with open(self.log_dir / "progress.jsonl", "a") as f:
+            f.write(json.dumps(stats) + "\n")
+        return stats
+
+    @property
+    def eval_env(self) -> TrackingEnv:
+        if self._eval_env is None:
+            self._eval_env = make_eval_env(self.library, self.config.env, randomize=True, seed=self.config.seed + 7)
+        return self._eval_env
+
+    def mine(self) -> None:
+        """Evaluate every training clip and update the sampling weights (and filters)."""
+        result = evaluate(self.policy(), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
+        new = self.miner.update(result, self.iteration)
+        self.writer.add_scalar("mining/success_rate", self.miner.history[-1]["success_rate"], self.iteration)
+        self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
+        with open(self.log_dir / "mining.jsonl", "a") as f:
+            f.write(json.dumps({**self.miner.history[-1], "eval": result.to_dict()}) + "\n")
+        if new or self.miner.filtered:
+            (self.log_dir / "filtered_clips.json").write_text(
+                json.dumps([dataclasses.asdict(f) for f in self.miner.filtered], indent=2))
+        tqdm.write(f"[mining it {self.iteration}] success {self.miner.history[-1]['success_rate']:.2f}, "
+                   f"MPKPE {result.mean('mpkpe'):.1f} mm, failed {len(self.miner.history[-1]['failed'])}"
+                   + (f", filtered {[f.clip for f in new]}" if new else ""))
