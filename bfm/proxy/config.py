@@ -14,7 +14,9 @@ class PPOConfig:
     num_steps_per_env: int = 24
     num_learning_epochs: int = 5
     num_mini_batches: int = 4
-    learning_rate: float = 1.0e-3
+    # Starts low: with a 1104-dim privileged input, Adam's first steps move the mean action so far that
+    # 1e-3 gave a KL of ~9 in the first update (measured); the adaptive schedule raises it when KL allows.
+    learning_rate: float = 3.0e-5
     schedule: str = "adaptive"  # adaptive to the KL target, as in rsl-rl
     desired_kl: float = 0.01
     clip_param: float = 0.2
@@ -55,5 +57,7 @@ class ProxyTrainConfig:
     max_iterations: int = 100_000
     save_interval: int = 25
     curriculum_interval: int = 1  # iterations between penalty-curriculum updates
-    torch_threads: int = 1  # the physics threads own the cores; small tensor ops gain nothing from more
+    torch_threads: int = 1  # while collecting: the physics threads own the cores
+    update_threads: int = 2  # during the PPO update nothing else runs, so the matmuls get every core
+    normalizer_warmup_steps: int = 48  # zero-action steps that seed the observation normaliser
     seed: int = 0

@@ -129,8 +129,26 @@ class ProxyTrainer:
             self.alg.compute_returns(obs)
         return obs, t_env
 
+    def warm_normalizers(self) -> None:
+        """Seed the observation normaliser from zero-action rollouts, so the first update does not see
+        the jump from identity normalisation to real statistics."""
+        obs_seen = []
+        zeros = torch.zeros(self.env.num_envs, G1.num_joints)
+        for _ in range(self.config.normalizer_warmup_steps):
+            obs, *_ = self.vec.step(zeros)
+            obs_seen.append(obs)
+        batch = torch.cat([o["policy"] for o in obs_seen])
+        from tensordict import TensorDict
+
+        td = TensorDict({"policy": batch}, batch_size=[batch.shape[0]])
+        self.alg.actor.update_normalization(td)
+        self.alg.critic.update_normalization(td)
+        self.env.reset()
+
     def train(self, iterations: int, progress: bool = True) -> None:
         cfg = self.config
+        if self.iteration == 0 and cfg.normalizer_warmup_steps > 0:
+            self.warm_normalizers()
         obs = self.vec.get_observations()
         target = min(self.iteration + iterations, cfg.max_iterations)
         bar = tqdm(total=target - self.iteration, desc="proxy PPO", disable=not progress, dynamic_ncols=True)
@@ -140,7 +158,9 @@ class ProxyTrainer:
             obs, t_env = self._collect(obs)
             episode_lengths = list(self.env.finished_episode_steps[lengths_before:])
             t_collect = time.perf_counter() - start
+            torch.set_num_threads(cfg.update_threads)
             losses, _ = self.alg.update()
+            torch.set_num_threads(cfg.torch_threads)
             t_learn = time.perf_counter() - start - t_collect
             self.iteration += 1
             self.env_steps += self.env.num_envs * cfg.ppo.num_steps_per_env

@@ -1,0 +1,114 @@
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from bfm.evaluation import ClipResult, EvalResult, evaluate, make_eval_env
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
+from bfm.proxy.mining import HardNegativeMiner
+from bfm.proxy.policy import ProxyPolicy
+from bfm.proxy.trainer import ProxyTrainer
+from bfm.sim.env import EnvConfig
+from bfm.sim.randomization import RandomizationConfig
+
+from conftest import synthetic_clip
+
+TINY = ProxyTrainConfig(
+    env=EnvConfig(num_envs=8, randomization=RandomizationConfig.off(), nthread=2),
+    ppo=PPOConfig(num_steps_per_env=8, num_mini_batches=2, num_learning_epochs=2,
+                  actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32)),
+    mining=MiningConfig(interval=2, max_eval_seconds=0.5),
+    save_interval=2, normalizer_warmup_steps=4, update_threads=1,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_lib(assets):
+    return MotionLibrary([synthetic_clip("walk", seconds=3.0), synthetic_clip("stand", seconds=2.0, speed=0.0)])
+
+
+def test_ppo_loss_goes_down_on_a_fixed_batch(tiny_lib, tmp_path):
+    config = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, learning_rate=1e-3, schedule="fixed"))
+    trainer = ProxyTrainer(config, tmp_path, library=tiny_lib)
+    obs, _ = trainer._collect(trainer.vec.get_observations())
+    storage = trainer.alg.storage
+    snapshot = {k: getattr(storage, k).clone() for k in ("actions", "rewards", "values", "returns", "advantages",
+                                                          "actions_log_prob", "dones")}
+    obs_snapshot = storage.observations.clone()
+    dist_snapshot = tuple(p.clone() for p in storage.distribution_params)
+
+    def restore():
+        for k, v in snapshot.items():
+            setattr(storage, k, v.clone())
+        storage.observations = obs_snapshot.clone()
+        storage.distribution_params = tuple(p.clone() for p in dist_snapshot)
+        storage.step = storage.num_transitions_per_env
+
+    value_losses = []
+    for _ in range(6):
+        restore()
+        losses, _ = trainer.alg.update()
+        value_losses.append(losses["value"])
+    assert value_losses[-1] < value_losses[0]
+
+
+def test_checkpoint_saves_loads_and_resumes_to_the_same_state(tiny_lib, tmp_path):
+    trainer = ProxyTrainer(TINY, tmp_path, library=tiny_lib)
+    trainer.train(2, progress=False)
+    path = trainer.checkpoint_dir / "latest.pt"
+    assert path.exists()
+    other = ProxyTrainer(TINY, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert other.resume_latest()
+    assert other.iteration == trainer.iteration == 2
+    for a, b in zip(trainer.alg.get_policy().state_dict().values(), other.alg.get_policy().state_dict().values()):
+        assert torch.equal(a, b)
+    assert torch.equal(trainer.library.weights, other.library.weights)
+    assert other.env.curriculum.scale == trainer.env.curriculum.scale
+    assert other.alg.learning_rate == trainer.alg.learning_rate
+    # The exported policy acts like the trainer's.
+    policy = ProxyPolicy.load(path)
+    obs = trainer.env.privileged_observation()
+    torch.testing.assert_close(policy.act(obs), trainer.policy().act(obs))
+    other.train(1, progress=False)
+    assert other.iteration == 3
+    lines = (tmp_path / "progress.jsonl").read_text().strip().splitlines()
+    assert json.loads(lines[-1])["iteration"] == 3
+
+
+def _result(names, successes):
+    return EvalResult([ClipResult(n, s, 10, {m: 1.0 for m in ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")})
+                       for n, s in zip(names, successes)])
+
+
+def test_mining_raises_failed_and_lowers_tracked_weights(tiny_lib):
+    lib = MotionLibrary(tiny_lib.clips)
+    miner = HardNegativeMiner(MiningConfig(up=2.0, down=0.5), lib)
+    miner.update(_result(lib.names, [0.0, 1.0]), iteration=1)
+    assert lib.weights[0] == 2.0 and lib.weights[1] == 0.5
+    assert miner.history[-1]["failed"] == ["walk"]
+
+
+def test_persistent_failures_are_filtered_and_reported_on_a_plateau(tiny_lib):
+    lib = MotionLibrary(tiny_lib.clips)
+    miner = HardNegativeMiner(MiningConfig(plateau_patience=2, filter_after_failures=3), lib)
+    new = []
+    for it in range(6):
+        new += miner.update(_result(lib.names, [0.0, 1.0]), iteration=it)
+    assert [f.clip for f in new] == ["walk"] and [f.clip for f in miner.filtered] == ["walk"]
+    assert lib.weights[0] == 0 and lib.weights[1] > 0
+    assert "walk" in lib.names  # recorded, never dropped from the library
+    state = miner.state_dict()
+    again = HardNegativeMiner(miner.config, MotionLibrary(tiny_lib.clips))
+    again.load_state_dict(state)
+    assert [f.clip for f in again.filtered] == ["walk"]
+
+
+def test_evaluation_reports_every_clip(tiny_lib):
+    env = make_eval_env(tiny_lib, TINY.env, randomize=False)
+    result = evaluate(lambda e: e.action_to_target(torch.zeros(e.num_envs, 23)), env, max_seconds=0.4)
+    assert [c.clip for c in result.clips] == ["walk", "stand"]
+    for c in result.clips:
+        assert c.metrics["mpkpe"] > 0 and c.steps > 0
+    assert "overall" in result.table()
