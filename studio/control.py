@@ -1,0 +1,214 @@
+"""How the studio's controls become an action: mode presets, goal overrides, and the latent math.
+
+- Modes are named element masks of the control interface (``MODES``); any other mask is "custom".
+- The goal is the reference's full goal (``ControlInterface.goal_from_reference``) with two live
+  overrides: VR targets (world positions of head and hands) replace those keypoints, and a velocity
+  command replaces (root.lin_vel.x, root.lin_vel.y, root.ang_vel.z).
+- With a latent model (the BFM), z comes from the prior:
+  composition ``z = (1 - α) μ(s, g⊙m_A) + α μ(s, g⊙m_B)`` (paper V.C, interpolation),
+  modulation ``z = (1 + λ) z_0 - λ μ(s, ∅)`` (classifier-free-guidance-like extrapolation), where z_0 is
+  μ(s, g⊙m) or the composition; then the decoder gives the action.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from bfm.interface import INTERFACE, MaskError
+from bfm.robot import G1
+from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_quat
+from bfm.sim.env import TrackingEnv
+from studio.policy import LoadedPolicy
+
+MODE_PATTERNS: dict[str, tuple[str, ...]] = {
+    "tracking": ("root", "keypoints", "joints"),
+    "vr": ("keypoints.torso", "keypoints.left_hand", "keypoints.right_hand"),
+    "locomotion": ("root.lin_vel.xy", "root.ang_vel.z"),
+    "root_only": ("root",),
+    "keypoints_only": ("keypoints",),
+    "joints_only": ("joints",),
+}
+MODES: dict[str, np.ndarray] = {name: INTERFACE.select(list(p)) for name, p in MODE_PATTERNS.items()}
+VR_TARGETS = ("head", "left_hand", "right_hand")
+VR_ELEMENTS = ("keypoints.torso", "keypoints.left_hand", "keypoints.right_hand")  # G1.vr_bodies in order
+
+
+def mode_of(mask: np.ndarray) -> str:
+    for name, preset in MODES.items():
+        if np.array_equal(preset, mask):
+            return name
+    return "custom"
+
+
+def mask_from_mode(name: str) -> np.ndarray:
+    if name not in MODES:
+        raise MaskError(f"unknown mode '{name}'; modes are {sorted(MODES)}")
+    return MODES[name].copy()
+
+
+@dataclasses.dataclass
+class Controls:
+    """Everything a person steers; one copy lives in the session, rollouts take a snapshot."""
+
+    mask: np.ndarray = dataclasses.field(default_factory=lambda: MODES["tracking"].copy())
+    vr_enabled: bool = False
+    vr_targets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((3, 3)))  # world, VR_TARGETS
+    velocity_enabled: bool = False
+    velocity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))  # vx, vy, yaw rate
+    blend_enabled: bool = False
+    blend_a: str = "root_only"
+    blend_b: str = "keypoints_only"
+    alpha: float = 0.5
+    lam: float = 0.0
+
+    @property
+    def mode(self) -> str:
+        return mode_of(self.mask)
+
+    def copy(self) -> "Controls":
+        return dataclasses.replace(self, mask=self.mask.copy(), vr_targets=self.vr_targets.copy(),
+                                   velocity=self.velocity.copy())
+
+
+_ELEMENT = {e.name: e for e in INTERFACE.elements}
+_SLICES = {name: _ELEMENT[name].slice for name in VR_ELEMENTS}
+_VEL = [_ELEMENT[n].start for n in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")]
+
+
+def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> torch.Tensor:
+    """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied."""
+    goal = env.control_goal()
+    if not overrides:
+        return goal
+    robot = env.robot
+    if controls.vr_enabled:
+        heading = yaw_quat(robot.root_quat)
+        targets = torch.as_tensor(controls.vr_targets, dtype=goal.dtype)
+        for k, name in enumerate(VR_ELEMENTS):
+            rel = quat_rotate_inverse(heading, targets[k].expand_as(robot.root_pos) - robot.root_pos)
+            goal[:, _SLICES[name]] = rel
+    if controls.velocity_enabled:
+        goal[:, _VEL] = torch.as_tensor(controls.velocity, dtype=goal.dtype)
+    return goal
+
+
+@dataclasses.dataclass
+class Decision:
+    targets: torch.Tensor  # (N, 23) absolute joint targets
+    goal: torch.Tensor  # (N, goal_dim) the goal the controls asked for
+    z: torch.Tensor | None  # (N, latent) when a latent model decided
+
+
+def _prior_mean(model, proprio: torch.Tensor, goal: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
+    m = torch.as_tensor(mask, dtype=torch.bool).expand(proprio.shape[0], -1)
+    mu, _ = model.encode_prior(proprio, INTERFACE.masked(goal, m), m)
+    return mu
+
+
+def latent(model, proprio: torch.Tensor, goal: torch.Tensor, controls: Controls) -> torch.Tensor:
+    """z from the prior under the session's mask, or its composition of two modes, then modulation."""
+    if controls.blend_enabled:
+        mu_a = _prior_mean(model, proprio, goal, mask_from_mode(controls.blend_a))
+        mu_b = _prior_mean(model, proprio, goal, mask_from_mode(controls.blend_b))
+        z = (1.0 - controls.alpha) * mu_a + controls.alpha * mu_b
+    else:
+        z = _prior_mean(model, proprio, goal, controls.mask)
+    if controls.lam != 0.0:
+        empty = _prior_mean(model, proprio, torch.zeros_like(goal), np.zeros(INTERFACE.num_elements, bool))
+        z = (1.0 + controls.lam) * z - controls.lam * empty
+    return z
+
+
+def action_to_targets(env: TrackingEnv, model, action: torch.Tensor) -> torch.Tensor:
+    """A latent model's action in its own action space (``action_anchor``, default the env's)."""
+    anchor = getattr(model, "action_anchor", env.cfg.action_anchor)
+    scale = getattr(model, "action_scale", env.cfg.action_scale)
+    action = action.clamp(-env.cfg.action_clip, env.cfg.action_clip)
+    base = env.ref_next.joint_pos if anchor == "reference" else env.default_joint_pos.expand_as(action)
+    return base + scale * action
+
+
+@torch.no_grad()
+def decide(env: TrackingEnv, policy: LoadedPolicy, controls: Controls, overrides: bool = True) -> Decision:
+    goal = build_goal(env, controls, overrides)
+    if policy.is_latent:
+        proprio = env.real_proprio()
+        z = latent(policy.model, proprio, goal, controls)
+        targets = action_to_targets(env, policy.model, policy.model.decode(proprio, z))
+        return Decision(targets, goal, z)
+    return Decision(policy.model(env), goal, None)
+
+
+# --- safety and live metrics -------------------------------------------------------------------------
+FALL_HEIGHT = 0.35  # m: the pelvis this low means the robot is down (standing height 0.78)
+FALL_TILT = -0.3  # projected gravity z above this: torso tilted more than about 72 degrees
+
+
+def fallen(env: TrackingEnv) -> torch.Tensor:
+    robot = env.robot
+    gravity_z = projected_gravity(robot.root_quat)[:, 2]
+    finite = torch.isfinite(robot.root_pos).all(-1) & torch.isfinite(robot.joint_pos).all(-1)
+    return ~finite | (robot.root_pos[:, 2] < FALL_HEIGHT) | (gravity_z > FALL_TILT)
+
+
+_VR_BODIES = G1.tracked_index(G1.vr_bodies)
+
+
+def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Controls) -> dict[str, float]:
+    """Keypoint error to the reference, velocity error to the goal in effect, VR error when on (env 0)."""
+    robot, ref = result.robot, result.ref
+    heading = yaw_quat(robot.root_quat)
+    vel_xy = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
+    out = {
+        "keypoint_error_mm": float((robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1)[0] * 1000.0),
+        "velocity_error_mps": float((vel_xy - goal[:, _VEL[:2]]).norm(dim=-1)[0]),
+        "yaw_rate_error": float((robot.root_ang_vel[:, 2] - goal[:, _VEL[2]]).abs()[0]),
+    }
+    if controls.vr_enabled:
+        targets = torch.as_tensor(controls.vr_targets, dtype=robot.body_pos.dtype)
+        out["vr_error_mm"] = float((robot.body_pos[0, _VR_BODIES] - targets).norm(dim=-1).mean() * 1000.0)
+    return out
+
+
+# --- headless rollouts ------------------------------------------------------------------------------
+@torch.no_grad()
+def rollout(library, policy: LoadedPolicy, controls: Controls, clip_ids: list[int], seconds: float,
+            start_times: list[float] | None = None) -> list[dict]:
+    """Each clip in its own world from ``start_times`` for ``seconds`` under ``controls`` (goals from the
+    reference, no live overrides); per clip: the paper's tracking metrics and how often the robot fell."""
+    from bfm.sim.env import EnvConfig
+    from bfm.sim.randomization import RandomizationConfig
+
+    n = len(clip_ids)
+    cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=False), nthread=1, max_episode_s=1e9)
+    env = TrackingEnv(cfg, library)
+    ids = torch.as_tensor(clip_ids)
+    env.reset_to(torch.arange(n), ids, torch.as_tensor(start_times or [0.0] * n, dtype=torch.float32))
+    sums = {k: torch.zeros(n, dtype=torch.float64) for k in ("mpkpe_mm", "mpjpe_rad", "e_lin_xy", "e_ang_z")}
+    falls = torch.zeros(n, dtype=torch.long)
+    steps = int(round(seconds / env.dt))
+    try:
+        for _ in range(steps):
+            decision = decide(env, policy, controls, overrides=False)
+            result = env.step_targets(decision.targets, auto_reset=False)
+            robot, ref = result.robot, result.ref
+            heading, ref_heading = yaw_quat(robot.root_quat), yaw_quat(ref.root_quat)
+            vel = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
+            ref_vel = quat_rotate_inverse(ref_heading, ref.root_lin_vel)[:, :2]
+            sums["mpkpe_mm"] += (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1).double() * 1000.0
+            sums["mpjpe_rad"] += (robot.joint_pos - ref.joint_pos).abs().mean(-1).double()
+            sums["e_lin_xy"] += (vel - ref_vel).norm(dim=-1).double()
+            sums["e_ang_z"] += (robot.root_ang_vel[:, 2] - ref.root_ang_vel[:, 2]).abs().double()
+            down = fallen(env) | result.unstable
+            falls += down.long()
+            if down.any():
+                idx = torch.nonzero(down).squeeze(-1)
+                env.reset_to(idx, env.clip_ids[idx], env.times[idx])
+    finally:
+        env.close()
+    return [{"clip": library.names[int(c)], "steps": steps, "falls": int(falls[k]),
+             **{m: round(float(v[k] / max(steps, 1)), 5) for m, v in sums.items()}}
+            for k, c in enumerate(clip_ids)]

@@ -1,0 +1,433 @@
+"""The studio's one domain state: the simulated G1, the model driving it and everything a person steers.
+
+The viser view and the REST API both call these methods and read ``snapshot()``; neither keeps state of
+its own. A lock serialises commands and ticks, so a change made between two ticks is used by the next one
+(``latency`` records that). The simulation never takes the process down: a fall, an unstable or
+non-finite state, or a model that raises resets the robot onto the clip and is reported as an event.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bfm.interface import INTERFACE, MaskError
+from bfm.motion.clip import ClipError, load_clip
+from bfm.motion.library import MotionLibrary, split_paths
+from bfm.robot import G1
+from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.randomization import RandomizationConfig
+from studio import control
+from studio.control import MODES, Controls, VR_TARGETS, mask_from_mode
+from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy
+
+_VR_BODIES = G1.tracked_index(G1.vr_bodies)
+
+
+class SessionError(ValueError):
+    """A request the session refuses (unknown clip, bad value, wrong state); nothing was changed."""
+
+
+class ConflictError(SessionError):
+    """A request that is valid but not now (e.g. headless stepping while the loop runs)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionConfig:
+    clips: tuple[str, ...] | None = None  # None: every fetched clip
+    clip: str | None = None  # the clip to start on (default: the first)
+    upload_dir: Path | None = None  # uploaded clips join the library
+    rate_hz: float = 50.0
+    loop_clip: bool = True
+    history_s: float = 10.0  # live metrics kept for the plot
+
+
+def _env_config() -> EnvConfig:
+    # One world, no randomisation, no episode limit: the studio decides about falls and clip ends itself.
+    return EnvConfig(num_envs=1, randomization=RandomizationConfig(enabled=False), nthread=1,
+                     max_episode_s=1.0e9)
+
+
+def load_library(clips: tuple[str, ...] | None, upload_dir: Path | None = None) -> MotionLibrary:
+    """The fetched clips (all, or those named), then every uploaded clip."""
+    paths = split_paths("all")
+    if clips is not None:
+        by_name = {p.stem: p for p in paths}
+        missing = [c for c in clips if c not in by_name]
+        if missing:
+            raise SessionError(f"unknown clips {missing}; fetched clips: {sorted(by_name)}")
+        paths = [by_name[c] for c in clips]
+    if upload_dir is not None and upload_dir.is_dir():
+        paths += sorted(upload_dir.glob("[!.]*.npz"))
+    return MotionLibrary.from_files(paths)
+
+
+class Session:
+    def __init__(self, config: SessionConfig = SessionConfig(), library: MotionLibrary | None = None):
+        self.config = config
+        self.library = library if library is not None else load_library(config.clips, config.upload_dir)
+        self.env = TrackingEnv(_env_config(), self.library)
+        self.dt = self.env.dt
+        self.lock = threading.RLock()
+        self.controls = Controls()
+        self.policy: LoadedPolicy = NONE
+        self.paused = False
+        self.speed = 1.0
+        self.clip_id = self.library.clip_index(config.clip) if config.clip else 0
+        self.ticks = 0
+        self.events: collections.deque = collections.deque(maxlen=200)
+        self.metrics: collections.deque = collections.deque(maxlen=int(config.history_s * config.rate_hz))
+        self.tick_ms: collections.deque = collections.deque(maxlen=5000)
+        self.period_ms: collections.deque = collections.deque(maxlen=5000)
+        self.latency: collections.deque = collections.deque(maxlen=1000)  # (ms, ticks) change -> action
+        self.overruns = 0
+        self.version = 0
+        self._pending: list[tuple[int, float, int]] = []  # (version, time, tick) of unapplied changes
+        self.z: np.ndarray | None = None
+        self.last_goal = torch.zeros(INTERFACE.goal_dim)
+        self.ref_qpos = np.zeros(7 + G1.num_joints)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._reset_on_clip(0.0, "start", f"started on clip '{self.clip_name}'")
+        self.snap_vr()
+
+    # --- small helpers ----------------------------------------------------------------------------
+    @property
+    def clip_name(self) -> str:
+        return self.library.names[self.clip_id]
+
+    @property
+    def time(self) -> float:
+        return float(self.env.times[0])
+
+    def _event(self, kind: str, message: str) -> None:
+        self.events.append({"tick": self.ticks, "time": time.time(), "sim_time": round(self.time, 3),
+                            "kind": kind, "message": message})
+
+    def _changed(self) -> None:
+        self.version += 1
+        self._pending = self._pending[-999:] + [(self.version, time.perf_counter(), self.ticks)]
+
+    def _reset_on_clip(self, t: float, kind: str, message: str) -> None:
+        t = float(np.clip(t, 0.0, float(self.library.duration[self.clip_id])))
+        self.env.reset_to(torch.tensor([0]), torch.tensor([self.clip_id]), torch.tensor([t]))
+        ref = self.env.reference()
+        self.ref_qpos = torch.cat((ref.root_pos[0], ref.root_quat[0], ref.joint_pos[0])).numpy()
+        self._event(kind, message)
+
+    # --- commands: the only way state changes -----------------------------------------------------
+    def set_mode(self, mode: str) -> None:
+        with self.lock:
+            mask = mask_from_mode(mode)
+            self.controls.mask = mask
+            self.controls.vr_enabled = mode == "vr"
+            self.controls.velocity_enabled = mode == "locomotion"
+            if mode == "vr":
+                self.snap_vr()
+            self._changed()
+
+    def set_mask(self, mask) -> None:
+        """A whole mask: element names (list of str) or one bit per element."""
+        with self.lock:
+            if len(mask) and all(isinstance(m, str) for m in mask):
+                bits = INTERFACE.select(list(mask))
+            else:
+                bits = INTERFACE.check_mask(np.asarray(mask)).numpy()
+                if bits.ndim != 1:
+                    raise MaskError("the session takes one mask, not a batch")
+            self.controls.mask = bits.astype(bool)
+            self._changed()
+
+    def set_mask_bits(self, changes: dict[str, bool]) -> None:
+        """Turn named elements or groups on or off, leaving the rest as they are."""
+        with self.lock:
+            mask = self.controls.mask.copy()
+            for pattern, on in changes.items():
+                mask[INTERFACE.select([pattern])] = bool(on)
+            self.controls.mask = mask
+            self._changed()
+
+    def set_vr(self, enabled: bool | None = None, targets: dict[str, list[float]] | None = None) -> None:
+        with self.lock:
+            new = self.controls.vr_targets.copy()
+            for name, pos in (targets or {}).items():
+                if name not in VR_TARGETS:
+                    raise SessionError(f"unknown VR target '{name}'; targets are {list(VR_TARGETS)}")
+                new[VR_TARGETS.index(name)] = pos
+            if not np.all(np.isfinite(new)):
+                raise SessionError("VR targets must be finite")
+            self.controls.vr_targets = new
+            if enabled is not None:
+                self.controls.vr_enabled = bool(enabled)
+            self._changed()
+
+    def snap_vr(self) -> None:
+        """VR targets onto the robot's current head and hands."""
+        with self.lock:
+            self.controls.vr_targets = self.env.robot.body_pos[0, _VR_BODIES].double().numpy().copy()
+            self._changed()
+
+    def set_velocity(self, enabled: bool | None = None, vx: float | None = None, vy: float | None = None,
+                     yaw_rate: float | None = None) -> None:
+        with self.lock:
+            vel = self.controls.velocity.copy()
+            for k, v in enumerate((vx, vy, yaw_rate)):
+                if v is not None:
+                    vel[k] = v
+            self.controls.velocity = vel
+            if enabled is not None:
+                self.controls.velocity_enabled = bool(enabled)
+            self._changed()
+
+    def set_blend(self, enabled: bool | None = None, mode_a: str | None = None, mode_b: str | None = None,
+                  alpha: float | None = None) -> None:
+        with self.lock:
+            for m in (mode_a, mode_b):
+                if m is not None and m not in MODES:
+                    raise SessionError(f"unknown mode '{m}'; modes are {sorted(MODES)}")
+            c = self.controls
+            c.blend_enabled = c.blend_enabled if enabled is None else bool(enabled)
+            c.blend_a = mode_a or c.blend_a
+            c.blend_b = mode_b or c.blend_b
+            c.alpha = c.alpha if alpha is None else float(alpha)
+            self._changed()
+
+    def set_lambda(self, lam: float) -> None:
+        with self.lock:
+            self.controls.lam = float(lam)
+            self._changed()
+
+    def set_clip(self, clip: str, t: float = 0.0) -> None:
+        with self.lock:
+            if clip not in self.library.names:
+                raise SessionError(f"unknown clip '{clip}'; clips are {self.library.names}")
+            self.clip_id = self.library.clip_index(clip)
+            self._reset_on_clip(t, "clip", f"switched to clip '{clip}' at {t:.2f} s")
+            self._changed()
+
+    def seek(self, t: float) -> None:
+        with self.lock:
+            self._reset_on_clip(t, "seek", f"moved to {t:.2f} s of '{self.clip_name}'")
+            self._changed()
+
+    def reset(self, clip: str | None = None, t: float | None = None) -> None:
+        with self.lock:
+            if clip is not None:
+                self.set_clip(clip, t or 0.0)
+            else:
+                self._reset_on_clip(self.time if t is None else t, "reset", "reset onto the clip")
+
+    def set_paused(self, paused: bool) -> None:
+        with self.lock:
+            self.paused = bool(paused)
+
+    def set_speed(self, speed: float) -> None:
+        with self.lock:
+            self.speed = float(speed)
+
+    def step(self, steps: int) -> dict:
+        """Headless stepping of the live session (only while paused, so the loop does not race it)."""
+        with self.lock:
+            if not self.paused:
+                raise ConflictError("pause the session before stepping it by hand")
+            for _ in range(steps):
+                self._tick()
+            return self.snapshot()
+
+    def load_checkpoint(self, kind: str, path: str) -> LoadedPolicy:
+        loaded = load_policy(kind, path)  # slow part outside the lock; raises CheckpointError
+        with self.lock:
+            self.policy = loaded
+            self._event("checkpoint", f"loaded {loaded.label}")
+            self._changed()
+        return loaded
+
+    def unload_checkpoint(self) -> None:
+        with self.lock:
+            self.policy = NONE
+            self.z = None
+            self._event("checkpoint", NO_CHECKPOINT)
+            self._changed()
+
+    def add_clip(self, path: Path) -> str:
+        """Add a validated clip file to the library (the env keeps its state)."""
+        clip = load_clip(path)  # raises ClipError
+        with self.lock:
+            if clip.name in self.library.names:
+                raise ConflictError(f"a clip named '{clip.name}' is already in the library")
+            clips = list(self.library.clips) + [clip]
+        library = MotionLibrary(clips)  # forward kinematics of every clip: seconds, so outside the lock
+        with self.lock:
+            if [c.name for c in library.clips[:-1]] != self.library.names:
+                raise ConflictError("the library changed meanwhile; upload again")
+            self.library = library
+            self.env.library = library
+            self._event("clip", f"added clip '{clip.name}'")
+        return clip.name
+
+    def rollout(self, clips: list[str], seconds: float, mode: str | None = None, mask=None,
+                blend: dict | None = None, lam: float | None = None) -> dict:
+        """Headless rollouts of the loaded model on clips, under the session's controls or the given ones;
+        the live session is not touched."""
+        with self.lock:
+            unknown = [c for c in clips if c not in self.library.names]
+            if unknown:
+                raise SessionError(f"unknown clips {unknown}; clips are {self.library.names}")
+            library, policy, controls = self.library, self.policy, self.controls.copy()
+        if mode is not None:
+            controls.mask = mask_from_mode(mode)
+        if mask is not None:
+            controls.mask = INTERFACE.select(list(mask))
+        if blend is not None:
+            for m in (blend.get("mode_a"), blend.get("mode_b")):
+                if m is not None and m not in MODES:
+                    raise SessionError(f"unknown mode '{m}'; modes are {sorted(MODES)}")
+            controls.blend_enabled = blend.get("enabled", True)
+            controls.blend_a = blend.get("mode_a") or controls.blend_a
+            controls.blend_b = blend.get("mode_b") or controls.blend_b
+            controls.alpha = blend.get("alpha", controls.alpha)
+        if lam is not None:
+            controls.lam = lam
+        rows = control.rollout(library, policy, controls, [library.clip_index(c) for c in clips], seconds)
+        return {"policy": policy.label, "mode": controls.mode, "mask": INTERFACE.names_of(controls.mask),
+                "blend": controls.blend_enabled and policy.is_latent, "lambda": controls.lam if policy.is_latent else 0.0,
+                "seconds": seconds, "clips": rows,
+                "note": "" if policy.is_latent else "masks, blend and λ do not reach a tracker or no model: "
+                                                     "these rows are tracking of the reference"}
+
+    # --- the loop ---------------------------------------------------------------------------------
+    def tick(self) -> None:
+        with self.lock:
+            if not self.paused:
+                self._tick()
+
+    def _tick(self) -> None:
+        start = time.perf_counter()
+        env, version = self.env, self.version
+        try:
+            decision = control.decide(env, self.policy, self.controls)
+            applied = time.perf_counter()
+            result = env.step_targets(decision.targets, auto_reset=False)
+        except Exception as exc:  # a model or the physics failing must not stop the loop
+            self.ticks += 1
+            self._reset_on_clip(self.time, "error", f"{type(exc).__name__}: {exc}; reset onto the clip")
+            return
+        self.ticks += 1
+        for v, t_change, tick_change in self._pending:
+            if v <= version:
+                self.latency.append(((applied - t_change) * 1000.0, self.ticks - tick_change))
+        self._pending = [p for p in self._pending if p[0] > version]
+        if self.speed != 1.0:
+            env.times += (self.speed - 1.0) * self.dt
+            env.ref_next = env.reference(self.dt)
+        self.z = None if decision.z is None else decision.z[0].numpy().copy()
+        self.last_goal = decision.goal[0]
+        ref = result.ref
+        self.ref_qpos = torch.cat((ref.root_pos[0], ref.root_quat[0], ref.joint_pos[0])).numpy()
+        if bool(result.unstable[0]):
+            self._reset_on_clip(self.time, "unstable", "the physics became unstable; reset onto the clip")
+        elif bool(control.fallen(env)[0]):
+            self._reset_on_clip(self.time, "fall", f"the robot fell at {self.time:.2f} s; reset onto the clip")
+        elif self.time >= float(self.library.duration[self.clip_id]) - 1e-6:
+            if self.config.loop_clip:
+                self._reset_on_clip(0.0, "clip_end", f"'{self.clip_name}' ended; restarted it")
+            else:
+                self.paused = True
+                self._event("clip_end", f"'{self.clip_name}' ended; paused")
+        else:
+            self.metrics.append({"t": round(self.time, 3), **control.live_metrics(env, result, decision.goal,
+                                                                                    self.controls)})
+        self.tick_ms.append((time.perf_counter() - start) * 1000.0)
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._pending.clear()  # changes made before the loop runs have no "next tick" to measure
+            self._thread = threading.Thread(target=self._run, name="studio-loop", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        deadline = last = time.perf_counter()
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            self.period_ms.append((now - last) * 1000.0)
+            last = now
+            self.tick()
+            deadline += period
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                self.overruns += 1
+                deadline = time.perf_counter()  # never try to catch up with a burst of ticks
+
+    # --- reading ----------------------------------------------------------------------------------
+    def render_state(self) -> dict:
+        """What the 3D view draws: robot and reference qpos, VR targets."""
+        with self.lock:
+            return {"robot_qpos": self.env.backend.qpos[0].copy(), "ref_qpos": self.ref_qpos.copy(),
+                    "vr_targets": self.controls.vr_targets.copy(), "ticks": self.ticks}
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            c, p = self.controls, self.policy
+            latent_note = "" if p.is_latent else "blend and λ take effect once a BFM is loaded"
+            return {
+                "paused": self.paused, "speed": self.speed, "ticks": self.ticks, "version": self.version,
+                "clip": self.clip_name, "time": round(self.time, 4),
+                "duration": float(self.library.duration[self.clip_id]),
+                "policy": {"kind": p.kind, "path": p.path, "label": p.label, "latent": p.is_latent},
+                "notice": NO_CHECKPOINT if p.kind == "none" else "",
+                "mode": c.mode, "mask": INTERFACE.names_of(c.mask),
+                "vr": {"enabled": c.vr_enabled,
+                       "targets": {n: c.vr_targets[k].round(4).tolist() for k, n in enumerate(VR_TARGETS)}},
+                "velocity": {"enabled": c.velocity_enabled, "vx": float(c.velocity[0]),
+                             "vy": float(c.velocity[1]), "yaw_rate": float(c.velocity[2])},
+                "blend": {"enabled": c.blend_enabled, "mode_a": c.blend_a, "mode_b": c.blend_b, "alpha": c.alpha,
+                          "effective": p.is_latent},
+                "lambda": {"value": c.lam, "effective": p.is_latent},
+                "latent_note": latent_note,
+                "latent": None if self.z is None else self.z.round(5).tolist(),
+                "metrics": self.metrics[-1] if self.metrics else {},
+                "last_event": self.events[-1] if self.events else None,
+            }
+
+    def stats(self) -> dict:
+        with self.lock:
+            tick, period = np.array(self.tick_ms), np.array(self.period_ms)
+            lat = np.array(self.latency).reshape(-1, 2)
+
+        def pct(a: np.ndarray, q: float) -> float | None:
+            return round(float(np.percentile(a, q)), 3) if len(a) else None
+
+        return {
+            "ticks": self.ticks, "overruns": self.overruns, "rate_hz": self.config.rate_hz,
+            "tick_ms": {"p50": pct(tick, 50), "p99": pct(tick, 99), "max": pct(tick, 100), "n": len(tick)},
+            "period_ms": {"p50": pct(period, 50), "p99": pct(period, 99), "n": len(period)},
+            "change_to_action_ms": {"p50": pct(lat[:, 0], 50), "p99": pct(lat[:, 0], 99), "n": len(lat)},
+            "change_to_action_ticks": {"max": int(lat[:, 1].max()) if len(lat) else None,
+                                       "p50": pct(lat[:, 1], 50)},
+        }
+
+    def clear_stats(self) -> None:
+        with self.lock:
+            self.tick_ms.clear()
+            self.period_ms.clear()
+            self.latency.clear()
+            self.overruns = 0
+
+
+__all__ = ["Session", "SessionConfig", "SessionError", "ConflictError", "CheckpointError", "ClipError"]
