@@ -9,6 +9,7 @@ from typing import Literal
 
 from tyro.conf import Positional
 
+from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 
 
@@ -93,3 +94,94 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
 
 COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy}
 EVAL_COMMANDS = {"proxy": eval_proxy}
+
+
+def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrainConfig = BFMTrainConfig(),
+              log_dir: Path = Path("runs/bfm"), iterations: int = 1000, resume: bool = False,
+              progress: bool = True) -> int:
+    """Distil the BFM (CVAE) from a proxy checkpoint with DAgger under Bernoulli masks (resumable).
+
+    Args:
+        proxy: The frozen teacher: a proxy policy file or training checkpoint.
+        config: The BFM training configuration (env, CVAE, DAgger, masks, mining).
+        log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl.
+        iterations: DAgger iterations in this call.
+        resume: Continue from LOG_DIR/checkpoints/latest.pt with the config stored there.
+        progress: Show a progress bar.
+    """
+    import torch
+
+    from bfm.configs import from_dict
+    from bfm.dagger import DAggerTrainer
+
+    if resume:
+        latest = log_dir / "checkpoints" / "latest.pt"
+        if not latest.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
+        state = torch.load(latest, map_location="cpu", weights_only=False)
+        config = from_dict(BFMTrainConfig, state["config"])
+        proxy = Path(state["proxy_checkpoint"])
+    trainer = DAggerTrainer(config, proxy, log_dir)
+    if resume:
+        trainer.resume_latest()
+        print(f"resumed at iteration {trainer.iteration}")
+    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
+    trainer.train(iterations, progress=progress)
+    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
+    return 0
+
+
+def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None) -> int:
+    """Write the BFM policy file (and optionally its prior + decoder as ONNX) from a run's latest checkpoint.
+
+    Args:
+        run: The BFM training run folder.
+        output: The policy file to write.
+        onnx: Also export the deployable prior + decoder to this ONNX file.
+    """
+    from bfm.dagger import BFMPolicy
+    from bfm.onnx_export import export_onnx
+
+    policy = BFMPolicy.load(run / "checkpoints" / "latest.pt")
+    policy.save(output)
+    print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB)")
+    if onnx is not None:
+        export_onnx(policy.model, onnx)
+        print(f"wrote {onnx}")
+    return 0
+
+
+def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
+             randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None) -> int:
+    """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
+
+    Args:
+        checkpoint: A BFM policy file or training checkpoint.
+        mode: Control mode: tracking, vr, locomotion, root_only, keypoints_only, joints_only.
+        split: Which clips.
+        randomize: Domain randomisation off, on, or both.
+        repeats: Worlds per clip.
+        output: Also write the results as JSON here.
+    """
+    from bfm.dagger import BFMPolicy
+    from bfm.evaluation import evaluate, make_eval_env
+    from bfm.motion.library import MotionLibrary
+
+    policy = BFMPolicy.load(checkpoint).with_mode(mode)
+    library = MotionLibrary.from_split(split)
+    results = {}
+    for setting in (("off", "on") if randomize == "both" else (randomize,)):
+        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
+        result = evaluate(policy, env, repeats=repeats)
+        env.close()
+        print(result.table(f"BFM ({mode}) on {split}, randomisation {setting}"))
+        results[setting] = result.to_dict()
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+COMMANDS["bfm"] = train_bfm
+COMMANDS["export-bfm"] = export_bfm
+EVAL_COMMANDS["bfm"] = eval_bfm

@@ -25,7 +25,9 @@ class PPOConfig:
     entropy_coef: float = 0.005
     value_loss_coef: float = 1.0
     max_grad_norm: float = 1.0
-    init_noise_std: float = 1.0
+    # 0.5 x action_scale 0.25 = 0.125 rad of exploration on top of the reference; 1.0 shook the robot so
+    # hard that episodes stayed at ~0.5 s for the first 0.5M steps (measured).
+    init_noise_std: float = 0.5
     actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"

@@ -1,0 +1,144 @@
+"""The BFM as a conditional VAE (paper section IV.D).
+
+- Prior rho(z | s^{p,real}, s^{g,real}): real proprioception (25-step history) and the masked
+  control-interface goal. The prior also sees the per-dimension mask beside the masked goal, so a masked
+  element and a target that happens to be zero are different inputs (the paper leaves this open).
+- Encoder eps(z | s^{p,sim}, s^{g,sim}, m): privileged proprioception and goal plus the element mask; its
+  mean is a residual added to the prior's mean (ControlVAE / MaskedMimic style), its own sigma is q's.
+- Decoder D(a | s^{p,real}, z): real proprioception and z only, no goal, Gaussian with a fixed variance.
+Actions are joint targets in the environment's normalised units: (target - default pose) / action_scale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+from bfm.interface import INTERFACE, ControlInterface
+
+
+@dataclasses.dataclass(frozen=True)
+class CVAEConfig:
+    latent_dim: int = 64
+    prior_hidden: tuple[int, ...] = (256, 256)
+    encoder_hidden: tuple[int, ...] = (512, 256)
+    decoder_hidden: tuple[int, ...] = (256, 256)
+    log_sigma_range: tuple[float, float] = (-5.0, 1.0)
+    decoder_sigma: float = 0.1  # fixed std of the decoder's Gaussian (only scales the likelihood)
+
+
+def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ELU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class RunningNorm(nn.Module):
+    """Running mean / std of inputs; frozen unless ``update`` is called (on rollouts only)."""
+
+    def __init__(self, dim: int, eps: float = 1e-2):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, x.shape[-1]).to(self.mean.dtype)
+        batch = x.shape[0]
+        total = self.count + batch
+        rate = batch / total
+        delta = x.mean(0) - self.mean
+        self.mean += (rate * delta).to(self.mean.dtype)
+        self.var += (rate * (x.var(0, unbiased=False) - self.var + delta * (x.mean(0) - self.mean))).to(self.var.dtype)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / (self.var.sqrt() + self.eps)
+
+
+class BFMCVAE(nn.Module):
+    def __init__(self, proprio_dim: int, privileged_dim: int, action_dim: int, config: CVAEConfig = CVAEConfig(),
+                 interface: ControlInterface = INTERFACE):
+        super().__init__()
+        self.config = config
+        self.interface = interface
+        self.proprio_dim = proprio_dim
+        self.privileged_dim = privileged_dim
+        self.action_dim = action_dim
+        goal_dim, elements = interface.goal_dim, interface.num_elements
+        latent = config.latent_dim
+        self.proprio_norm = RunningNorm(proprio_dim)
+        self.goal_norm = RunningNorm(goal_dim)
+        self.privileged_norm = RunningNorm(privileged_dim)
+        self.prior = _mlp(proprio_dim + 2 * goal_dim, config.prior_hidden, 2 * latent)
+        self.encoder = _mlp(privileged_dim + elements, config.encoder_hidden, 2 * latent)
+        self.decoder = _mlp(proprio_dim + latent, config.decoder_hidden, action_dim)
+        self.register_buffer("element_of_dim", interface.element_of_dim.clone())
+        # The encoder starts as a zero residual, so q equals the prior at initialisation.
+        nn.init.zeros_(self.encoder[-1].weight)
+        nn.init.zeros_(self.encoder[-1].bias)
+
+    # --- inference API (batched; used by DAgger, evaluation, the studio) ---------------------------
+    def _split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_sigma = out.chunk(2, dim=-1)
+        lo, hi = self.config.log_sigma_range
+        return mu, log_sigma.clamp(lo, hi).exp()
+
+    def prior_input(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        dims = mask.to(goal.dtype).index_select(-1, self.element_of_dim)
+        masked_goal = self.goal_norm(goal) * dims  # masked dimensions are exactly zero, flagged by `dims`
+        return torch.cat((self.proprio_norm(proprio), masked_goal, dims), dim=-1)
+
+    def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, sigma) of rho(z | s^{p,real}, g masked by mask); mask is per element (N, E)."""
+        return self._split(self.prior(self.prior_input(proprio, goal, mask)))
+
+    def encode_posterior(self, privileged: torch.Tensor, mask: torch.Tensor, prior_mu: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, sigma) of q(z | s^{p,sim}, s^{g,sim}, m): mean = encoder residual + prior mean."""
+        x = torch.cat((self.privileged_norm(privileged), mask.to(privileged.dtype)), dim=-1)
+        residual, sigma = self._split(self.encoder(x))
+        return prior_mu + residual, sigma
+
+    def decode(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Mean action of D(a | s^{p,real}, z)."""
+        return self.decoder(torch.cat((self.proprio_norm(proprio), z), dim=-1))
+
+    @torch.no_grad()
+    def act(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor, deterministic: bool = True,
+            generator: torch.Generator | None = None) -> torch.Tensor:
+        """Deployment: z from the prior (its mean when deterministic), then the decoder."""
+        mu, sigma = self.encode_prior(proprio, goal, mask)
+        z = mu if deterministic else mu + sigma * torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+        return self.decode(proprio, z)
+
+    def update_normalizers(self, proprio: torch.Tensor, goal: torch.Tensor, privileged: torch.Tensor) -> None:
+        self.proprio_norm.update(proprio)
+        self.goal_norm.update(goal)
+        self.privileged_norm.update(privileged)
+
+
+def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu_q, sigma_q) || N(mu_p, sigma_p)) summed over the last axis."""
+    var_q, var_p = sigma_q.pow(2), sigma_p.pow(2)
+    return (torch.log(sigma_p / sigma_q) + (var_q + (mu_q - mu_p).pow(2)) / (2.0 * var_p) - 0.5).sum(-1)
+
+
+class DeployableBFM(nn.Module):
+    """Prior plus decoder as one deterministic module: (proprio, goal, element mask) -> action. For ONNX."""
+
+    def __init__(self, model: BFMCVAE):
+        super().__init__()
+        self.model = model
+
+    def forward(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        mu, _ = self.model.encode_prior(proprio, goal, mask)
+        return self.model.decode(proprio, mu)

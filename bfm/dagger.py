@@ -1,0 +1,326 @@
+"""Online distillation of the BFM from the proxy with DAgger under Bernoulli masks (paper IV.C, IV.E).
+
+Each iteration rolls the current BFM out in the batched simulator (its action from z ~ q, the encoder's
+posterior, as MaskedMimic does during online distillation), queries the frozen proxy at every visited state
+for the reference action, then minimises ||a_hat - a||^2 + lambda_KL * KL(q || rho) over the batch. Every
+element of a world's mask is drawn from Bernoulli(p) when its episode starts; p follows the mask
+curriculum from 1.0 towards 0.5 once the mean episode length passes a threshold. A small share of
+episodes gets the empty mask, so that rho(z | s, 0) - the unconditional prior behaviour modulation
+extrapolates from - is trained too (classifier-free-guidance style; the paper does not say how).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from bfm.configs import from_dict, to_dict
+from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.evaluation import evaluate, make_eval_env
+from bfm.modes import mode_mask
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import MiningConfig
+from bfm.proxy.mining import HardNegativeMiner
+from bfm.proxy.policy import ProxyPolicy
+from bfm.robot import G1
+from bfm.sim.env import EnvConfig, TrackingEnv
+
+CHECKPOINT_KIND = "bfm.cvae"
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskCurriculumConfig:
+    initial_p: float = 1.0
+    final_p: float = 0.5
+    decay: float = 0.9  # p <- final + (p - final) * decay on each iteration above the threshold
+    episode_length_threshold: float = 100.0  # control steps (2 s)
+    empty_mask_prob: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class DAggerConfig:
+    num_steps_per_env: int = 24
+    num_learning_epochs: int = 2
+    num_mini_batches: int = 4
+    learning_rate: float = 3.0e-4
+    kl_weight: float = 0.01  # lambda_KL
+    max_grad_norm: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class BFMTrainConfig:
+    env: EnvConfig = EnvConfig(num_envs=256)
+    cvae: CVAEConfig = CVAEConfig()
+    dagger: DAggerConfig = DAggerConfig()
+    masks: MaskCurriculumConfig = MaskCurriculumConfig()
+    mining: MiningConfig = MiningConfig()
+    split: str = "train"
+    max_iterations: int = 100_000
+    save_interval: int = 25
+    torch_threads: int = 1
+    update_threads: int = 2
+    seed: int = 0
+
+
+class MaskCurriculum:
+    def __init__(self, config: MaskCurriculumConfig):
+        self.config = config
+        self.p = config.initial_p
+
+    def update(self, mean_episode_steps: float) -> float:
+        c = self.config
+        if mean_episode_steps > c.episode_length_threshold:
+            self.p = c.final_p + (self.p - c.final_p) * c.decay
+        return self.p
+
+    def sample(self, n: int, interface, generator: torch.Generator) -> torch.Tensor:
+        masks = interface.sample_masks(n, self.p, generator)
+        empty = torch.rand(n, generator=generator) < self.config.empty_mask_prob
+        masks[empty] = False
+        return masks
+
+
+def normalize_targets(env: TrackingEnv, targets: torch.Tensor) -> torch.Tensor:
+    return (targets - env.default_joint_pos) / env.cfg.action_scale
+
+
+def denormalize_actions(env: TrackingEnv, actions: torch.Tensor) -> torch.Tensor:
+    return env.default_joint_pos + env.cfg.action_scale * actions
+
+
+class BFMPolicy:
+    """A trained BFM driving an env in a control mode (the evaluation runner's policy signature)."""
+
+    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None):
+        self.model = model.eval()
+        self.config = config
+        self.mask = torch.as_tensor(mode_mask("tracking") if mask is None else mask)
+
+    def with_mode(self, mode) -> "BFMPolicy":
+        return BFMPolicy(self.model, self.config, mode_mask(mode))
+
+    @torch.no_grad()
+    def __call__(self, env: TrackingEnv) -> torch.Tensor:
+        mask = self.mask.expand(env.num_envs, -1)
+        action = self.model.act(env.real_proprio(), env.control_goal(), mask)
+        return denormalize_actions(env, action)
+
+    def save(self, path: str | Path, card: dict | None = None) -> Path:
+        """The deployable file: the whole CVAE's weights (small) and the config that made it."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config),
+                    "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
+                             "action": self.model.action_dim},
+                    "model": self.model.state_dict(), "card": card or {}}, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "BFMPolicy":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no BFM checkpoint at {path}")
+        data = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(data, dict) or data.get("kind") not in (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"):
+            raise ValueError(f"{path} is not a BFM checkpoint")
+        config = from_dict(BFMTrainConfig, data["config"])
+        dims = data["dims"]
+        model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)
+        model.load_state_dict(data["model"])
+        return cls(model, config)
+
+
+class DAggerTrainer:
+    def __init__(self, config: BFMTrainConfig, proxy_checkpoint: str | Path, log_dir: str | Path,
+                 library: MotionLibrary | None = None):
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(config.seed)
+        self.config = config
+        self.proxy_checkpoint = str(proxy_checkpoint)
+        self.proxy = ProxyPolicy.load(proxy_checkpoint)
+        # The teacher's actions only make sense with the action parameterisation it was trained with.
+        penv = self.proxy.config.env
+        env_cfg = dataclasses.replace(config.env, action_anchor=penv.action_anchor, action_scale=penv.action_scale)
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.library = library if library is not None else MotionLibrary.from_split(config.split)
+        self.env = TrackingEnv(env_cfg, self.library)
+        self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate)
+        self.masks_curriculum = MaskCurriculum(config.masks)
+        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
+        self.miner = HardNegativeMiner(config.mining, self.library)
+        self._eval_env: TrackingEnv | None = None
+        self.iteration = 0
+        self.env_steps = 0
+        self.wall_time = 0.0
+        self.writer = SummaryWriter(str(self.log_dir / "tb"))
+
+    # --- rollout and update -----------------------------------------------------------------------
+    @torch.no_grad()
+    def collect(self) -> dict[str, torch.Tensor]:
+        env, model = self.env, self.model
+        keys = ("proprio", "goal", "mask", "privileged", "teacher")
+        store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+        for _ in range(self.config.dagger.num_steps_per_env):
+            proprio, goal, privileged = env.real_proprio(), env.control_goal(), env.privileged_observation()
+            teacher = normalize_targets(env, env.action_to_target(self.proxy.act(privileged)))
+            mu_p, _ = model.encode_prior(proprio, goal, self.masks)
+            mu_q, sigma_q = model.encode_posterior(privileged, self.masks, mu_p)
+            z = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
+            action = model.decode(proprio, z)
+            for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher)):
+                store[key].append(value)
+            result = env.step_targets(denormalize_actions(env, action), action=action)
+            if result.done.any():
+                done = torch.nonzero(result.done).squeeze(-1)
+                self.masks[done] = self.masks_curriculum.sample(len(done), env.interface, self.generator)
+        return {k: torch.cat(v) for k, v in store.items()}
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        model = self.model
+        mu_p, sigma_p = model.encode_prior(batch["proprio"], batch["goal"], batch["mask"])
+        mu_q, sigma_q = model.encode_posterior(batch["privileged"], batch["mask"], mu_p)
+        z = mu_q + sigma_q * torch.randn_like(mu_q)
+        action = model.decode(batch["proprio"], z)
+        dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
+        kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
+        loss = dagger + self.config.dagger.kl_weight * kl
+        return loss, {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg = self.config.dagger
+        self.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
+        n = batch["proprio"].shape[0]
+        size = n // cfg.num_mini_batches
+        totals = {"dagger": 0.0, "kl": 0.0}
+        count = 0
+        for _ in range(cfg.num_learning_epochs):
+            order = torch.randperm(n, generator=self.generator)
+            for k in range(cfg.num_mini_batches):
+                idx = order[k * size:(k + 1) * size]
+                loss, parts = self.loss({key: value[idx] for key, value in batch.items()})
+                self.optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                for key in totals:
+                    totals[key] += parts[key]
+                count += 1
+        return {k: v / count for k, v in totals.items()}
+
+    def train(self, iterations: int, progress: bool = True) -> None:
+        cfg = self.config
+        target = min(self.iteration + iterations, cfg.max_iterations)
+        bar = tqdm(total=target - self.iteration, desc="BFM DAgger", disable=not progress, dynamic_ncols=True)
+        while self.iteration < target:
+            start = time.perf_counter()
+            before = len(self.env.finished_episode_steps)
+            self.model.eval()
+            batch = self.collect()
+            lengths = self.env.finished_episode_steps[before:]
+            t_collect = time.perf_counter() - start
+            self.model.train()
+            torch.set_num_threads(cfg.update_threads)
+            losses = self.update(batch)
+            torch.set_num_threads(cfg.torch_threads)
+            self.iteration += 1
+            self.env_steps += batch["proprio"].shape[0]
+            mean_len = float(np.mean(lengths)) if lengths else float("nan")
+            if lengths:
+                self.masks_curriculum.update(mean_len)
+                self.env.update_curriculum()
+            elapsed = time.perf_counter() - start
+            self.wall_time += elapsed
+            stats = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+                     "episode_length": mean_len, "mask_p": self.masks_curriculum.p, "fps": batch["proprio"].shape[0] / elapsed,
+                     "time_collect_share": t_collect / elapsed, **{f"loss/{k}": v for k, v in losses.items()}}
+            for key, value in stats.items():
+                if key != "iteration" and np.isfinite(value):
+                    self.writer.add_scalar(key if "/" in key else f"train/{key}", value, self.iteration)
+            with open(self.log_dir / "progress.jsonl", "a") as f:
+                f.write(json.dumps(stats) + "\n")
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['dagger']:.3f}", kl=f"{losses['kl']:.2f}", p=f"{self.masks_curriculum.p:.2f}",
+                            len=f"{mean_len:.0f}")
+            if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
+                self.mine()
+            if self.iteration % cfg.save_interval == 0 or self.iteration == target:
+                self.save()
+        bar.close()
+
+    def policy(self, mode="tracking") -> BFMPolicy:
+        return BFMPolicy(self.model, self.config, mode_mask(mode))
+
+    @property
+    def eval_env(self) -> TrackingEnv:
+        if self._eval_env is None:
+            self._eval_env = make_eval_env(self.library, self.env.cfg, randomize=True, seed=self.config.seed + 7)
+        return self._eval_env
+
+    def mine(self) -> None:
+        """Hard-negative mining as for the proxy, on the BFM in motion-tracking mode."""
+        result = evaluate(self.policy("tracking"), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
+        self.model.train()
+        self.miner.update(result, self.iteration)
+        self.writer.add_scalar("mining/success_rate", self.miner.history[-1]["success_rate"], self.iteration)
+        with open(self.log_dir / "mining.jsonl", "a") as f:
+            f.write(json.dumps({**self.miner.history[-1], "eval": result.to_dict()}) + "\n")
+        tqdm.write(f"[mining it {self.iteration}] success {self.miner.history[-1]['success_rate']:.2f}, "
+                   f"MPKPE {result.mean('mpkpe'):.1f} mm")
+
+    # --- checkpoints ------------------------------------------------------------------------------
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.log_dir / "checkpoints"
+
+    def save(self) -> Path:
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        state = {
+            "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config),
+            "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
+                     "action": self.model.action_dim},
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
+            "mask_p": self.masks_curriculum.p, "masks": self.masks, "miner": self.miner.state_dict(),
+            "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
+            "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
+        }
+        path = self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
+        torch.save(state, path.with_suffix(".tmp"))
+        path.with_suffix(".tmp").replace(path)
+        latest = self.checkpoint_dir / "latest.pt"
+        torch.save(state, latest.with_suffix(".tmp"))
+        latest.with_suffix(".tmp").replace(latest)
+        for old in sorted(self.checkpoint_dir.glob("model_*.pt"))[:-3]:
+            old.unlink()
+        return path
+
+    def load(self, path: str | Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state.get("kind") != CHECKPOINT_KIND + ".train":
+            raise ValueError(f"{path} is not a BFM training checkpoint")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
+        self.masks_curriculum.p = state["mask_p"]
+        self.masks = state["masks"].clone()
+        self.miner.load_state_dict(state["miner"])
+        self.env.curriculum.scale = state["curriculum_scale"]
+        torch.set_rng_state(state["torch_rng"])
+        self.generator.set_state(state["generator"])
+
+    def resume_latest(self) -> bool:
+        latest = self.checkpoint_dir / "latest.pt"
+        if latest.exists():
+            self.load(latest)
+            return True
+        return False

@@ -1,0 +1,153 @@
+import dataclasses
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.dagger import BFMPolicy, BFMTrainConfig, DAggerConfig, DAggerTrainer, MaskCurriculum, MaskCurriculumConfig
+from bfm.interface import INTERFACE
+from bfm.modes import MODES, mode_mask
+from bfm.motion.library import MotionLibrary
+from bfm.onnx_export import export_onnx
+from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
+from bfm.proxy.trainer import ProxyTrainer
+from bfm.sim.env import EnvConfig
+from bfm.sim.randomization import RandomizationConfig
+
+from conftest import synthetic_clip
+
+TINY_CVAE = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
+ENV = EnvConfig(num_envs=6, randomization=RandomizationConfig.off(), nthread=2)
+P, S = 25 * 75, 1104
+
+
+@pytest.fixture(scope="module")
+def tiny_lib(assets):
+    return MotionLibrary([synthetic_clip("walk", seconds=3.0), synthetic_clip("stand", seconds=2.0, speed=0.0)])
+
+
+@pytest.fixture(scope="module")
+def proxy_checkpoint(tiny_lib, tmp_path_factory):
+    cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, update_threads=1)
+    out = tmp_path_factory.mktemp("proxy")
+    trainer = ProxyTrainer(cfg, out, library=tiny_lib)
+    trainer.train(1, progress=False)
+    return trainer.policy().save(out / "proxy.pt")
+
+
+def tiny_config(**kw) -> BFMTrainConfig:
+    return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2),
+                          mining=MiningConfig(enabled=False), update_threads=1, **kw)
+
+
+def test_shapes_and_masking_semantics():
+    model = BFMCVAE(P, S, 23, TINY_CVAE)
+    n = 5
+    proprio, goal = torch.randn(n, P), torch.randn(n, INTERFACE.goal_dim)
+    mask = torch.as_tensor(mode_mask("vr")).expand(n, -1)
+    mu, sigma = model.encode_prior(proprio, goal, mask)
+    assert mu.shape == sigma.shape == (n, 8) and (sigma > 0).all()
+    # Changing a masked-out element of the goal cannot change the prior.
+    other = goal.clone()
+    other[:, INTERFACE.segment("joints")] += 10.0
+    torch.testing.assert_close(model.encode_prior(proprio, other, mask)[0], mu)
+    # Changing a visible one does (at least for some input).
+    hand = INTERFACE._by_name["keypoints.left_hand"].slice
+    moved = goal.clone()
+    moved[:, hand] += 1.0
+    assert not torch.allclose(model.encode_prior(proprio, moved, mask)[0], mu)
+    # A masked element and a zero-valued target are different inputs.
+    zero_goal = goal.clone()
+    zero_goal[:, hand] = 0.0 - model.goal_norm.mean[hand]  # normalises to exactly zero
+    none = torch.zeros_like(mask)
+    with_zero = mask.clone()
+    assert not torch.allclose(model.encode_prior(proprio, zero_goal, none)[0],
+                              model.encode_prior(proprio, zero_goal, with_zero)[0])
+    assert model.act(proprio, goal, mask).shape == (n, 23)
+
+
+def test_kl_is_zero_when_encoder_and_prior_agree():
+    model = BFMCVAE(P, S, 23, TINY_CVAE)
+    proprio, goal, priv = torch.randn(4, P), torch.randn(4, INTERFACE.goal_dim), torch.randn(4, S)
+    mask = torch.ones(4, INTERFACE.num_elements, dtype=torch.bool)
+    mu_p, sigma_p = model.encode_prior(proprio, goal, mask)
+    kl = gaussian_kl(mu_p, sigma_p, mu_p, sigma_p)
+    torch.testing.assert_close(kl, torch.zeros(4))
+    mu_q, _ = model.encode_posterior(priv, mask, mu_p)  # zero-initialised residual
+    torch.testing.assert_close(mu_q, mu_p)
+    assert (gaussian_kl(mu_p + 1.0, sigma_p, mu_p, sigma_p) > 0).all()
+
+
+def test_one_dagger_step_lowers_the_loss_on_a_fixed_batch(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    batch = trainer.collect()
+    trainer.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
+    torch.manual_seed(0)
+    before, _ = trainer.loss(batch)
+    for _ in range(5):
+        loss, _ = trainer.loss(batch)
+        trainer.optimizer.zero_grad()
+        loss.backward()
+        trainer.optimizer.step()
+    torch.manual_seed(0)
+    after, _ = trainer.loss(batch)
+    assert after < before
+
+
+def test_mask_curriculum_moves_p_towards_half_on_the_threshold():
+    cur = MaskCurriculum(MaskCurriculumConfig(decay=0.5, episode_length_threshold=100))
+    assert cur.p == 1.0
+    cur.update(50)
+    assert cur.p == 1.0
+    cur.update(150)
+    assert cur.p == pytest.approx(0.75)
+    for _ in range(30):
+        cur.update(150)
+    assert cur.p == pytest.approx(0.5, abs=1e-6)
+    masks = cur.sample(4000, INTERFACE, torch.Generator().manual_seed(0))
+    assert abs(masks.float().mean().item() - 0.5 * 0.95) < 0.02
+    assert (masks.sum(-1) == 0).float().mean() > 0.02  # some empty masks for the unconditional prior
+
+
+def test_checkpoint_round_trip_and_resume(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    trainer.train(2, progress=False)
+    other = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert other.resume_latest() and other.iteration == 2
+    for a, b in zip(trainer.model.state_dict().values(), other.model.state_dict().values()):
+        assert torch.equal(a, b)
+    path = trainer.policy().save(tmp_path / "bfm.pt")
+    loaded = BFMPolicy.load(path)
+    env = trainer.env
+    torch.testing.assert_close(loaded(env), trainer.policy()(env))
+    with pytest.raises(FileNotFoundError):
+        BFMPolicy.load(tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="not a BFM checkpoint"):
+        BFMPolicy.load(proxy_checkpoint)
+
+
+def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    batch = trainer.collect()
+    trainer.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
+    path = export_onnx(trainer.model, tmp_path / "bfm.onnx")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    proprio, goal, mask = batch["proprio"][:7], batch["goal"][:7], batch["mask"][:7]
+    mask[3:] = torch.as_tensor(mode_mask("vr"))
+    expected = trainer.model.act(proprio, goal, mask).numpy()
+    got = session.run(None, {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()})[0]
+    np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+
+
+def test_named_modes():
+    assert mode_mask("tracking").all()
+    assert mode_mask("vr").sum() == 3
+    assert INTERFACE.names_of(mode_mask("locomotion"))[:2] == ["root.pos.z", "root.rpy.roll"]
+    assert set(MODES) >= {"tracking", "vr", "locomotion", "root_only", "keypoints_only", "joints_only"}
+    from bfm.interface import MaskError
+
+    with pytest.raises(MaskError, match="unknown control mode"):
+        mode_mask("dance")
