@@ -31,3 +31,9 @@ if [ ! -f "$stamp" ]; then
   touch "$stamp"
 fi
 .venv/bin/bfm assets fetch >/dev/null
+
+# The studio's browser test drives Debian's chromium (never a downloaded browser); as root or in CI only.
+if [ ! -x /usr/bin/chromium ] && { [ "$(id -u)" = "0" ] || [ -n "${CI:-}" ]; } && command -v apt-get >/dev/null; then
+  echo "setup: installing chromium for the studio's browser test" >&2
+  apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-liberation >/dev/null
+fi

@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         viser_server = viser.ViserServer(host=args.host, port=_free_port(args.host, args.viser_port) if args.viser_port
                                          else _free_port(args.host, 0), verbose=False)
         urls["viewer"] = f"http://{host_for_urls}:{viser_server.get_port()}"
-        view = StudioView(viser_server, session, jobs)
+        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve())
 
     app = create_app(session, jobs, args.checkpoints.resolve(), upload_dir,
                      [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls)

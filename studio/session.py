@@ -87,6 +87,7 @@ class Session:
         self.period_ms: collections.deque = collections.deque(maxlen=5000)
         self.latency: collections.deque = collections.deque(maxlen=1000)  # (ms, ticks) change -> action
         self.overruns = 0
+        self.falls = 0
         self.version = 0
         self._pending: list[tuple[int, float, int]] = []  # (version, time, tick) of unapplied changes
         self.z: np.ndarray | None = None
@@ -333,6 +334,7 @@ class Session:
         if bool(result.unstable[0]):
             self._reset_on_clip(self.time, "unstable", "the physics became unstable; reset onto the clip")
         elif bool(control.fallen(env)[0]):
+            self.falls += 1
             self._reset_on_clip(self.time, "fall", f"the robot fell at {self.time:.2f} s; reset onto the clip")
         elif self.time >= float(self.library.duration[self.clip_id]) - 1e-6:
             if self.config.loop_clip:
@@ -403,6 +405,7 @@ class Session:
                 "latent": None if self.z is None else self.z.round(5).tolist(),
                 "metrics": self.metrics[-1] if self.metrics else {},
                 "last_event": self.events[-1] if self.events else None,
+                "falls": self.falls,
             }
 
     def stats(self) -> dict:

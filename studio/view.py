@@ -1,0 +1,429 @@
+"""The viser 3D view: a thin adapter over the session and the job manager.
+
+Every control calls a session (or job manager) method; every displayed value is read back from
+``Session.snapshot()`` on a refresh loop, so a change made through the REST API shows here too. The only
+things kept here are the viser handles and what is needed not to echo a value back (the value last
+pushed, the last time a person dragged a gizmo).
+
+Drawing: the G1's visual meshes (trimesh, decimated for software WebGL), one handle per body, poses by
+forward kinematics of the robot's and the reference's qpos, pushed in one ``atomic()`` batch at
+``POSE_HZ``; the reference robot is drawn translucent.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import mujoco
+import numpy as np
+import trimesh
+import viser
+
+from bfm.interface import INTERFACE
+from bfm.robot import G1
+from bfm.sim.model import PhysicsConfig, build_model
+from studio import latents
+from studio.control import MODES, VR_TARGETS
+from studio.job_kinds import JOB_KINDS
+from studio.policy import scan_checkpoints
+
+POSE_HZ = 25.0
+GUI_HZ = 4.0
+FACES_PER_BODY = 1500
+ROBOT_COLOR = (170, 180, 200)
+GHOST_COLOR = (255, 150, 60)
+_VR_BODY = dict(zip(VR_TARGETS, G1.vr_bodies))
+
+
+def body_meshes(model: mujoco.MjModel, faces_per_body: int = FACES_PER_BODY) -> dict[int, trimesh.Trimesh]:
+    """The visual meshes of each body, in the body frame, merged and decimated."""
+    parts: dict[int, list[trimesh.Trimesh]] = {}
+    for g in range(model.ngeom):
+        if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            continue
+        m = model.geom_dataid[g]
+        v0, nv = model.mesh_vertadr[m], model.mesh_vertnum[m]
+        f0, nf = model.mesh_faceadr[m], model.mesh_facenum[m]
+        mesh = trimesh.Trimesh(model.mesh_vert[v0:v0 + nv].copy(), model.mesh_face[f0:f0 + nf].copy(), process=False)
+        transform = np.eye(4)
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        transform[:3, :3], transform[:3, 3] = rot.reshape(3, 3), model.geom_pos[g]
+        mesh.apply_transform(transform)
+        parts.setdefault(int(model.geom_bodyid[g]), []).append(mesh)
+    out = {}
+    for body, meshes in parts.items():
+        mesh = trimesh.util.concatenate(meshes)
+        if len(mesh.faces) > faces_per_body:
+            try:
+                mesh = mesh.simplify_quadric_decimation(face_count=faces_per_body)
+            except (ImportError, ValueError):
+                pass  # without fast_simplification the full mesh is drawn
+        out[body] = mesh
+    return out
+
+
+class _Robot:
+    """One drawn G1: a mesh handle per body, placed by forward kinematics of a qpos."""
+
+    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, meshes: dict[int, trimesh.Trimesh],
+                 name: str, color, opacity: float | None):
+        self.model, self.data = model, mujoco.MjData(model)
+        self.bodies = sorted(meshes)
+        self.handles = [server.scene.add_mesh_simple(f"/{name}/{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b)}",
+                                                     meshes[b].vertices.astype(np.float32),
+                                                     meshes[b].faces.astype(np.uint32), color=color, opacity=opacity,
+                                                     cast_shadow=opacity is None, receive_shadow=opacity is None)
+                        for b in self.bodies]
+
+    def pose(self, qpos: np.ndarray) -> None:
+        if not np.all(np.isfinite(qpos)):
+            return
+        self.data.qpos[:] = qpos
+        mujoco.mj_kinematics(self.model, self.data)
+        for handle, b in zip(self.handles, self.bodies):
+            handle.position = self.data.xpos[b]
+            handle.wxyz = self.data.xquat[b]
+
+
+class StudioView:
+    def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None):
+        self.server, self.session, self.jobs = server, session, jobs
+        self.checkpoint_root = checkpoint_root
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._pushed: dict[str, object] = {}  # last value pushed to each control (echo guard)
+        self._dragged_at: dict[str, float] = {}
+        self._seen_event = 0
+        model = build_model(PhysicsConfig(), keep_visual_geoms=True)
+        meshes = body_meshes(model)
+        server.scene.set_up_direction("+z")
+        server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=0.5, plane="xy")
+        self.robot = _Robot(server, model, meshes, "robot", ROBOT_COLOR, None)
+        self.ghost = _Robot(server, model, meshes, "reference", GHOST_COLOR, 0.3)
+        self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.18, disable_rotations=True,
+                                                              depth_test=False, visible=False) for n in VR_TARGETS}
+        for name, gizmo in self.gizmos.items():
+            gizmo.on_update(self._gizmo_moved(name))
+        self._build_gui()
+        server.on_client_connect(self._on_connect)
+
+    # --- helpers ----------------------------------------------------------------------------------
+    @staticmethod
+    def _from_person(event) -> bool:
+        return event is not None and getattr(event, "client", None) is not None
+
+    def _push(self, key: str, handle, value) -> None:
+        """Set a control to a session value, only when it differs from what it shows."""
+        if self._pushed.get(key) != value:
+            self._pushed[key] = value
+            handle.value = value
+
+    def _call(self, fn, *args, **kwargs) -> None:
+        try:
+            fn(*args, **kwargs)
+        except Exception as exc:  # a refused command is shown, never raised into viser
+            for client in self.server.get_clients().values():
+                client.add_notification("Not done", str(exc), auto_close_seconds=5.0, color="red")
+
+    def _gizmo_moved(self, name: str):
+        def moved(event) -> None:
+            if not self._from_person(event):
+                return
+            self._dragged_at[name] = time.time()
+            pos = [float(x) for x in event.target.position]
+            self._call(self.session.set_vr, True, {name: pos})
+        return moved
+
+    # --- the panel --------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui, s = self.server.gui, self.session
+        snap = s.snapshot()
+        self.status = gui.add_markdown("")
+        tabs = gui.add_tab_group()
+
+        with tabs.add_tab("Play"):
+            self.clip = gui.add_dropdown("Clip", tuple(s.library.names), initial_value=snap["clip"])
+            self.clip.on_update(lambda e: self._from_person(e) and self._call(s.set_clip, self.clip.value))
+            self.timeline = gui.add_slider("Time (s)", 0.0, max(snap["duration"], 0.1), 0.02, 0.0)
+            self.timeline.on_update(lambda e: self._from_person(e) and self._call(s.seek, float(self.timeline.value)))
+            self.play = gui.add_button("Pause" if not snap["paused"] else "Play")
+            self.play.on_click(lambda e: self._call(s.set_paused, not s.snapshot()["paused"]))
+            reset = gui.add_button("Reset onto the clip")
+            reset.on_click(lambda e: self._call(s.reset))
+            look = gui.add_button("Look at the robot")
+            look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
+            self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
+            self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
+            with gui.add_folder("Model", expand_by_default=False):
+                self.checkpoint = gui.add_dropdown("Checkpoint", ("(none)",), initial_value="(none)")
+                load = gui.add_button("Load checkpoint")
+                load.on_click(lambda e: self._load_checkpoint())
+                unload = gui.add_button("Unload (no model)")
+                unload.on_click(lambda e: self._call(s.unload_checkpoint))
+
+        with tabs.add_tab("Control"):
+            self.mode = gui.add_dropdown("Mode preset", tuple(MODES) + ("custom",), initial_value=snap["mode"])
+            self.mode.on_update(lambda e: self._from_person(e) and self.mode.value != "custom"
+                                and self._call(s.set_mode, self.mode.value))
+            self.bits: dict[str, object] = {}
+            for group, names in INTERFACE.groups().items():
+                with gui.add_folder(f"Mask: {group}", expand_by_default=group == "root"):
+                    on = gui.add_button_group(f"{group}", ("all", "none"))
+                    on.on_click(lambda e, g=group: self._call(s.set_mask_bits, {g: e.target.value == "all"}))
+                    for name in names:
+                        box = gui.add_checkbox(name.split(".", 1)[1], name in snap["mask"], hint=name)
+                        box.on_update(lambda e, n=name, b=box: self._from_person(e)
+                                      and self._call(s.set_mask_bits, {n: bool(b.value)}))
+                        self.bits[name] = box
+
+        with tabs.add_tab("Goals"):
+            gui.add_markdown("**VR teleoperation**: drag the head and hand gizmos.")
+            self.vr = gui.add_checkbox("VR targets on", snap["vr"]["enabled"])
+            self.vr.on_update(lambda e: self._from_person(e) and self._call(s.set_vr, bool(self.vr.value)))
+            snap_btn = gui.add_button("Snap targets to the robot")
+            snap_btn.on_click(lambda e: self._call(s.snap_vr))
+            gui.add_markdown("**Locomotion** command")
+            self.vel_on = gui.add_checkbox("Velocity command on", snap["velocity"]["enabled"])
+            self.vel_on.on_update(lambda e: self._from_person(e) and self._call(s.set_velocity, bool(self.vel_on.value)))
+            self.vel = {}
+            for key, label, lim in (("vx", "vx (m/s)", 1.5), ("vy", "vy (m/s)", 1.0), ("yaw_rate", "yaw rate (rad/s)", 1.5)):
+                slider = gui.add_slider(label, -lim, lim, 0.05, snap["velocity"][key])
+                slider.on_update(lambda e, k=key, sl=slider: self._from_person(e)
+                                 and self._call(s.set_velocity, **{k: float(sl.value)}))
+                self.vel[key] = slider
+
+        with tabs.add_tab("Blend"):
+            self.latent_note = gui.add_markdown("")
+            self.blend_on = gui.add_checkbox("Compose two modes", snap["blend"]["enabled"])
+            self.blend_on.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, bool(self.blend_on.value)))
+            self.mode_a = gui.add_dropdown("Mode A", tuple(MODES), initial_value=snap["blend"]["mode_a"])
+            self.mode_a.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_a=self.mode_a.value))
+            self.mode_b = gui.add_dropdown("Mode B", tuple(MODES), initial_value=snap["blend"]["mode_b"])
+            self.mode_b.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_b=self.mode_b.value))
+            self.alpha = gui.add_slider("α (A → B)", 0.0, 1.0, 0.05, snap["blend"]["alpha"])
+            self.alpha.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, alpha=float(self.alpha.value)))
+            self.lam = gui.add_slider("λ (modulation)", 0.0, 3.0, 0.05, snap["lambda"]["value"])
+            self.lam.on_update(lambda e: self._from_person(e) and self._call(s.set_lambda, float(self.lam.value)))
+
+        self.latents_tab = tabs.add_tab("Latents")
+        with self.latents_tab:
+            self.tsne_note = gui.add_markdown("No t-SNE yet.")
+            recompute = gui.add_button("Recompute t-SNE")
+            recompute.on_click(lambda e: self._call(self._submit_tsne))
+            self.tsne_plot = None
+            self._tsne_job = None
+
+        with tabs.add_tab("Jobs"):
+            self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="imitation")
+            with gui.add_folder("Clips", expand_by_default=False):
+                self.job_clips = {n: gui.add_checkbox(n, k == 0) for k, n in enumerate(s.library.names)}
+            self.job_steps = gui.add_number("Steps / iterations", 200, min=1, max=100_000, step=1)
+            launch = gui.add_button("Launch job")
+            launch.on_click(lambda e: self._call(self._launch_job))
+            self.job_pick = gui.add_dropdown("Job", ("(none)",), initial_value="(none)")
+            self.job_bar = gui.add_progress_bar(0.0)
+            self.job_status = gui.add_markdown("")
+            cancel = gui.add_button("Cancel job")
+            cancel.on_click(lambda e: self._job_selected() and self._call(self.jobs.cancel, self._job_selected()))
+            load_job = gui.add_button("Load result into the session")
+            load_job.on_click(lambda e: self._call(self._load_job))
+            self.job_log = gui.add_markdown("")
+
+        with gui.add_folder("Live metrics"):
+            empty = np.zeros(1)
+            self.plot = gui.add_uplot(
+                (empty, empty, empty),
+                ({"label": "t (s)"}, {"label": "keypoint error (mm)", "stroke": "#e4572e", "scale": "mm"},
+                 {"label": "velocity error (m/s)", "stroke": "#2e86ab", "scale": "mps"}),
+                scales={"x": {"time": False}, "mm": {"auto": True}, "mps": {"auto": True}},
+                axes=({}, {"scale": "mm"}, {"scale": "mps", "side": 1}), aspect=1.6)
+
+    # --- actions that need more than one call -----------------------------------------------------
+    def _job_selected(self) -> str | None:
+        value = self.job_pick.value
+        return None if value == "(none)" else value.split(" ", 1)[0]
+
+    def _launch_job(self) -> None:
+        clips = [n for n, box in self.job_clips.items() if box.value]
+        kind = self.job_kind.value
+        n = int(self.job_steps.value)
+        params = {"imitation": {"clips": clips, "steps": n}, "proxy": {"clips": clips, "iterations": n},
+                  "tsne": {"clips": clips}}[kind]
+        job = self.jobs.submit(kind, params)
+        self._refresh_jobs(select=job["id"])
+
+    def _load_job(self) -> None:
+        job_id = self._job_selected()
+        rows = [c for c in self.jobs.checkpoints() if c["job_id"] == job_id]
+        if not rows:
+            raise ValueError(f"job {job_id} has registered no checkpoint (yet)")
+        self.session.load_checkpoint(rows[-1]["kind"], rows[-1]["path"])
+
+    def _submit_tsne(self) -> None:
+        snap = self.session.snapshot()
+        params = {"clips": self.session.library.names[:5]}
+        if snap["policy"]["latent"]:
+            params.update(checkpoint_kind=snap["policy"]["kind"], checkpoint_path=snap["policy"]["path"])
+        self.jobs.submit("tsne", params)
+
+    def _checkpoints(self) -> list:
+        if self.checkpoint_root is None:
+            return []
+        return scan_checkpoints(self.checkpoint_root, self.jobs.checkpoints())
+
+    def _load_checkpoint(self) -> None:
+        entry = next((e for e in self._checkpoints() if e.id == self.checkpoint.value), None)
+        if entry is not None:
+            self._call(self.session.load_checkpoint, entry.kind, entry.path)
+
+    # --- refresh ----------------------------------------------------------------------------------
+    def _on_connect(self, client) -> None:
+        self.look_at_robot(client)
+
+    def look_at_robot(self, client) -> None:
+        root = self.session.render_state()["robot_qpos"][:3]
+        client.camera.position = tuple(root + np.array([2.0, -2.0, 0.6]))
+        client.camera.look_at = (float(root[0]), float(root[1]), 0.7)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="viser-view", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        period, gui_every = 1.0 / POSE_HZ, max(1, int(POSE_HZ / GUI_HZ))
+        k = 0
+        while not self._stop.wait(period):
+            try:
+                self._refresh_poses()
+                if k % gui_every == 0:
+                    self._refresh_gui()
+                if k % (gui_every * 2) == 0:
+                    self._refresh_jobs()
+                if k % (gui_every * 4) == 0:
+                    self._refresh_latents()
+            except Exception as exc:  # a drawing problem must never stop the studio
+                print(f"viser view: {type(exc).__name__}: {exc}")
+            k += 1
+
+    def _refresh_poses(self) -> None:
+        if not self.server.get_clients():
+            return
+        state = self.session.render_state()
+        with self.server.atomic():
+            self.robot.pose(state["robot_qpos"])
+            self.ghost.pose(state["ref_qpos"])
+            for k, name in enumerate(VR_TARGETS):
+                if time.time() - self._dragged_at.get(name, 0.0) > 0.5:
+                    target = state["vr_targets"][k]
+                    if np.linalg.norm(self.gizmos[name].position - target) > 1e-3:
+                        self.gizmos[name].position = target
+
+    def _refresh_gui(self) -> None:
+        snap = self.session.snapshot()
+        policy = snap["policy"]["label"]
+        warn = f"**⚠ {snap['notice']}**: the robot holds PD targets at the reference's joints.  \n" if snap["notice"] else ""
+        event = snap["last_event"]
+        self.status.content = (f"{warn}Model: `{policy}` · mode **{snap['mode']}** · "
+                               f"{'paused' if snap['paused'] else 'running'} · t = {snap['time']:.2f} s  \n"
+                               + (f"Last event: {event['kind']}: {event['message']}" if event else "")
+                               + f"  \nFalls so far: {snap['falls']}")
+        self._notify_events()
+        self._push("clip", self.clip, snap["clip"])
+        if self._pushed.get("duration") != snap["duration"]:
+            self._pushed["duration"] = snap["duration"]
+            self.timeline.max = max(snap["duration"], 0.1)
+        self._push("timeline", self.timeline, round(min(snap["time"], snap["duration"]) / 0.02) * 0.02)
+        self.play.label = "Play" if snap["paused"] else "Pause"
+        self._push("speed", self.speed, snap["speed"])
+        self._push("mode", self.mode, snap["mode"])
+        on = set(snap["mask"])
+        for name, box in self.bits.items():
+            self._push(f"bit:{name}", box, name in on)
+        self._push("vr", self.vr, snap["vr"]["enabled"])
+        for gizmo in self.gizmos.values():
+            gizmo.visible = snap["vr"]["enabled"]
+        self._push("vel_on", self.vel_on, snap["velocity"]["enabled"])
+        for key, slider in self.vel.items():
+            self._push(f"vel:{key}", slider, round(snap["velocity"][key], 4))
+        self._push("blend_on", self.blend_on, snap["blend"]["enabled"])
+        self._push("mode_a", self.mode_a, snap["blend"]["mode_a"])
+        self._push("mode_b", self.mode_b, snap["blend"]["mode_b"])
+        self._push("alpha", self.alpha, snap["blend"]["alpha"])
+        self._push("lam", self.lam, snap["lambda"]["value"])
+        self.latent_note.content = (f"*{snap['latent_note']}.*" if snap["latent_note"]
+                                    else "Composition and modulation act on the BFM's latent.")
+        with self.session.lock:
+            history = list(self.session.metrics)[-250:]
+        if len(history) > 1:
+            self.plot.data = (np.array([m["t"] for m in history]),
+                              np.array([m["keypoint_error_mm"] for m in history]),
+                              np.array([m["velocity_error_mps"] for m in history]))
+        ids = ("(none)",) + tuple(e.id for e in self._checkpoints())
+        if tuple(self.checkpoint.options) != ids:
+            self.checkpoint.options = ids
+
+    def _notify_events(self) -> None:
+        """Unstable physics, errors and model changes as pop-ups (falls are on the status line)."""
+        with self.session.lock:
+            fresh = [e for e in self.session.events if e["time"] > self._seen_event]
+        if fresh:
+            self._seen_event = fresh[-1]["time"]
+            shown = [e for e in fresh if e["kind"] in ("unstable", "error", "checkpoint")][-1:]
+            for e in shown:
+                for client in self.server.get_clients().values():
+                    client.add_notification(e["kind"].capitalize(), e["message"], auto_close_seconds=3.0,
+                                            color="red" if e["kind"] in ("unstable", "error") else "blue")
+
+    def _refresh_jobs(self, select: str | None = None) -> None:
+        jobs = self.jobs.list()[:20]
+        labels = ("(none)",) + tuple(f"{j['id']} {j['kind']} {j['status']}" for j in jobs)
+        if tuple(self.job_pick.options) != labels:
+            current = self._job_selected()
+            self.job_pick.options = labels
+            want = select or current
+            match = next((label for label in labels if want and label.startswith(want)), None)
+            self.job_pick.value = match or (labels[1] if len(labels) > 1 else "(none)")
+        job_id = self._job_selected()
+        if job_id is None:
+            return
+        job = self.jobs.get(job_id)
+        self.job_bar.value = 100.0 * job["progress"]
+        self.job_status.content = f"**{job['status']}** · {job['message']}"
+        tail = self.jobs.logs(job_id, 10)
+        self.job_log.content = f"```\n{tail}\n```" if tail else ""
+
+    def _refresh_latents(self) -> None:
+        view = latents.live_view(self.jobs, self.session)
+        if not view["available"] or not self.server.get_clients():
+            return
+        key = (view["job"], tuple(view["live"] or ()))
+        if self._pushed.get("tsne") == key:
+            return
+        self._pushed["tsne"] = key
+        self.tsne_note.content = f"t-SNE of {view['message']} (job {view['job']})."
+        import plotly.graph_objects as go
+
+        points = np.array(view["points"])
+        labels = np.array(view["labels"])
+        fig = go.Figure()
+        for c, name in enumerate(view["clips"]):
+            sel = labels == c
+            fig.add_trace(go.Scattergl(x=points[sel, 0], y=points[sel, 1], mode="markers", name=name[:24],
+                                       marker={"size": 4}))
+        if view["live"] is not None:
+            fig.add_trace(go.Scatter(x=[view["live"][0]], y=[view["live"][1]], mode="markers", name="live",
+                                     marker={"size": 14, "symbol": "x", "color": "black"}))
+        fig.update_layout(margin={"l": 0, "r": 0, "t": 0, "b": 0}, showlegend=True,
+                          legend={"font": {"size": 8}}, xaxis={"visible": False}, yaxis={"visible": False})
+        if self.tsne_plot is None:
+            with self.latents_tab:
+                self.tsne_plot = self.server.gui.add_plotly(fig, aspect=1.0)
+        else:
+            self.tsne_plot.figure = fig
