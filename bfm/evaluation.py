@@ -56,13 +56,21 @@ class EvalResult:
                 "clips": [dataclasses.asdict(c) for c in self.clips]}
 
 
+# A clip counts as tracked when the mean link distance never exceeds this (PHC's success criterion); the
+# evaluation env terminates there, with no termination curriculum.
+SUCCESS_DISTANCE = 0.5
+
+
 def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
-                  seed: int = 1234) -> TrackingEnv:
+                  seed: int = 1234, success_distance: float = SUCCESS_DISTANCE) -> TrackingEnv:
     randomization = env_config.randomization if randomize else RandomizationConfig.off()
     if randomize and not randomization.enabled:
         randomization = RandomizationConfig()
-    cfg = dataclasses.replace(env_config, num_envs=library.num_clips * repeats, randomization=randomization,
-                              seed=seed, max_episode_s=1.0e9)
+    cfg = dataclasses.replace(
+        env_config, num_envs=library.num_clips * repeats, randomization=randomization, seed=seed,
+        max_episode_s=1.0e9, termination_distance=success_distance,
+        termination_curriculum=dataclasses.replace(env_config.termination_curriculum, enabled=False),
+    )
     return TrackingEnv(cfg, library)
 
 

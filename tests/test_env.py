@@ -54,7 +54,7 @@ def test_unactuated_robot_falls_and_is_terminated(small_lib):
             break
     assert terminated_at is not None and terminated_at < 100
     assert (result.robot.root_pos[:, 2] < start_height - 0.1).all()
-    assert (mean_link_distance(result.robot, result.ref) > env.cfg.termination_distance).all()
+    assert (mean_link_distance(result.robot, result.ref) > env.termination.distance).all()
     env.close()
 
 
@@ -100,6 +100,19 @@ def test_curriculum_scales_penalties_only(train_library):
     env.curriculum.scale = 0.5
     assert env.update_curriculum() < 0.5
     assert set(REGULARIZATION_TERMS) <= set(result.reward_terms)
+    env.close()
+
+
+def test_termination_curriculum_tightens_to_the_final_tolerance(small_lib):
+    env = make_env(small_lib, n=2)
+    assert env.termination.distance == pytest.approx(0.6)
+    for _ in range(500):
+        env.finished_episode_steps = [500]
+        env.update_curriculum()
+    assert env.termination.distance == pytest.approx(env.cfg.termination_distance)
+    env.finished_episode_steps = [5]
+    env.update_curriculum()
+    assert env.termination.distance > env.cfg.termination_distance
     env.close()
 
 

@@ -43,6 +43,6 @@ def track(clip: str = "walk_forward_loop_002__A022", seconds: float = 5.0, num_e
                   f"terminations so far {falls}")
     wall = time.perf_counter() - wall
     print(f"done: {steps * num_envs} world-steps in {wall:.2f} s ({steps * num_envs / wall:.0f} steps/s), "
-          f"{falls} terminations (mean link distance > {cfg.termination_distance} m)")
+          f"{falls} terminations (mean link distance > {env.termination.distance:.2f} m)")
     env.close()
     return 0

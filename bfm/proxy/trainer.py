@@ -114,7 +114,8 @@ class ProxyTrainer:
     def _collect(self, obs):
         steps = self.config.ppo.num_steps_per_env
         t_env = 0.0
-        with torch.inference_mode():
+        # no_grad rather than inference_mode: tensors the env creates here stay usable outside it.
+        with torch.no_grad():
             for _ in range(steps):
                 actions = self.alg.act(obs)
                 t0 = time.perf_counter()

@@ -24,7 +24,8 @@ from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
 from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
 from bfm.sim.randomization import DomainRandomizer, RandomizationConfig
 from bfm.sim.rewards import (
-    CurriculumConfig, PenaltyCurriculum, RewardConfig, RewardInputs, RobotState, compute_reward,
+    CurriculumConfig, PenaltyCurriculum, RewardConfig, RewardInputs, RobotState, TerminationCurriculum,
+    TerminationCurriculumConfig, compute_reward,
 )
 
 
@@ -35,7 +36,10 @@ class EnvConfig:
     randomization: RandomizationConfig = RandomizationConfig()
     reward: RewardConfig = RewardConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
-    termination_distance: float = 0.25  # m, mean over tracked links (PHC's tolerance)
+    # The paper's single termination condition: mean distance of the tracked links to the reference (m).
+    # This is the final tolerance; the termination curriculum starts looser and tightens towards it.
+    termination_distance: float = 0.3
+    termination_curriculum: TerminationCurriculumConfig = TerminationCurriculumConfig()
     max_episode_s: float = 20.0
     # Joint targets = anchor + action_scale * action. "reference" anchors at the reference's next joint
     # positions (the policy learns a correction; far cheaper to learn on a CPU budget), "default" at the
@@ -87,6 +91,7 @@ class TrackingEnv:
         self.layout = sensor_layout()
         self.randomizer = DomainRandomizer(config.randomization, backend.model, seed=config.seed)
         self.curriculum = PenaltyCurriculum(config.curriculum)
+        self.termination = TerminationCurriculum(config.termination_curriculum, config.termination_distance)
         self.generator = torch.Generator(device="cpu").manual_seed(config.seed)
 
         f32 = dict(dtype=torch.float32, device=self.device)
@@ -233,7 +238,7 @@ class TrackingEnv:
 
         distance = mean_link_distance(robot, ref)
         distance = torch.where(torch.isfinite(distance), distance, torch.full_like(distance, float("inf")))
-        terminated = (distance > self.cfg.termination_distance) | unstable
+        terminated = (distance > self.termination.distance) | unstable
         max_steps = int(round(self.cfg.max_episode_s / self.dt))
         truncated = ~terminated & (self.library.ended(self.clip_ids, self.times) | (self.episode_steps >= max_steps))
         inputs = RewardInputs(
@@ -268,9 +273,12 @@ class TrackingEnv:
             self.push_timer[due] = self.randomizer.next_push_delay(len(due))
 
     def update_curriculum(self) -> float:
-        """Advance the penalty curriculum on the mean length of episodes finished since the last call."""
+        """Advance the penalty and termination curricula on the mean length of episodes finished since
+        the last call; returns the penalty scale."""
         if self.finished_episode_steps:
-            self.curriculum.update(float(np.mean(self.finished_episode_steps)))
+            mean_steps = float(np.mean(self.finished_episode_steps))
+            self.curriculum.update(mean_steps)
+            self.termination.update(mean_steps)
             self.finished_episode_steps.clear()
         return self.curriculum.scale
 

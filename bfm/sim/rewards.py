@@ -106,6 +106,36 @@ class CurriculumConfig:
     shrink_below_steps: float = 50.0
 
 
+@dataclasses.dataclass(frozen=True)
+class TerminationCurriculumConfig:
+    """Tracking tolerance that starts loose and tightens as episodes get long (ASAP's termination
+    curriculum): a fresh policy is not cut off by drift before it has learnt to stay up."""
+
+    enabled: bool = True
+    initial: float = 0.6  # m, mean link distance
+    rate: float = 0.01  # multiplicative change per update
+    tighten_above_steps: float = 100.0  # mean episode length above which it tightens
+    loosen_below_steps: float = 30.0
+
+
+class TerminationCurriculum:
+    def __init__(self, config: TerminationCurriculumConfig, final: float):
+        self.config = config
+        self.final = final
+        self.distance = max(config.initial, final) if config.enabled else final
+
+    def update(self, mean_episode_steps: float) -> float:
+        c = self.config
+        if not c.enabled:
+            return self.distance
+        if mean_episode_steps > c.tighten_above_steps:
+            self.distance *= 1.0 - c.rate
+        elif mean_episode_steps < c.loosen_below_steps:
+            self.distance *= 1.0 + c.rate
+        self.distance = float(min(max(self.distance, self.final), max(c.initial, self.final)))
+        return self.distance
+
+
 class PenaltyCurriculum:
     def __init__(self, config: CurriculumConfig = CurriculumConfig()):
         self.config = config

@@ -1,0 +1,95 @@
+"""PPO training throughput of the proxy agent, and where its time goes, beside the simulator's own speed.
+
+In one process: a few PPO iterations of the real trainer (default config unless overridden), timing
+physics (the rollout call), observations, rewards and resets (the rest of the env step), policy
+inference and the network update; then the bare simulator (env steps with zero actions) and raw
+mujoco.rollout over the same states, for the same N.
+
+    python benchmarks/train_throughput.py [--num-envs 256] [--iterations 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import tempfile
+import time
+
+import torch
+
+from bfm.proxy.config import ProxyTrainConfig
+from bfm.proxy.trainer import ProxyTrainer
+from bfm.sim.env import EnvConfig
+from bfm.sim import env as env_module
+
+import sim_throughput  # same folder
+
+
+class Timers:
+    def __init__(self) -> None:
+        self.totals: collections.Counter = collections.Counter()
+
+    def wrap(self, owner, name: str, label: str):
+        original = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                self.totals[label] += time.perf_counter() - start
+
+        setattr(owner, name, timed)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--iterations", type=int, default=5)
+    args = parser.parse_args()
+    config = ProxyTrainConfig(env=EnvConfig(num_envs=args.num_envs))
+    timers = Timers()
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = ProxyTrainer(config, tmp)
+        timers.wrap(trainer.env, "step_targets", "env step")
+        timers.wrap(trainer.env.backend, "step", "physics (rollout)")
+        timers.wrap(trainer.env, "reset_to", "resets (RSI, randomisation)")
+        timers.wrap(env_module, "compute_reward", "rewards")
+        timers.wrap(trainer.env, "privileged_observation", "observations")
+        timers.wrap(trainer.alg, "act", "policy inference")
+        timers.wrap(trainer.alg, "update", "network update")
+        timers.wrap(trainer.alg, "compute_returns", "returns (GAE)")
+        start = time.perf_counter()
+        trainer.train(args.iterations, progress=False)
+        total = time.perf_counter() - start
+        samples = args.iterations * config.env.num_envs * config.ppo.num_steps_per_env
+        env = trainer.env
+        recorder = sim_throughput.RecordingBackend(env)
+        env.backend.step = recorder
+        sim_fps = sim_throughput.env_steps(env, 50)
+        raw_fps = sim_throughput.raw_rollout(env, recorder.records)
+    print(f"N={config.env.num_envs}, {args.iterations} PPO iterations of {config.ppo.num_steps_per_env} steps")
+    print(f"PPO training: {samples / total:8.0f} env steps/s")
+    print(f"env alone:    {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
+    print(f"raw rollout:  {raw_fps:8.0f} env steps/s (same states and controls)")
+    print(f"ratios: training / env {samples / total / sim_fps:.2f}, training / raw {samples / total / raw_fps:.2f}")
+    t = timers.totals
+    inside_env = t["physics (rollout)"] + t["resets (RSI, randomisation)"] + t["rewards"]
+    shares = {
+        "physics (mujoco.rollout)": t["physics (rollout)"],
+        "resets (RSI, randomisation)": t["resets (RSI, randomisation)"],
+        "rewards and termination": t["rewards"],
+        "env bookkeeping (state, history)": t["env step"] - inside_env,
+        "observations": t["observations"],
+        "policy inference": t["policy inference"],
+        "network update": t["network update"],
+        "returns (GAE)": t["returns (GAE)"],
+    }
+    shares["other (storage, logging)"] = total - sum(shares.values())
+    print("share of training time:")
+    for label, seconds in shares.items():
+        print(f"  {label:34s} {seconds / total:6.1%}")
+
+
+if __name__ == "__main__":
+    main()
