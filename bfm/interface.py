@@ -8,12 +8,16 @@ paper's Bernoulli trials are per element); ``expand`` turns it into a per-dimens
 - ``root.rpy.{roll,pitch,yaw}``: reference roll and pitch; yaw relative to the robot's current heading.
 - ``root.lin_vel.{x,y,z}``, ``root.ang_vel.{x,y,z}``: reference root velocities in the reference's own
   heading frame, so (lin_vel.x, lin_vel.y, ang_vel.z) is a locomotion command (vx, vy, yaw rate).
-- ``keypoints.<body>``: a link position (3) relative to the reference root, in the reference's heading
-  frame ("rotated to the local frame of the reference pose"). Bodies: G1.tracked_bodies but the pelvis.
+- ``keypoints.<body>``: a target link position (3) relative to the robot's current root, in the robot's
+  heading frame. The paper says "rotated to the local frame of the reference pose"; we use the robot's
+  frame because a teleoperator's VR targets come with no reference root, so this is the only form in
+  which tracking and three-point VR goals are the same quantity (OmniH2O does the same). While the robot
+  tracks, the two frames coincide. Bodies: G1.tracked_bodies but the pelvis.
 - ``joints.<joint>``: target joint angle of each of the 23 controlled joints.
 
 Heading frames (yaw only) rather than the full root rotation keep roll and pitch observable through the
 rpy elements and are what PHC/OmniH2O-style trackers use; the paper does not say which it used.
+Keypoints and root translation say where the robot should be; velocities say how the reference moves.
 
 Selection by name: an exact element name, a prefix at a dot boundary (``root``, ``root.lin_vel``,
 ``keypoints``) or an axis shorthand (``root.lin_vel.xy``, ``root.pos.xyz``).
@@ -71,6 +75,11 @@ class ControlInterface:
         self.keypoint_bodies = tuple(b for b in G1.tracked_bodies if b != G1.root_body)
         self._by_name = {e.name: e for e in self.elements}
         self._segments: dict[str, slice] = {}
+
+    def element(self, name: str) -> Element:
+        if name not in self._by_name:
+            raise MaskError(f"'{name}' is not an element of the control interface")
+        return self._by_name[name]
 
     @property
     def num_elements(self) -> int:
@@ -174,8 +183,8 @@ class ControlInterface:
         goal[:, rpy] = torch.stack((ref_rpy[:, 0], ref_rpy[:, 1], wrap_angle(ref_rpy[:, 2] - robot_yaw)), -1)
         goal[:, self.segment("root.lin_vel")] = quat_rotate_inverse(ref_heading, ref.root_lin_vel)
         goal[:, self.segment("root.ang_vel")] = quat_rotate_inverse(ref_heading, ref.root_ang_vel)
-        keypoints = ref.body_pos[:, 1:] - ref.root_pos[:, None]
-        keypoints = quat_rotate_inverse(ref_heading[:, None].expand(-1, keypoints.shape[1], -1), keypoints)
+        keypoints = ref.body_pos[:, 1:] - robot_root_pos[:, None]
+        keypoints = quat_rotate_inverse(robot_heading[:, None].expand(-1, keypoints.shape[1], -1), keypoints)
         goal[:, self.segment("keypoints")] = keypoints.reshape(n, -1)
         goal[:, self.segment("joints")] = ref.joint_pos
         return goal

@@ -1,0 +1,68 @@
+"""Goal builders for each source of control (paper V.B). Each fills only its part of the control
+interface and returns the goal with its matching element mask.
+
+- ``tracking_goal``: a clip at a time (every element).
+- ``vr_goal``: three world-frame targets (head, left hand, right hand) as a user drags them: expressed
+  relative to the robot's current root in its heading frame, which stands in for the reference root a
+  teleoperator does not provide (OmniH2O does the same).
+- ``velocity_goal``: a command (vx, vy, yaw rate) in the heading frame, plus the base height and a level
+  trunk that a locomotion command implies.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from bfm.interface import INTERFACE, ControlInterface
+from bfm.modes import mode_mask
+from bfm.motion.library import ReferenceState
+from bfm.robot import G1, STAND_ROOT_HEIGHT, short_body_name
+from bfm.rotations import quat_rotate_inverse, yaw_quat
+
+
+def _as_batch(x, n: int, dim: int) -> torch.Tensor:
+    t = torch.as_tensor(x, dtype=torch.float32)
+    if t.shape == (dim,):
+        t = t.expand(n, dim)
+    if t.shape != (n, dim):
+        raise ValueError(f"expected shape ({dim},) or ({n}, {dim}), got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError("goal values must be finite")
+    return t
+
+
+def tracking_goal(ref: ReferenceState, robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor,
+                  interface: ControlInterface = INTERFACE) -> tuple[torch.Tensor, torch.Tensor]:
+    goal = interface.goal_from_reference(ref, robot_root_pos, robot_root_quat)
+    mask = torch.as_tensor(mode_mask("tracking", interface)).expand(goal.shape[0], -1)
+    return goal, mask
+
+
+def vr_goal(robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor, head_pos_w, left_hand_pos_w,
+            right_hand_pos_w, interface: ControlInterface = INTERFACE) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three-point teleoperation goal from world-frame targets of the VR bodies (G1.vr_bodies order)."""
+    n = robot_root_pos.shape[0]
+    goal = torch.zeros(n, interface.goal_dim)
+    heading = yaw_quat(robot_root_quat)
+    for body, target in zip(G1.vr_bodies, (head_pos_w, left_hand_pos_w, right_hand_pos_w)):
+        target = _as_batch(target, n, 3)
+        local = quat_rotate_inverse(heading, target - robot_root_pos)
+        goal[:, interface.element(f"keypoints.{short_body_name(body)}").slice] = local
+    mask = torch.as_tensor(mode_mask("vr", interface)).expand(n, -1)
+    return goal, mask
+
+
+def velocity_goal(n: int, vx: float, vy: float, yaw_rate: float, base_height: float = STAND_ROOT_HEIGHT,
+                  interface: ControlInterface = INTERFACE) -> tuple[torch.Tensor, torch.Tensor]:
+    """Locomotion command for n worlds (heading frame: x forward, y left; yaw rate in rad/s)."""
+    values = torch.tensor([vx, vy, yaw_rate, base_height], dtype=torch.float32)
+    if not torch.isfinite(values).all():
+        raise ValueError("velocity command must be finite")
+    goal = torch.zeros(n, interface.goal_dim)
+    goal[:, interface.element("root.lin_vel.x").start] = vx
+    goal[:, interface.element("root.lin_vel.y").start] = vy
+    goal[:, interface.element("root.ang_vel.z").start] = yaw_rate
+    goal[:, interface.element("root.pos.z").start] = base_height
+    # roll and pitch targets stay zero: level trunk
+    mask = torch.as_tensor(mode_mask("locomotion", interface)).expand(n, -1)
+    return goal, mask

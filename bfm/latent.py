@@ -1,0 +1,64 @@
+"""Operations in the BFM's latent space (paper V.C).
+
+- Composition: z = (1 - alpha) mu(s, g (.) m_A) + alpha mu(s, g (.) m_B), alpha in [0, 1].
+- Modulation: z = (1 + lambda) mu(s, g) - lambda mu(s, 0), lambda >= 0 (classifier-free-guidance style).
+``LatentRule`` bundles a mode mask, an optional second mask and alpha, and lambda, and gives the latent
+for a batch; ``latent_action`` decodes it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from bfm.cvae import BFMCVAE
+
+
+def compose(model: BFMCVAE, proprio, goal, mask_a, mask_b, alpha: float) -> torch.Tensor:
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    mu_a, _ = model.encode_prior(proprio, goal, mask_a)
+    mu_b, _ = model.encode_prior(proprio, goal, mask_b)
+    return (1.0 - alpha) * mu_a + alpha * mu_b
+
+
+def modulate(model: BFMCVAE, proprio, goal, mask, lam: float) -> torch.Tensor:
+    if lam < 0:
+        raise ValueError(f"lambda must be >= 0, got {lam}")
+    mu, _ = model.encode_prior(proprio, goal, mask)
+    if lam == 0.0:
+        return mu
+    mu_empty, _ = model.encode_prior(proprio, goal, torch.zeros_like(mask))
+    return (1.0 + lam) * mu - lam * mu_empty
+
+
+@dataclasses.dataclass
+class LatentRule:
+    """How the studio or a rollout turns (proprio, goal) into z: a mode mask, optionally blended with a
+    second mask by alpha, then modulated by lambda."""
+
+    mask: torch.Tensor  # (E,) or (N, E) bool
+    mask_b: torch.Tensor | None = None
+    alpha: float = 0.0
+    lam: float = 0.0
+
+    @torch.no_grad()
+    def latent(self, model: BFMCVAE, proprio: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        n = proprio.shape[0]
+        mask = self.mask.expand(n, -1)
+        if self.mask_b is not None:
+            z = compose(model, proprio, goal, mask, self.mask_b.expand(n, -1), self.alpha)
+            if self.lam:
+                # Modulation of a blend: extrapolate the blended latent away from the unconditional one.
+                mu_empty, _ = model.encode_prior(proprio, goal, torch.zeros_like(mask))
+                z = (1.0 + self.lam) * z - self.lam * mu_empty
+            return z
+        return modulate(model, proprio, goal, mask, self.lam)
+
+
+@torch.no_grad()
+def latent_action(model: BFMCVAE, rule: LatentRule, proprio: torch.Tensor, goal: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    z = rule.latent(model, proprio, goal)
+    return model.decode(proprio, z), z

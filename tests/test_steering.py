@@ -1,0 +1,99 @@
+import pytest
+import torch
+
+from bfm.cvae import BFMCVAE, CVAEConfig
+from bfm.goals import tracking_goal, velocity_goal, vr_goal
+from bfm.interface import INTERFACE
+from bfm.latent import LatentRule, compose, latent_action, modulate
+from bfm.modes import mode_mask
+from bfm.motion.library import MotionLibrary
+from bfm.robot import G1, short_body_name
+from bfm.rollout import command_goal, run_rollout
+from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.randomization import RandomizationConfig
+
+from conftest import synthetic_clip
+
+P, S = 25 * 75, 1104
+TINY = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    m = BFMCVAE(P, S, 23, TINY)
+    for p in m.encoder.parameters():  # give the encoder a non-zero residual
+        torch.nn.init.normal_(p, std=0.05)
+    return m
+
+
+@pytest.fixture(scope="module")
+def env(assets):
+    lib = MotionLibrary([synthetic_clip("walk", seconds=3.0)])
+    e = TrackingEnv(EnvConfig(num_envs=3, randomization=RandomizationConfig.off(), nthread=2), lib)
+    yield e
+    e.close()
+
+
+def _filled(goal):
+    return (goal != 0).any(0)
+
+
+def test_each_goal_builder_fills_exactly_its_mask(train_library):
+    ref = train_library.state(torch.tensor([0, 1]), torch.tensor([1.0, 2.0]))
+    goal, mask = tracking_goal(ref, ref.root_pos, ref.root_quat)
+    assert mask.all() and goal.shape == (2, INTERFACE.goal_dim)
+    vr_targets = [ref.body_pos[:, G1.tracked_bodies.index(b)] for b in G1.vr_bodies]
+    goal_vr, mask_vr = vr_goal(ref.root_pos, ref.root_quat, *vr_targets)
+    dims = INTERFACE.expand(mask_vr[0])
+    assert torch.equal(_filled(goal_vr), dims)
+    assert INTERFACE.names_of(mask_vr[0]) == [f"keypoints.{short_body_name(b)}" for b in G1.vr_bodies]
+    # With the robot on the reference, VR targets are exactly the tracking goal's VR keypoints.
+    torch.testing.assert_close(goal_vr[:, dims], goal[:, dims])
+    goal_v, mask_v = velocity_goal(2, 0.5, -0.2, 0.3)
+    assert torch.equal(_filled(goal_v) | INTERFACE.expand(mask_v[0]), INTERFACE.expand(mask_v[0]))
+    assert goal_v[0, INTERFACE.element("root.lin_vel.x").start] == 0.5
+    assert goal_v[0, INTERFACE.element("root.ang_vel.z").start] == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="finite"):
+        velocity_goal(1, float("nan"), 0, 0)
+    with pytest.raises(ValueError, match="shape"):
+        vr_goal(ref.root_pos, ref.root_quat, torch.zeros(4), *vr_targets[1:])
+
+
+def test_composition_endpoints_equal_the_single_modes(model):
+    proprio, goal = torch.randn(4, P), torch.randn(4, INTERFACE.goal_dim)
+    a = torch.as_tensor(mode_mask("root_only")).expand(4, -1)
+    b = torch.as_tensor(mode_mask("keypoints_only")).expand(4, -1)
+    torch.testing.assert_close(compose(model, proprio, goal, a, b, 0.0), model.encode_prior(proprio, goal, a)[0])
+    torch.testing.assert_close(compose(model, proprio, goal, a, b, 1.0), model.encode_prior(proprio, goal, b)[0])
+    mid = compose(model, proprio, goal, a, b, 0.5)
+    torch.testing.assert_close(mid, 0.5 * (model.encode_prior(proprio, goal, a)[0] + model.encode_prior(proprio, goal, b)[0]))
+    with pytest.raises(ValueError):
+        compose(model, proprio, goal, a, b, 1.5)
+
+
+def test_modulation_at_zero_is_plain_tracking(model):
+    proprio, goal = torch.randn(4, P), torch.randn(4, INTERFACE.goal_dim)
+    full = torch.ones(4, INTERFACE.num_elements, dtype=torch.bool)
+    torch.testing.assert_close(modulate(model, proprio, goal, full, 0.0), model.encode_prior(proprio, goal, full)[0])
+    lam = 0.5
+    mu, mu0 = model.encode_prior(proprio, goal, full)[0], model.encode_prior(proprio, goal, torch.zeros_like(full))[0]
+    torch.testing.assert_close(modulate(model, proprio, goal, full, lam), 1.5 * mu - 0.5 * mu0)
+    action, _ = latent_action(model, LatentRule(full[0]), proprio, goal)
+    torch.testing.assert_close(action, model.act(proprio, goal, full))
+    with pytest.raises(ValueError):
+        modulate(model, proprio, goal, full, -1.0)
+
+
+def test_rollout_records_states_actions_latents_and_metrics(model, env):
+    env.reset_to(torch.arange(3), torch.zeros(3, dtype=torch.long), torch.zeros(3))
+    rule = LatentRule(torch.as_tensor(mode_mask("tracking")))
+    rec = run_rollout(model, env, rule, steps=5)
+    assert rec.latents.shape == (5, 3, 8) and rec.actions.shape == (5, 3, 23)
+    summary = rec.summary()
+    assert summary["mpkpe"] > 0 and 0 < summary["survival"] <= 1
+    env.reset_to(torch.arange(3), torch.zeros(3, dtype=torch.long), torch.zeros(3))
+    commands = torch.tensor([[0.5, 0.0, 0.0], [0.5, 0.0, 0.2]])
+    rec = run_rollout(model, env, LatentRule(torch.as_tensor(mode_mask("locomotion"))), steps=3,
+                      goal_source=command_goal(commands))
+    assert rec.root_pos.shape == (3, 3, 3)
