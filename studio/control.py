@@ -1,6 +1,6 @@
 """How the studio's controls become an action: mode presets, goal overrides, and the latent math.
 
-- Modes are named element masks of the control interface (``MODES``); any other mask is "custom".
+- Modes are the named element masks of ``bfm.modes`` (``MODES``); any other mask is "custom".
 - The goal is the reference's full goal (``ControlInterface.goal_from_reference``) with two live
   overrides: VR targets (world positions of head and hands) replace those keypoints, and a velocity
   command replaces (root.lin_vel.x, root.lin_vel.y, root.ang_vel.z).
@@ -18,19 +18,13 @@ import numpy as np
 import torch
 
 from bfm.interface import INTERFACE, MaskError
+from bfm.modes import MODES as BFM_MODES
 from bfm.robot import G1
 from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_quat
 from bfm.sim.env import TrackingEnv
 from studio.policy import LoadedPolicy
 
-MODE_PATTERNS: dict[str, tuple[str, ...]] = {
-    "tracking": ("root", "keypoints", "joints"),
-    "vr": ("keypoints.torso", "keypoints.left_hand", "keypoints.right_hand"),
-    "locomotion": ("root.lin_vel.xy", "root.ang_vel.z"),
-    "root_only": ("root",),
-    "keypoints_only": ("keypoints",),
-    "joints_only": ("joints",),
-}
+MODE_PATTERNS: dict[str, tuple[str, ...]] = dict(BFM_MODES)  # the library's one definition of the modes
 MODES: dict[str, np.ndarray] = {name: INTERFACE.select(list(p)) for name, p in MODE_PATTERNS.items()}
 VR_TARGETS = ("head", "left_hand", "right_hand")
 VR_ELEMENTS = ("keypoints.torso", "keypoints.left_hand", "keypoints.right_hand")  # G1.vr_bodies in order

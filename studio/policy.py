@@ -72,12 +72,35 @@ NONE = LoadedPolicy("none", HoldReference())
 # kind -> "module:callable" taking a path and returning a Tracker or a LatentModel. The BFM and the
 # residual-tuned BFM register here when their modules land (one line each).
 LOADERS: dict[str, str] = {
-    "bfm": "bfm.bfm.policy:BFMPolicy.load",
+    "bfm": "studio.policy:load_bfm",
     "proxy": "bfm.proxy.policy:ProxyPolicy.load",
     "imitation": "studio.train_jobs:ImitationPolicy.load",
 }
 # Preference when the studio starts without being told which checkpoint to load.
 PREFERENCE = ("bfm", "proxy", "imitation")
+
+
+class BFMLatent:
+    """The BFM's CVAE seen as a latent model, with the action space its trainer used."""
+
+    def __init__(self, model, action_anchor: str, action_scale: float):
+        self.model = model
+        self.action_anchor = action_anchor
+        self.action_scale = action_scale
+
+    def encode_prior(self, proprio, goal, mask):
+        return self.model.encode_prior(proprio, goal, mask)
+
+    def decode(self, proprio, z):
+        return self.model.decode(proprio, z)
+
+
+def load_bfm(path: str | Path) -> BFMLatent:
+    from bfm.dagger import BFMPolicy
+
+    policy = BFMPolicy.load(path)
+    # bfm.dagger denormalises BFM actions around the standing pose: default + action_scale * action.
+    return BFMLatent(policy.model, "default", policy.config.env.action_scale)
 
 
 class CheckpointError(ValueError):

@@ -1,0 +1,312 @@
+"""The studio's REST API against a real uvicorn server in its own process: every endpoint's happy path
+and its bad inputs, and the job system end to end (finish and load, cancel, a killed worker, the
+concurrency limit, a server restart with the job store intact)."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from studio.testing import TEST_CLIPS, StudioProcess, wait_for
+
+CLIP = TEST_CLIPS[0]
+LONG_JOB = {"kind": "imitation", "params": {"clips": [CLIP], "steps": 100000, "batch": 4, "save_every": 5}}
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory, assets):
+    """A checkpoint folder with one (untrained) BFM, enough to exercise the latent paths."""
+    from bfm.cvae import BFMCVAE
+    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.robot import G1
+    from bfm.sim import observations as obs
+    from bfm.sim.env import EnvConfig
+
+    root = tmp_path_factory.mktemp("checkpoints")
+    cfg = BFMTrainConfig()
+    nb, nj = len(G1.tracked_bodies), G1.num_joints
+    privileged = obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj)
+    model = BFMCVAE(EnvConfig().history_length * obs.real_proprio_frame_dim(nj), privileged, nj, cfg.cvae)
+    BFMPolicy(model, cfg).save(root / "bfm" / "untrained.pt")
+    return root
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory, checkpoints):
+    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", checkpoints=checkpoints) as proc:
+        yield proc
+
+
+@pytest.fixture
+def api(studio):
+    with studio.client() as client:
+        yield client
+
+
+def ok(response, status: int = 200):
+    assert response.status_code == status, response.text
+    return response.json()
+
+
+def refused(response, status: int):
+    assert response.status_code == status, response.text
+    assert response.json()["detail"]
+    return response.json()
+
+
+def test_session_says_no_checkpoint_and_serves_docs(api):
+    assert ok(api.get("/api/health")) == {"ok": True}
+    state = ok(api.get("/api/session"))
+    assert state["notice"] == "no checkpoint loaded" and state["policy"]["kind"] == "none"
+    assert state["clip"] == CLIP and state["mode"] == "tracking"
+    assert "take effect once a BFM is loaded" in state["latent_note"]
+    schema = ok(api.get("/openapi.json"))
+    assert "/api/jobs/{job_id}/cancel" in schema["paths"] and "/api/control/mask" in schema["paths"]
+    assert api.get("/docs").status_code == 200
+    assert "Jobs" in api.get("/web/index.html").text and api.get("/").status_code in (200, 307)
+    assert ok(api.get("/api/interface"))["goal_dim"] == 110
+    assert set(ok(api.get("/api/info"))["modes"]) >= {"tracking", "vr", "locomotion"}
+
+
+def test_pause_step_speed_and_reset(api):
+    ok(api.post("/api/session/pause", json={"paused": True}))
+    ticks = ok(api.get("/api/session"))["ticks"]
+    stepped = ok(api.post("/api/session/step", json={"steps": 5}))
+    assert stepped["ticks"] == ticks + 5
+    refused(api.post("/api/session/step", json={"steps": 0}), 422)
+    ok(api.post("/api/session/pause", json={"paused": False}))
+    refused(api.post("/api/session/step", json={"steps": 1}), 409)
+    assert ok(api.put("/api/session/speed", json={"speed": 1.5}))["speed"] == 1.5
+    refused(api.put("/api/session/speed", json={"speed": -1}), 422)
+    refused(api.put("/api/session/speed", json={"speed": "fast"}), 422)
+    ok(api.put("/api/session/speed", json={"speed": 1.0}))
+    state = ok(api.post("/api/session/reset", json={"clip": TEST_CLIPS[1], "time": 1.0}))
+    assert state["clip"] == TEST_CLIPS[1] and abs(state["time"] - 1.0) < 0.2
+    refused(api.post("/api/session/reset", json={"clip": "no_such_clip"}), 400)
+    refused(api.post("/api/session/reset", json={"clip": CLIP, "extra": 1}), 422)
+    ok(api.put("/api/goals/clip", json={"clip": CLIP, "time": 0.0}))
+    stats = ok(api.get("/api/session/stats"))
+    assert stats["tick_ms"]["n"] > 0 and stats["tick_ms"]["p50"] < 50
+    assert isinstance(ok(api.get("/api/session/events")), list)
+    assert isinstance(ok(api.get("/api/session/metrics")), list)
+    assert ok(api.post("/api/session/stats/clear"))["tick_ms"]["n"] <= 2
+
+
+def test_mode_and_mask(api):
+    state = ok(api.put("/api/control/mode", json={"mode": "vr"}))
+    assert state["mode"] == "vr" and state["vr"]["enabled"]
+    assert set(state["mask"]) == {"keypoints.torso", "keypoints.left_hand", "keypoints.right_hand"}
+    version = state["version"]
+    refused(api.put("/api/control/mode", json={"mode": "dance"}), 422)
+    refused(api.put("/api/control/mask", json={"elements": ["root.pos.w"]}), 422)
+    refused(api.put("/api/control/mask", json={"bits": [1, 0]}), 422)
+    refused(api.put("/api/control/mask", json={"bits": [2] * 60}), 422)
+    refused(api.put("/api/control/mask", json={"elements": ["root"], "bits": [1] * 60}), 422)
+    refused(api.patch("/api/control/mask", json={"changes": {"joints.tail": True}}), 422)
+    assert ok(api.get("/api/session"))["version"] == version  # nothing changed
+    state = ok(api.patch("/api/control/mask", json={"changes": {"joints.left_knee": True}}))
+    assert state["mode"] == "custom" and "joints.left_knee" in state["mask"]
+    state = ok(api.put("/api/control/mask", json={"bits": [1] * 12 + [0] * 48}))
+    assert state["mode"] == "root_only"
+    assert ok(api.put("/api/control/mask", json={"elements": ["root", "keypoints", "joints"]}))["mode"] == "tracking"
+
+
+def test_goals(api):
+    state = ok(api.put("/api/goals/vr", json={"enabled": True, "head": [0.1, 0.0, 1.1]}))
+    assert state["vr"]["enabled"] and state["vr"]["targets"]["head"] == [0.1, 0.0, 1.1]
+    refused(api.put("/api/goals/vr", json={"head": [0.1, 0.0]}), 422)
+    refused(api.put("/api/goals/vr", json={"left_hand": [1e4, 0.0, 1.0]}), 422)
+    refused(api.put("/api/goals/vr", json={"tail": [0.0, 0.0, 1.0]}), 422)
+    snapped = ok(api.post("/api/goals/vr/snap"))["vr"]["targets"]["head"]
+    assert snapped != [0.1, 0.0, 1.1]
+    state = ok(api.put("/api/goals/velocity", json={"enabled": True, "vx": 0.5, "yaw_rate": -0.3}))
+    assert state["velocity"] == {"enabled": True, "vx": 0.5, "vy": 0.0, "yaw_rate": -0.3}
+    refused(api.put("/api/goals/velocity", json={"vx": 9.0}), 422)
+    ok(api.put("/api/goals/velocity", json={"enabled": False}))
+    ok(api.put("/api/goals/vr", json={"enabled": False}))
+    assert abs(ok(api.put("/api/goals/time", json={"time": 2.0}))["time"] - 2.0) < 0.2
+    refused(api.put("/api/goals/time", json={"time": -1.0}), 422)
+    refused(api.put("/api/goals/clip", json={"clip": "nope"}), 400)
+
+
+def test_blend_and_lambda_without_a_bfm(api):
+    state = ok(api.put("/api/blend", json={"enabled": True, "mode_a": "root_only", "mode_b": "keypoints_only",
+                                           "alpha": 0.25}))
+    assert state["blend"] == {"enabled": True, "mode_a": "root_only", "mode_b": "keypoints_only", "alpha": 0.25,
+                              "effective": False}
+    refused(api.put("/api/blend", json={"alpha": 1.5}), 422)
+    refused(api.put("/api/blend", json={"mode_a": "dance"}), 422)
+    assert ok(api.put("/api/guidance", json={"lam": 0.5}))["lambda"] == {"value": 0.5, "effective": False}
+    refused(api.put("/api/guidance", json={"lam": -0.5}), 422)
+    ok(api.put("/api/blend", json={"enabled": False}))
+    ok(api.put("/api/guidance", json={"lam": 0.0}))
+
+
+def test_rollouts_and_evaluations(api):
+    result = ok(api.post("/api/rollouts", json={"clips": list(TEST_CLIPS), "seconds": 0.5, "mode": "tracking",
+                                                "save": True}))
+    assert [r["clip"] for r in result["clips"]] == list(TEST_CLIPS)
+    row = result["clips"][0]
+    assert row["steps"] == 25 and np.isfinite(row["mpkpe_mm"]) and row["mpkpe_mm"] > 0
+    assert result["policy"] == "no checkpoint loaded"
+    refused(api.post("/api/rollouts", json={"clips": ["nope"]}), 400)
+    refused(api.post("/api/rollouts", json={"clips": [CLIP], "seconds": 100}), 422)
+    refused(api.post("/api/rollouts", json={"clips": [CLIP], "mask": ["bogus"]}), 422)
+    refused(api.post("/api/rollouts", json={"clips": []}), 422)
+    tables = ok(api.get("/api/evaluations"))
+    assert any(t["name"] == result["saved"] for t in tables)
+
+
+def _clip_file(name: str = "wave", frames: int = 30) -> bytes:
+    from bfm.motion.clip import MotionClip
+    from bfm.robot import G1, JOINT_NAMES_29, STAND_ROOT_HEIGHT
+
+    joints = np.zeros((frames, 29))
+    joints[:, G1.controlled_in_29] = G1.default_joint_pos
+    joints[:, JOINT_NAMES_29.index("right_shoulder_roll_joint")] -= np.linspace(0, 1.0, frames)
+    clip = MotionClip(name=name, fps=30.0, root_pos=np.tile([0.0, 0.0, STAND_ROOT_HEIGHT], (frames, 1)),
+                      root_quat=np.tile([1.0, 0, 0, 0], (frames, 1)), joint_pos=joints)
+    buf = io.BytesIO()
+    np.savez(buf, fps=clip.fps, root_pos=clip.root_pos, root_quat=clip.root_quat, joint_pos=clip.joint_pos,
+             joint_names=np.array(JOINT_NAMES_29), name=np.str_("../../../etc/evil"))
+    return buf.getvalue()
+
+
+def test_clips_list_inspect_and_upload(api, studio):
+    names = [c["name"] for c in ok(api.get("/api/clips"))]
+    assert names == list(TEST_CLIPS)
+    info = ok(api.get(f"/api/clips/{CLIP}"))
+    assert info["fps"] == 50.0 and info["duration"] > 1.0
+    refused(api.get("/api/clips/nope"), 404)
+    added = ok(api.post("/api/clips", files={"file": ("../../wave up.npz", _clip_file())}), 201)
+    assert added["name"] == "wave_up" and added["frames"] == 30
+    stored = list((studio.state_dir / "clips").glob("*.npz"))
+    assert [p.name for p in stored] == ["wave_up.npz"]
+    assert "wave_up" in [c["name"] for c in ok(api.get("/api/clips"))]
+    refused(api.post("/api/clips", files={"file": ("wave up.npz", _clip_file())}), 409)
+    refused(api.post("/api/clips", files={"file": ("junk.npz", b"not a zip file")}), 422)
+    refused(api.post("/api/clips", files={"file": ("big.npz", b"\0" * (21 * 1024 * 1024))}), 413)
+    assert sorted(p.name for p in (studio.state_dir / "clips").iterdir()) == ["wave_up.npz"]  # no leftovers
+    ok(api.put("/api/goals/clip", json={"clip": "wave_up"}))
+    ok(api.put("/api/goals/clip", json={"clip": CLIP}))
+
+
+def test_checkpoints_list_load_and_latent_controls(api):
+    listed = ok(api.get("/api/checkpoints"))
+    assert [c["id"] for c in listed["checkpoints"]] == ["bfm/untrained"] and listed["preferred"] == "bfm/untrained"
+    refused(api.post("/api/checkpoints/load", json={"id": "bfm/missing"}), 404)
+    state = ok(api.post("/api/checkpoints/load", json={"id": "bfm/untrained"}))
+    assert state["policy"]["kind"] == "bfm" and state["policy"]["latent"] and state["notice"] == ""
+    state = ok(api.put("/api/blend", json={"enabled": True, "alpha": 0.5}))
+    assert state["blend"]["effective"]
+    ok(api.put("/api/guidance", json={"lam": 0.5}))
+    wait_for(lambda: ok(api.get("/api/session"))["latent"], what="a latent from the BFM")
+    assert len(ok(api.get("/api/session"))["latent"]) == 64
+    result = ok(api.post("/api/rollouts", json={"clips": [CLIP], "seconds": 0.2, "mode": "vr", "lam": 0.5}))
+    assert result["mode"] == "vr" and result["lambda"] == 0.5
+    ok(api.put("/api/blend", json={"enabled": False}))
+    ok(api.put("/api/guidance", json={"lam": 0.0}))
+
+
+def _finished(api, job_id: str, timeout: float = 120.0) -> dict:
+    return wait_for(lambda: (j := ok(api.get(f"/api/jobs/{job_id}")))["status"] in
+                    ("succeeded", "failed", "cancelled", "interrupted") and j, timeout, what=f"job {job_id}")
+
+
+def test_tsne_compute_and_fetch(api):
+    job = ok(api.post("/api/tsne", json={"clips": list(TEST_CLIPS), "seconds": 1.0, "stride": 2}), 202)
+    assert job["params"]["checkpoint_kind"] == "bfm"  # the loaded BFM's latents
+    done = _finished(api, job["id"])
+    assert done["status"] == "succeeded", done["error"]
+    view = ok(api.get("/api/tsne"))
+    assert view["available"] and view["space"] == "latent" and len(view["points"]) == 50
+    assert view["live"] is not None and len(view["live"]) == 2
+    figure = api.get("/api/tsne/figure.png")
+    assert figure.status_code == 200 and figure.content[:4] == b"\x89PNG"
+    refused(api.post("/api/tsne", json={"seconds": 0}), 422)
+    ok(api.post("/api/checkpoints/unload"))
+
+
+def test_job_submitted_progresses_finishes_and_loads(api):
+    refused(api.post("/api/jobs", json={"kind": "dance", "params": {}}), 422)
+    refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": -1}}), 422)
+    refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": ["nope"]}}), 400)
+    refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "bogus": 1}}), 422)
+    assert {k["kind"] for k in ok(api.get("/api/jobs/kinds"))} >= {"imitation", "tsne"}
+    job = ok(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": 40,
+                                                                         "batch": 16}}), 201)
+    assert job["status"] in ("queued", "running")
+    seen = wait_for(lambda: (j := ok(api.get(f"/api/jobs/{job['id']}")))["progress"] > 0 and j, 90,
+                    what="progress")
+    assert seen["status"] in ("running", "succeeded")
+    done = _finished(api, job["id"])
+    assert done["status"] == "succeeded", done["error"]
+    assert done["progress"] == 1.0 and done["result"]["steps"] == 40
+    curve = ok(api.get(f"/api/jobs/{job['id']}/curve"))
+    assert [p["step"] for p in curve] == list(range(1, 41)) and all(np.isfinite(p["loss"]) for p in curve)
+    assert "registered imitation checkpoint" in api.get(f"/api/jobs/{job['id']}/logs").text
+    with api.stream("GET", f"/api/jobs/{job['id']}/events") as stream:
+        text = "".join(stream.iter_text())
+    assert "event: job" in text and "event: log" in text and "event: end" in text
+    ids = [c["id"] for c in ok(api.get("/api/checkpoints"))["checkpoints"]]
+    assert f"job/{job['id']}" in ids
+    state = ok(api.post(f"/api/jobs/{job['id']}/load"))
+    assert state["policy"]["kind"] == "imitation" and state["notice"] == ""
+    refused(api.get("/api/jobs/nope"), 404)
+    ok(api.post("/api/checkpoints/unload"))
+
+
+def _running_with_progress(api, job_id: str) -> dict:
+    return wait_for(lambda: (j := ok(api.get(f"/api/jobs/{job_id}")))["status"] == "running"
+                    and j["progress"] > 0 and j, 90, what=f"job {job_id} to make progress")
+
+
+def test_job_cancelled_and_concurrency_limit(api):
+    first = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+    second = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+    _running_with_progress(api, first["id"])
+    assert ok(api.get(f"/api/jobs/{second['id']}"))["status"] == "queued"  # one worker at a time
+    ok(api.post(f"/api/jobs/{second['id']}/cancel"))
+    assert ok(api.get(f"/api/jobs/{second['id']}"))["status"] == "cancelled"
+    ok(api.post(f"/api/jobs/{first['id']}/cancel"))
+    done = _finished(api, first["id"], 30)
+    assert done["status"] == "cancelled"
+    refused(api.post(f"/api/jobs/{first['id']}/cancel"), 409)
+    refused(api.post(f"/api/jobs/{first['id']}/load"), 409)
+    assert "stopped: cancelled" in api.get(f"/api/jobs/{first['id']}/logs").text
+
+
+def test_job_whose_worker_is_killed_fails_with_its_log(api):
+    job = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+    running = _running_with_progress(api, job["id"])
+    os.kill(running["pid"], signal.SIGKILL)
+    done = _finished(api, job["id"], 30)
+    assert done["status"] == "failed" and "killed by a signal" in done["message"]
+    assert "log tail" in done["error"] and "imitation on" in done["error"]
+
+
+def test_server_restart_keeps_the_store_and_resumes(tmp_path, assets):
+    state = tmp_path / "state"
+    with StudioProcess(state, "--checkpoint", "none") as first, first.client() as api:
+        quick = ok(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": 5,
+                                                                               "batch": 4}}), 201)
+        assert _finished(api, quick["id"])["status"] == "succeeded"
+        job = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+        wait_for(lambda: (state / "jobs" / job["id"] / "train_state.pt").exists(), 90, what="a checkpoint")
+        first.stop()
+    with StudioProcess(state, "--checkpoint", "none") as second, second.client() as api:
+        jobs = {j["id"]: j for j in ok(api.get("/api/jobs"))}
+        assert jobs[quick["id"]]["status"] == "succeeded" and f"job/{quick['id']}" in [
+            c["id"] for c in ok(api.get("/api/checkpoints"))["checkpoints"]]
+        wait_for(lambda: "resumed at step" in api.get(f"/api/jobs/{job['id']}/logs").text, 90, what="resume")
+        resumed = ok(api.get(f"/api/jobs/{job['id']}"))
+        assert resumed["attempts"] == 2 and resumed["resume"]
+        log = api.get(f"/api/jobs/{job['id']}/logs").text
+        assert "stopped: interrupted" in log
+        ok(api.post(f"/api/jobs/{job['id']}/cancel"))
+        assert _finished(api, job["id"], 30)["status"] == "cancelled"
