@@ -15,8 +15,8 @@ from bfm.commands import assets_cmd, demo_cmd, motions_cmd
 Command = Callable[..., object]
 
 
-def _registry() -> dict[str, dict[str, Command]]:
-    groups: dict[str, dict[str, Command]] = {
+def _registry() -> dict[str, dict[str, Command] | Command]:
+    groups: dict[str, dict[str, Command] | Command] = {
         "assets": {"fetch": assets_cmd.fetch},
         "motions": {
             "list": motions_cmd.list_clips, "show": motions_cmd.show,
@@ -30,14 +30,20 @@ def _registry() -> dict[str, dict[str, Command]]:
 
         groups["train"] = train_cmd.COMMANDS
         groups["eval"] = train_cmd.EVAL_COMMANDS
+        groups["tsne"] = train_cmd.tsne
     except ImportError:
         pass
     return groups
 
 
-def _usage(groups: dict[str, dict[str, Command]]) -> str:
-    lines = ["usage: bfm GROUP COMMAND [--help]", "", "BFM Studio's command line. Groups and commands:"]
+def _usage(groups: dict[str, dict[str, Command] | Command]) -> str:
+    lines = ["usage: bfm GROUP COMMAND [--help]  (or bfm COMMAND for single commands)", "",
+             "BFM Studio's command line. Groups and commands:"]
     for group, commands in groups.items():
+        if callable(commands):
+            summary = (commands.__doc__ or "").strip().splitlines()[0] if commands.__doc__ else ""
+            lines.append(f"  {'bfm ' + group:22s} {summary}")
+            continue
         for name, fn in commands.items():
             summary = (fn.__doc__ or "").strip().splitlines()[0] if fn.__doc__ else ""
             lines.append(f"  {'bfm ' + group + ' ' + name:22s} {summary}")
@@ -54,22 +60,26 @@ def main(argv: list[str] | None = None) -> int:
     if group is None:
         print(f"bfm: unknown group '{argv[0]}'\n\n{_usage(groups)}", file=sys.stderr)
         return 2
-    if len(argv) < 2 or argv[1] in ("-h", "--help"):
-        print(_usage({argv[0]: group}))
-        return 0
-    fn = group.get(argv[1])
-    if fn is None:
-        print(f"bfm: unknown command '{argv[0]} {argv[1]}'\n\n{_usage({argv[0]: group})}", file=sys.stderr)
-        return 2
+    if callable(group):
+        fn, prog, rest = group, f"bfm {argv[0]}", argv[1:]
+    else:
+        if len(argv) < 2 or argv[1] in ("-h", "--help"):
+            print(_usage({argv[0]: group}))
+            return 0
+        fn = group.get(argv[1])
+        if fn is None:
+            print(f"bfm: unknown command '{argv[0]} {argv[1]}'\n\n{_usage({argv[0]: group})}", file=sys.stderr)
+            return 2
+        prog, rest = f"bfm {argv[0]} {argv[1]}", argv[2:]
     from bfm.assets import AssetError
     from bfm.interface import MaskError
     from bfm.motion.clip import ClipError
 
     try:
-        result = tyro.cli(fn, args=argv[2:], prog=f"bfm {argv[0]} {argv[1]}")
+        result = tyro.cli(fn, args=rest, prog=prog)
     except (AssetError, ClipError, MaskError, FileNotFoundError, KeyError, ValueError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"bfm {argv[0]} {argv[1]}: error: {message}", file=sys.stderr)
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return 1
     return int(result) if isinstance(result, int) else 0
 

@@ -8,9 +8,9 @@ from bfm.cli import _registry, main
 
 def test_every_subcommand_has_help(capsys):
     for group, commands in _registry().items():
-        for name in commands:
+        for args in ([[group]] if callable(commands) else [[group, name] for name in commands]):
             with pytest.raises(SystemExit) as exc:
-                main([group, name, "--help"])
+                main([*args, "--help"])
             assert exc.value.code == 0
             assert "usage" in capsys.readouterr().out.lower()
 

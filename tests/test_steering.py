@@ -97,3 +97,46 @@ def test_rollout_records_states_actions_latents_and_metrics(model, env):
     rec = run_rollout(model, env, LatentRule(torch.as_tensor(mode_mask("locomotion"))), steps=3,
                       goal_source=command_goal(commands))
     assert rec.root_pos.shape == (3, 3, 3)
+
+
+def test_residual_policy_starts_as_the_bfm_and_trains(model, tmp_path, assets):
+    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.proxy.config import PPOConfig
+    from bfm.residual import ResidualPolicy, ResidualTrainConfig, ResidualTrainer
+
+    bfm = BFMPolicy(model, BFMTrainConfig(cvae=TINY))
+    lib = MotionLibrary([synthetic_clip("salto", seconds=2.0)])
+    cfg = ResidualTrainConfig(
+        env=EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2),
+        ppo=PPOConfig(num_steps_per_env=4, num_mini_batches=2, num_learning_epochs=1, actor_hidden_dims=(16,),
+                      critic_hidden_dims=(16,)),
+        save_interval=1, normalizer_warmup_steps=2, update_threads=1,
+    )
+    trainer = ResidualTrainer(cfg, tmp_path, library=lib, bfm=bfm)
+    assert trainer.env.termination.final == pytest.approx(0.3 + 0.02 * 2.0)
+    residual = trainer.policy()
+    env = trainer.env
+    torch.testing.assert_close(residual(env), bfm(env))  # delta_a = 0 at initialisation
+    trainer.train(2, progress=False)
+    path = trainer.policy().save(tmp_path / "residual.pt")
+    loaded = ResidualPolicy.load(path)
+    torch.testing.assert_close(loaded(env), trainer.policy()(env))
+    again = ResidualTrainer(cfg, tmp_path, library=lib, bfm=bfm)
+    assert again.resume_latest() and again.iteration == 2
+
+
+def test_tsne_has_one_point_per_latent_with_its_label(model, tmp_path, assets):
+    import json
+
+    from bfm import tsne
+    from bfm.dagger import BFMPolicy, BFMTrainConfig
+
+    policy = BFMPolicy(model, BFMTrainConfig(cvae=TINY))
+    latents, labels = tsne.collect_latents(policy, seconds=0.4, stride=1)
+    assert latents.shape == (len(labels), 8)
+    assert set(labels) <= {"standing", *tsne.BEHAVIOURS} and "standing" in labels
+    points = tsne.project(latents, perplexity=5)
+    assert points.shape == (len(labels), 2)
+    png, js = tsne.save(points, labels, tmp_path)
+    data = json.loads(js.read_text())
+    assert len(data["points"]) == len(data["labels"]) == len(labels) and png.stat().st_size > 1000

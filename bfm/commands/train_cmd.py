@@ -11,6 +11,7 @@ from tyro.conf import Positional
 
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
+from bfm.residual import ResidualTrainConfig
 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
@@ -185,3 +186,61 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
 COMMANDS["bfm"] = train_bfm
 COMMANDS["export-bfm"] = export_bfm
 EVAL_COMMANDS["bfm"] = eval_bfm
+
+
+def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/residual"), iterations: int = 500,
+                   resume: bool = False, progress: bool = True, output: Path | None = None) -> int:
+    """Learn a new clip as a residual on the frozen BFM with PPO (tracking mode; resumable).
+
+    Args:
+        config: Residual training config; set --config.clip and --config.bfm-checkpoint.
+        log_dir: Run folder: checkpoints/, tb/, progress.jsonl.
+        iterations: PPO iterations in this call.
+        resume: Continue from LOG_DIR/checkpoints/latest.pt with the config stored there.
+        progress: Show a progress bar.
+        output: Also write the BFM-plus-residual policy file here at the end.
+    """
+    import torch
+
+    from bfm.configs import from_dict
+    from bfm.residual import ResidualTrainer
+
+    if resume:
+        latest = log_dir / "checkpoints" / "latest.pt"
+        if not latest.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
+        config = from_dict(ResidualTrainConfig, torch.load(latest, map_location="cpu", weights_only=False)["config"])
+    trainer = ResidualTrainer(config, log_dir)
+    if resume:
+        trainer.resume_latest()
+    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
+    trainer.train(iterations, progress=progress)
+    if output is not None:
+        trainer.policy().save(output)
+        print(f"wrote {output}")
+    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps")
+    return 0
+
+
+def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path("reports/tsne"),
+         seconds: float = 4.0, perplexity: float = 30.0) -> int:
+    """t-SNE of BFM latents for standing, walking forward/backward and sidesteps; writes PNG and JSON.
+
+    Args:
+        checkpoint: A BFM policy file.
+        output: Folder for tsne.png and tsne.json.
+        seconds: Seconds of tracking per behaviour.
+        perplexity: t-SNE perplexity.
+    """
+    from bfm import tsne as tsne_lib
+    from bfm.dagger import BFMPolicy
+
+    policy = BFMPolicy.load(checkpoint)
+    latents, labels = tsne_lib.collect_latents(policy, seconds=seconds)
+    points = tsne_lib.project(latents, perplexity=perplexity)
+    png, js = tsne_lib.save(points, labels, output)
+    print(f"{len(labels)} latents -> {png}, {js}")
+    return 0
+
+
+COMMANDS["residual"] = train_residual

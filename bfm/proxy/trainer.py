@@ -22,10 +22,15 @@ from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, build_actor, build_critic
 from bfm.proxy.vecenv import ProxyVecEnv
 from bfm.robot import G1
-from bfm.sim.env import TrackingEnv
+from bfm.sim.env import TrackingEnv, mean_link_distance
 
 
 class ProxyTrainer:
+    """PPO over a tracking env. Subclasses (residual learning) change the env view and the networks
+    through ``build_vec_env`` / ``build_models`` and reuse the loop, logging and checkpoints."""
+
+    checkpoint_kind = CHECKPOINT_KIND + ".train"
+
     def __init__(self, config: ProxyTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None):
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
@@ -33,14 +38,15 @@ class ProxyTrainer:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.library = library if library is not None else MotionLibrary.from_split(config.split)
-        self.env = TrackingEnv(config.env, self.library)
-        self.vec = ProxyVecEnv(self.env)
+        self.vec = self.build_vec_env()
+        self.env = self.vec.env
         obs = self.vec.get_observations()
         self.obs_dim = obs["policy"].shape[-1]
         ppo = config.ppo
         storage = RolloutStorage("rl", self.env.num_envs, ppo.num_steps_per_env, obs, [G1.num_joints], "cpu")
+        actor, critic = self.build_models(obs)
         self.alg = PPO(
-            build_actor(self.obs_dim, ppo), build_critic(self.obs_dim, ppo), storage,
+            actor, critic, storage,
             num_learning_epochs=ppo.num_learning_epochs, num_mini_batches=ppo.num_mini_batches,
             clip_param=ppo.clip_param, gamma=ppo.gamma, lam=ppo.lam, value_loss_coef=ppo.value_loss_coef,
             entropy_coef=ppo.entropy_coef, learning_rate=ppo.learning_rate, max_grad_norm=ppo.max_grad_norm,
@@ -54,6 +60,13 @@ class ProxyTrainer:
         self.writer = SummaryWriter(str(self.log_dir / "tb"))
         self._episode_return = torch.zeros(self.env.num_envs)
         self._finished_returns: list[float] = []
+        self._link_distance: list[float] = []
+
+    def build_vec_env(self):
+        return ProxyVecEnv(TrackingEnv(self.config.env, self.library))
+
+    def build_models(self, obs):
+        return build_actor(self.obs_dim, self.config.ppo), build_critic(self.obs_dim, self.config.ppo)
 
     # --- checkpoints ------------------------------------------------------------------------------
     @property
@@ -63,10 +76,11 @@ class ProxyTrainer:
     def save(self) -> Path:
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         state = {
-            "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+            "kind": self.checkpoint_kind, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "alg": self.alg.save(), "learning_rate": self.alg.learning_rate, "miner": self.miner.state_dict(),
-            "curriculum_scale": self.env.curriculum.scale, "torch_rng": torch.get_rng_state(),
+            "curriculum_scale": self.env.curriculum.scale, "termination_distance": self.env.termination.distance,
+            "torch_rng": torch.get_rng_state(),
             "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
         }
         path = self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
@@ -82,9 +96,9 @@ class ProxyTrainer:
 
     def load(self, path: str | Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        if state.get("kind") != CHECKPOINT_KIND + ".train":
-            raise ValueError(f"{path} is not a proxy training checkpoint")
-        saved = from_dict(ProxyTrainConfig, state["config"])
+        if state.get("kind") != self.checkpoint_kind:
+            raise ValueError(f"{path} is not a {self.checkpoint_kind} checkpoint")
+        saved = from_dict(type(self.config), state["config"])
         if saved.ppo != self.config.ppo or state["obs_dim"] != self.obs_dim:
             raise ValueError("the checkpoint's network config differs from this run's; resume with its config")
         self.alg.load(state["alg"], None, strict=True)
@@ -93,6 +107,7 @@ class ProxyTrainer:
             group["lr"] = self.alg.learning_rate
         self.miner.load_state_dict(state["miner"])
         self.env.curriculum.scale = state["curriculum_scale"]
+        self.env.termination.distance = state.get("termination_distance", self.env.termination.distance)
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
         torch.set_rng_state(state["torch_rng"])
         self.env.generator.set_state(state["env_rng"])
@@ -123,6 +138,8 @@ class ProxyTrainer:
                 t_env += time.perf_counter() - t0
                 self.alg.process_env_step(obs, rewards, dones, extras)
                 self._episode_return += rewards
+                result = self.vec.last_result
+                self._link_distance.append(float(mean_link_distance(result.robot, result.ref).mean()))
                 if dones.any():
                     done_idx = torch.nonzero(dones).squeeze(-1)
                     self._finished_returns.extend(self._episode_return[done_idx].tolist())
@@ -138,10 +155,7 @@ class ProxyTrainer:
         for _ in range(self.config.normalizer_warmup_steps):
             obs, *_ = self.vec.step(zeros)
             obs_seen.append(obs)
-        batch = torch.cat([o["policy"] for o in obs_seen])
-        from tensordict import TensorDict
-
-        td = TensorDict({"policy": batch}, batch_size=[batch.shape[0]])
+        td = torch.cat(obs_seen)  # TensorDicts of every observation group
         self.alg.actor.update_normalization(td)
         self.alg.critic.update_normalization(td)
         self.env.reset()
@@ -182,12 +196,16 @@ class ProxyTrainer:
     def _log(self, losses, episode_lengths, t_env, t_collect, t_learn, elapsed) -> dict:
         returns = self._finished_returns or [float("nan")]
         self._finished_returns = []
+        link_distance = self._link_distance
+        self._link_distance = []
         samples = self.env.num_envs * self.config.ppo.num_steps_per_env
         stats = {
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "reward": float(np.mean(returns)) / max(float(np.mean(episode_lengths)) if episode_lengths else 1.0, 1.0),
             "episode_return": float(np.mean(returns)),
             "episode_length": float(np.mean(episode_lengths)) if episode_lengths else float("nan"),
+            "mean_link_distance_mm": 1000.0 * float(np.mean(link_distance)) if link_distance else float("nan"),
+            "termination_distance": self.env.termination.distance,
             "fps": samples / elapsed, "time_env_share": t_env / elapsed, "time_learn_share": t_learn / elapsed,
             "learning_rate": self.alg.learning_rate, "curriculum_scale": self.env.curriculum.scale,
             "action_std": float(self.alg.get_policy().distribution.std_param.detach().mean()),

@@ -1,0 +1,199 @@
+"""Residual learning of a new behaviour on the frozen BFM (paper V.D).
+
+The BFM is frozen and driven in motion-tracking mode; a residual decoder pi(delta_a | s^{p,real}, z) is
+trained with PPO (the proxy's configuration, asymmetric: the critic sees the privileged state) and the
+final action is a + delta_a. Its last layer starts at zero, so the residual policy starts as the BFM.
+The termination curriculum starts loose (ASAP) and tightens to a tolerance that grows with the clip's
+length, since drift accumulates over long clips (the paper adjusts it per sequence length without giving
+the rule; ours is base + per_second x duration, capped).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+from rsl_rl.env import VecEnv
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+
+from bfm.configs import from_dict, to_dict
+from bfm.dagger import BFMPolicy, denormalize_actions
+from bfm.modes import mode_mask
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import MiningConfig, PPOConfig
+from bfm.proxy.trainer import ProxyTrainer
+from bfm.robot import G1
+from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.rewards import TerminationCurriculumConfig
+
+CHECKPOINT_KIND = "bfm.residual"
+
+
+@dataclasses.dataclass(frozen=True)
+class ResidualTrainConfig:
+    bfm_checkpoint: str = "checkpoints/bfm/bfm.pt"
+    clip: str = ""  # a fetched clip's name or a clip file
+    env: EnvConfig = EnvConfig(num_envs=64, termination_curriculum=TerminationCurriculumConfig(initial=1.0))
+    ppo: PPOConfig = PPOConfig(init_noise_std=0.3, actor_hidden_dims=(256, 128), critic_hidden_dims=(512, 256, 128))
+    mining: MiningConfig = MiningConfig(enabled=False)  # one clip: nothing to mine
+    termination_base: float = 0.3  # m
+    termination_per_second: float = 0.02  # m per second of clip
+    termination_max: float = 0.6
+    split: str = "train"  # unused (the library is the one clip); kept for the shared trainer
+    max_iterations: int = 100_000
+    save_interval: int = 25
+    curriculum_interval: int = 1
+    torch_threads: int = 1
+    update_threads: int = 2
+    normalizer_warmup_steps: int = 24
+    seed: int = 0
+
+    def termination_for(self, duration_s: float) -> float:
+        return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)
+
+
+class ResidualVecEnv(VecEnv):
+    """Actor input [s^{p,real}, z]; critic input the privileged state; action delta_a on top of the BFM."""
+
+    def __init__(self, env: TrackingEnv, bfm: BFMPolicy):
+        self.env = env
+        self.bfm = bfm
+        self.num_envs = env.num_envs
+        self.num_actions = G1.num_joints
+        self.device = env.device
+        self.cfg = env.cfg
+        self.max_episode_length = int(round(env.cfg.max_episode_s / env.dt))
+        self.mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
+        self.last_result = None
+        self._base_action = None
+
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        return self.env.episode_steps
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        self.env.episode_steps[:] = value
+
+    @torch.no_grad()
+    def get_observations(self) -> TensorDict:
+        proprio = self.env.real_proprio()
+        mu, _ = self.bfm.model.encode_prior(proprio, self.env.control_goal(), self.mask)
+        self._base_action = self.bfm.model.decode(proprio, mu)
+        return TensorDict({"policy": torch.cat((proprio, mu), -1), "critic": self.env.privileged_observation()},
+                          batch_size=[self.num_envs])
+
+    def step(self, actions: torch.Tensor):
+        action = self._base_action + actions
+        result = self.env.step_targets(denormalize_actions(self.env, action), action=actions)
+        self.last_result = result
+        return self.get_observations(), result.reward, result.done, {"time_outs": result.truncated}
+
+
+def build_residual_actor(obs: TensorDict, ppo: PPOConfig) -> MLPModel:
+    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", G1.num_joints, hidden_dims=ppo.actor_hidden_dims,
+                     activation=ppo.activation, obs_normalization=ppo.obs_normalization,
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": ppo.init_noise_std})
+    last = [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    return actor
+
+
+def resolve_clip_library(clip: str) -> MotionLibrary:
+    from bfm.commands.motions_cmd import resolve_clip
+
+    if not clip:
+        raise ValueError("residual learning needs a clip (--config.clip NAME or a clip file)")
+    return MotionLibrary.from_files([resolve_clip(clip)])
+
+
+class ResidualTrainer(ProxyTrainer):
+    checkpoint_kind = CHECKPOINT_KIND + ".train"
+
+    def __init__(self, config: ResidualTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None,
+                 bfm: BFMPolicy | None = None):
+        self.bfm = bfm if bfm is not None else BFMPolicy.load(config.bfm_checkpoint)
+        for p in self.bfm.model.parameters():
+            p.requires_grad_(False)
+        library = library if library is not None else resolve_clip_library(config.clip)
+        final = config.termination_for(float(library.duration.max()))
+        bfm_env = self.bfm.config.env
+        env = dataclasses.replace(config.env, termination_distance=final, action_anchor=bfm_env.action_anchor,
+                                  action_scale=bfm_env.action_scale)
+        super().__init__(dataclasses.replace(config, env=env), log_dir, library=library)
+
+    def build_vec_env(self):
+        return ResidualVecEnv(TrackingEnv(self.config.env, self.library), self.bfm)
+
+    def build_models(self, obs):
+        critic = MLPModel(obs, {"critic": ["critic"]}, "critic", 1, hidden_dims=self.config.ppo.critic_hidden_dims,
+                          activation=self.config.ppo.activation, obs_normalization=self.config.ppo.obs_normalization)
+        return build_residual_actor(obs, self.config.ppo), critic
+
+    def policy(self) -> "ResidualPolicy":
+        obs = self.vec.get_observations()
+        actor = build_residual_actor(obs, self.config.ppo)
+        actor.load_state_dict(self.alg.get_policy().state_dict())
+        return ResidualPolicy(self.bfm, actor, self.config, obs["policy"].shape[-1])
+
+    def mine(self) -> None:  # one clip: nothing to reweight
+        return None
+
+
+class ResidualPolicy:
+    """The frozen BFM plus a trained residual: the evaluation runner's policy signature."""
+
+    def __init__(self, bfm: BFMPolicy, actor: MLPModel, config: ResidualTrainConfig, obs_dim: int):
+        self.bfm = bfm
+        self.actor = actor.eval()
+        self.config = config
+        self.obs_dim = obs_dim
+
+    @torch.no_grad()
+    def delta(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        obs = TensorDict({"policy": torch.cat((proprio, z), -1)}, batch_size=[proprio.shape[0]])
+        return self.actor(obs)
+
+    @torch.no_grad()
+    def __call__(self, env: TrackingEnv) -> torch.Tensor:
+        proprio = env.real_proprio()
+        mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
+        mu, _ = self.bfm.model.encode_prior(proprio, env.control_goal(), mask)
+        action = self.bfm.model.decode(proprio, mu) + self.delta(proprio, mu)
+        return denormalize_actions(env, action)
+
+    def save(self, path: str | Path, card: dict | None = None) -> Path:
+        """Self-contained: the BFM's weights and config travel with the residual."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+                    "actor": self.actor.state_dict(), "card": card or {},
+                    "bfm": {"config": to_dict(self.bfm.config), "model": self.bfm.model.state_dict(),
+                            "dims": {"proprio": self.bfm.model.proprio_dim, "privileged": self.bfm.model.privileged_dim,
+                                     "action": self.bfm.model.action_dim}}}, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ResidualPolicy":
+        from bfm.cvae import BFMCVAE
+        from bfm.dagger import BFMTrainConfig
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no residual checkpoint at {path}")
+        data = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(data, dict) or data.get("kind") != CHECKPOINT_KIND:
+            raise ValueError(f"{path} is not a residual policy file")
+        bfm_cfg = from_dict(BFMTrainConfig, data["bfm"]["config"])
+        dims = data["bfm"]["dims"]
+        model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], bfm_cfg.cvae)
+        model.load_state_dict(data["bfm"]["model"])
+        bfm = BFMPolicy(model, bfm_cfg)
+        config = from_dict(ResidualTrainConfig, data["config"])
+        obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
+        actor = build_residual_actor(obs, config.ppo)
+        actor.load_state_dict(data["actor"])
+        return cls(bfm, actor, config, data["obs_dim"])
