@@ -35,6 +35,10 @@ class PhysicsConfig:
     solver_iterations: int = 10
     line_search_iterations: int = 20
     integrator: Literal["implicitfast", "euler"] = "implicitfast"
+    # The shipped MJCF makes every non-foot collision frictionless (condim 1): a fallen robot then slides
+    # away on the floor at constant speed (seen), and getting up from the ground is impossible. Friction
+    # on all robot geoms costs nothing while only the feet touch the floor.
+    body_friction: bool = True
 
     @property
     def control_dt(self) -> float:
@@ -159,6 +163,10 @@ def build_spec(config: PhysicsConfig = PhysicsConfig(), scene_xml: str | None = 
     for key in list(spec.keys):
         spec.delete(key)  # the scene's keyframes are sized for 29 joints
     _replace_feet(spec, config.foot_geometry)
+    if config.body_friction:
+        for geom in spec.geoms:
+            if geom.name != "floor" and (geom.contype or geom.conaffinity) and geom.condim == 1:
+                geom.condim = 3
     if not config.self_collision:
         _filter_self_collision(spec)
     _add_sensors(spec)
