@@ -37,7 +37,7 @@ class TorchG1Kinematics:
             raise ValueError(f"{mjcf_path}: the G1 model must have a floating base as its first joint")
         self._parent: list[int] = []  # index into the revolute joints, -1 = the floating base
         self._q_column: list[int] = []  # column in the 29-joint order
-        place, place_k, place_k2, trans = [], [], [], []
+        place, place_k, place_k2, trans, axes = [], [], [], [], []
         for i in range(2, model.njoints):
             joint = model.joints[i]
             kind = joint.shortname()
@@ -48,6 +48,7 @@ class TorchG1Kinematics:
             else:
                 raise ValueError(f"{mjcf_path}: joint '{names[i]}' is {kind}; only revolute joints are supported")
             k = _cross_matrix(axis)
+            axes.append(axis)
             p = model.jointPlacements[i]
             place.append(p.rotation)
             place_k.append(p.rotation @ k)
@@ -58,6 +59,8 @@ class TorchG1Kinematics:
         as_tensor = functools.partial(torch.as_tensor, dtype=dtype)
         self._place, self._place_k, self._place_k2 = (as_tensor(np.array(a)) for a in (place, place_k, place_k2))
         self._trans = as_tensor(np.array(trans))
+        self._axis = as_tensor(np.array(axes))
+        self._order = torch.as_tensor(np.argsort(self._q_column))  # pinocchio order -> JOINT_NAMES_29
         # Bodies: the frame of each body, as (revolute joint index or -1, rotation, translation).
         self._body_joint, body_rot, body_trans = [], [], []
         for body in BODY_NAMES:
@@ -75,12 +78,14 @@ class TorchG1Kinematics:
 
         return cls(require_assets().robot_xml)
 
-    def body_poses(
+    def forward(
         self, root_pos: torch.Tensor, root_rot: torch.Tensor, joint_pos_29: torch.Tensor,
         bodies: list[int] | None = None, freeze_wrists: bool = False,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(T, B, 3) positions and (T, B, 3, 3) rotations of ``bodies`` (indices into BODY_NAMES, default
-        all 30); root_rot is (T, 3, 3), joints (T, 29). Frozen wrists skip their joint terms (q = 0)."""
+    ) -> dict[str, torch.Tensor]:
+        """Poses of ``bodies`` (indices into BODY_NAMES, default all 30): ``body_pos`` (T, B, 3) and
+        ``body_rot`` (T, B, 3, 3); and of the 29 joints, in JOINT_NAMES_29 order: ``joint_origin`` and
+        ``joint_axis`` (T, 29, 3, world). root_rot is (T, 3, 3), joints (T, 29). Frozen wrists skip their
+        joint terms (their angle is taken as 0)."""
         s, c = torch.sin(joint_pos_29), torch.cos(joint_pos_29)
         frozen = set(self.frozen_columns) if freeze_wrists else set()
         rots: list[torch.Tensor] = []
@@ -103,7 +108,30 @@ class TorchG1Kinematics:
             pos = root_pos if j < 0 else poss[j]
             body_pos.append(pos + rot @ self._body_trans[b])
             body_rot.append(rot @ self._body_rot[b])
-        return torch.stack(body_pos, 1), torch.stack(body_rot, 1)
+        order = self._order
+        joint_rot = torch.stack(rots, 1)[:, order]
+        return {
+            "body_pos": torch.stack(body_pos, 1), "body_rot": torch.stack(body_rot, 1),
+            "joint_origin": torch.stack(poss, 1)[:, order],
+            "joint_axis": (joint_rot @ self._axis[order][..., None])[..., 0],
+        }
+
+    def body_poses(
+        self, root_pos: torch.Tensor, root_rot: torch.Tensor, joint_pos_29: torch.Tensor,
+        bodies: list[int] | None = None, freeze_wrists: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(T, B, 3) positions and (T, B, 3, 3) rotations of ``bodies`` (see ``forward``)."""
+        out = self.forward(root_pos, root_rot, joint_pos_29, bodies, freeze_wrists)
+        return out["body_pos"], out["body_rot"]
+
+    def ancestors(self) -> np.ndarray:
+        """(30, 29) bool: joint j (JOINT_NAMES_29 order) moves body b (BODY_NAMES order)."""
+        mask = np.zeros((len(BODY_NAMES), len(JOINT_NAMES_29)), dtype=bool)
+        for b, j in enumerate(self._body_joint):
+            while j >= 0:
+                mask[b, self._q_column[j]] = True
+                j = self._parent[j]
+        return mask
 
 
 @functools.cache

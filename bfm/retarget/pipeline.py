@@ -37,7 +37,7 @@ class RetargetConfig:
     name: str | None = None  # the clip's name (default: the file's stem)
     start: int = 0  # first frame of the capture to use
     stop: int | None = None  # one past the last frame (default: the end)
-    iterations: int = 400  # stage 2 L-BFGS-B iterations at most
+    iterations: int = 25  # stage 2 Levenberg-Marquardt iterations at most (it stops earlier once converged)
     recenter: bool = True  # start the clip at x = y = 0
     contact_speed: float = 0.3  # m/s: a foot joint slower than this (after scaling) may be planted
     contact_height: float = 0.04  # m above its flat-foot height: a foot joint lower than this may be planted
@@ -176,5 +176,5 @@ def measure(clip: MotionClip, problem: MotionProblem, skeleton: SkeletonMap, sha
         jerk_joint=jerk(controlled, clip.fps), jerk_link=jerk(points, clip.fps),
         target_jerk_link=jerk(problem.targets, clip.fps),
         stage2_seconds=fit.seconds, stage2_fps=clip.num_frames / max(fit.seconds, 1e-9),
-        iterations=fit.iterations, evaluations=fit.evaluations, loss_terms=fit.terms,
+        iterations=fit.iterations, loss_terms=fit.terms,
     )

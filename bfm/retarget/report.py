@@ -48,7 +48,6 @@ class RetargetReport:
     stage2_seconds: float
     stage2_fps: float  # frames solved per second of stage 2 wall time
     iterations: int
-    evaluations: int
     loss_terms: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
