@@ -35,6 +35,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=1, help="jobs running at once")
     p.add_argument("--no-viewer", action="store_true", help="API only, no viser (headless use and tests)")
     p.add_argument("--paused", action="store_true", help="start with the loop paused")
+    p.add_argument("--mesh-faces", type=int, default=1500,
+                   help="triangles per G1 body in the 3D view (fewer draw faster in software WebGL)")
     return p.parse_args(argv)
 
 
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         viser_server = viser.ViserServer(host=args.host, port=_free_port(args.host, args.viser_port) if args.viser_port
                                          else _free_port(args.host, 0), verbose=False)
         urls["viewer"] = f"http://{host_for_urls}:{viser_server.get_port()}"
-        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve())
+        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces)
 
     app = create_app(session, jobs, args.checkpoints.resolve(), upload_dir,
                      [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls)

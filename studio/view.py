@@ -37,7 +37,24 @@ _VR_BODY = dict(zip(VR_TARGETS, G1.vr_bodies))
 
 
 def body_meshes(model: mujoco.MjModel, faces_per_body: int = FACES_PER_BODY) -> dict[int, trimesh.Trimesh]:
-    """The visual meshes of each body, in the body frame, merged and decimated."""
+    """The visual meshes of each body, in the body frame, merged and decimated (cached on disk)."""
+    from bfm.assets import cache_dir
+
+    cache = cache_dir() / "studio" / f"g1_meshes_{faces_per_body}_{model.nmeshface}.npz"
+    if cache.exists():
+        data = np.load(cache)
+        bodies = [int(k.split("_")[1]) for k in data.files if k.startswith("v_")]
+        return {b: trimesh.Trimesh(data[f"v_{b}"], data[f"f_{b}"], process=False) for b in bodies}
+    meshes = _decimated_meshes(model, faces_per_body)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp.npz")
+    np.savez(tmp, **{f"v_{b}": m.vertices.astype(np.float32) for b, m in meshes.items()},
+             **{f"f_{b}": m.faces.astype(np.int32) for b, m in meshes.items()})
+    tmp.replace(cache)
+    return meshes
+
+
+def _decimated_meshes(model: mujoco.MjModel, faces_per_body: int) -> dict[int, trimesh.Trimesh]:
     parts: dict[int, list[trimesh.Trimesh]] = {}
     for g in range(model.ngeom):
         if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
@@ -88,7 +105,8 @@ class _Robot:
 
 
 class StudioView:
-    def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None):
+    def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None,
+                 faces_per_body: int = FACES_PER_BODY):
         self.server, self.session, self.jobs = server, session, jobs
         self.checkpoint_root = checkpoint_root
         self._stop = threading.Event()
@@ -97,12 +115,12 @@ class StudioView:
         self._dragged_at: dict[str, float] = {}
         self._seen_event = 0
         model = build_model(PhysicsConfig(), keep_visual_geoms=True)
-        meshes = body_meshes(model)
+        meshes = body_meshes(model, faces_per_body)
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=0.5, plane="xy")
         self.robot = _Robot(server, model, meshes, "robot", ROBOT_COLOR, None)
         self.ghost = _Robot(server, model, meshes, "reference", GHOST_COLOR, 0.3)
-        self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.18, disable_rotations=True,
+        self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.3, disable_rotations=True,
                                                               depth_test=False, visible=False) for n in VR_TARGETS}
         for name, gizmo in self.gizmos.items():
             gizmo.on_update(self._gizmo_moved(name))
@@ -316,6 +334,10 @@ class StudioView:
         if not self.server.get_clients():
             return
         state = self.session.render_state()
+        key = (state["ticks"], state["robot_qpos"][:3].tobytes(), state["vr_targets"].tobytes(), len(self.server.get_clients()))
+        if self._pushed.get("poses") == key:
+            return  # nothing moved (paused): send nothing
+        self._pushed["poses"] = key
         with self.server.atomic():
             self.robot.pose(state["robot_qpos"])
             self.ghost.pose(state["ref_qpos"])

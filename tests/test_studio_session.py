@@ -1,0 +1,194 @@
+"""The studio's session in process: the latent math of composition and modulation, the goal overrides,
+changes reaching the next tick, and the simulation never taking the session down."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from bfm.interface import INTERFACE, MaskError
+from bfm.robot import G1
+from bfm.rotations import quat_rotate_inverse, yaw_quat
+from studio import control
+from studio.control import MODES, Controls
+from studio.job_kinds import JobKindError, validate_params
+from studio.policy import CheckpointError, LoadedPolicy, preferred, scan_checkpoints
+from studio.session import Session, SessionConfig, SessionError
+from studio.testing import TEST_CLIPS
+
+
+class SpyLatent:
+    """A latent model whose prior mean is a fixed linear map of (masked goal, mask), so z can be checked."""
+
+    latent = 8
+
+    def __init__(self, fail: bool = False):
+        g = torch.Generator().manual_seed(0)
+        self.w_goal = torch.randn(INTERFACE.goal_dim, self.latent, generator=g)
+        self.w_mask = torch.randn(INTERFACE.num_elements, self.latent, generator=g)
+        self.masks: list[torch.Tensor] = []
+        self.fail = fail
+        self.action_anchor = "reference"
+
+    def encode_prior(self, proprio, goal, mask):
+        self.masks.append(mask.clone())
+        mu = INTERFACE.masked(goal, mask) @ self.w_goal + mask.float() @ self.w_mask
+        return mu, torch.ones_like(mu)
+
+    def decode(self, proprio, z):
+        if self.fail:
+            raise RuntimeError("decoder exploded")
+        return torch.zeros(proprio.shape[0], G1.num_joints)
+
+
+@pytest.fixture(scope="module")
+def library(assets):
+    from studio.session import load_library
+
+    return load_library(TEST_CLIPS)
+
+
+@pytest.fixture
+def session(library):
+    return Session(SessionConfig(), library=library)
+
+
+def _mu(model, proprio, goal, mask):
+    m = torch.as_tensor(mask).expand(proprio.shape[0], -1)
+    return model.encode_prior(proprio, goal, m)[0]
+
+
+def test_composition_and_modulation_follow_the_paper(session):
+    model, env = SpyLatent(), session.env
+    proprio, goal = env.real_proprio(), env.control_goal()
+    c = Controls(blend_enabled=True, blend_a="root_only", blend_b="keypoints_only", alpha=0.3, lam=0.5)
+    z = control.latent(model, proprio, goal, c)
+    mu_a, mu_b = _mu(model, proprio, goal, MODES["root_only"]), _mu(model, proprio, goal, MODES["keypoints_only"])
+    empty = _mu(model, proprio, torch.zeros_like(goal), np.zeros(INTERFACE.num_elements, bool))
+    composed = 0.7 * mu_a + 0.3 * mu_b
+    torch.testing.assert_close(z, 1.5 * composed - 0.5 * empty)
+    plain = control.latent(model, proprio, goal, Controls(mask=MODES["vr"]))
+    torch.testing.assert_close(plain, _mu(model, proprio, goal, MODES["vr"]))
+
+
+def test_vr_and_velocity_overrides_replace_their_goal_elements(session):
+    env = session.env
+    targets = np.array([[0.2, 0.1, 1.2], [0.1, 0.3, 0.9], [0.1, -0.3, 0.9]])
+    c = Controls(vr_enabled=True, vr_targets=targets, velocity_enabled=True, velocity=np.array([0.4, -0.1, 0.2]))
+    goal = control.build_goal(env, c)
+    plain = env.control_goal()
+    robot = env.robot
+    expected = quat_rotate_inverse(yaw_quat(robot.root_quat), torch.tensor(targets[:1], dtype=torch.float32)
+                                   - robot.root_pos)
+    torso = next(e for e in INTERFACE.elements if e.name == "keypoints.torso").slice
+    torch.testing.assert_close(goal[:, torso], expected)
+    names = [e.name for e in INTERFACE.elements]
+    for name, value in (("root.lin_vel.x", 0.4), ("root.lin_vel.y", -0.1), ("root.ang_vel.z", 0.2)):
+        assert goal[0, INTERFACE.elements[names.index(name)].start] == pytest.approx(value)
+    untouched = next(e for e in INTERFACE.elements if e.name == "joints.left_knee").slice
+    torch.testing.assert_close(goal[:, untouched], plain[:, untouched])
+
+
+def test_a_mask_change_is_used_by_the_next_tick(session):
+    spy = SpyLatent()
+    session.policy = LoadedPolicy("bfm", spy, "spy.pt")
+    session.tick()
+    session.set_mode("locomotion")
+    spy.masks.clear()
+    session.tick()
+    assert torch.equal(spy.masks[0][0], torch.as_tensor(MODES["locomotion"]))
+    session.set_mask_bits({"joints.left_knee": True})
+    session.tick()
+    stats = session.stats()
+    assert stats["change_to_action_ticks"]["max"] == 1
+    assert session.snapshot()["mode"] == "custom" and len(session.snapshot()["latent"]) == SpyLatent.latent
+
+
+def test_bad_commands_change_nothing(session):
+    before = session.snapshot()
+    with pytest.raises(MaskError):
+        session.set_mask_bits({"joints.left_knee": False, "joints.tail": True})
+    with pytest.raises(MaskError):
+        session.set_mode("dance")
+    with pytest.raises(SessionError):
+        session.set_clip("no_such_clip")
+    with pytest.raises(SessionError):
+        session.set_vr(targets={"head": [np.nan, 0.0, 1.0]})
+    with pytest.raises(SessionError):
+        session.set_blend(mode_a="dance")
+    after = session.snapshot()
+    assert after["version"] == before["version"] and after["mask"] == before["mask"]
+    assert after["vr"] == before["vr"] and after["clip"] == before["clip"]
+
+
+def test_a_failing_model_resets_and_the_loop_goes_on(session):
+    session.policy = LoadedPolicy("bfm", SpyLatent(fail=True), "spy.pt")
+    ticks = session.ticks
+    session.tick()
+    session.tick()
+    assert session.ticks == ticks + 2
+    assert session.events[-1]["kind"] == "error" and "decoder exploded" in session.events[-1]["message"]
+
+
+class NaNTracker:
+    def __call__(self, env):
+        return torch.full((env.num_envs, G1.num_joints), float("nan"))
+
+
+def test_non_finite_targets_and_falls_reset_onto_the_clip(session):
+    session.policy = LoadedPolicy("proxy", NaNTracker(), "nan.pt")
+    session.tick()
+    assert session.events[-1]["kind"] == "error" and np.all(np.isfinite(session.env.backend.qpos))
+    session.unload_checkpoint()
+    for _ in range(200):  # no model: the soft PD gains let the robot down within seconds
+        session.tick()
+    assert session.falls > 0 and any(e["kind"] == "fall" for e in session.events)
+    assert session.env.robot.root_pos[0, 2] > 0.3  # reset onto the clip, standing again
+
+
+def test_clip_end_restarts_and_headless_rollouts_report_metrics(session):
+    session.seek(float(session.library.duration[session.clip_id]) - 0.05)
+    for _ in range(4):
+        session.tick()
+    assert any(e["kind"] == "clip_end" for e in session.events) and session.time < 1.0
+    result = session.rollout(list(TEST_CLIPS), seconds=0.3, mode="tracking")
+    assert [r["clip"] for r in result["clips"]] == list(TEST_CLIPS)
+    assert all(r["steps"] == 15 and r["mpkpe_mm"] > 0 for r in result["clips"])
+    with pytest.raises(SessionError):
+        session.rollout(["nope"], seconds=0.1)
+
+
+def test_the_loop_holds_its_rate(session):
+    session.start()
+    time.sleep(1.0)
+    session.stop()
+    stats = session.stats()
+    assert 35 <= stats["ticks"] <= 60 and stats["period_ms"]["p50"] == pytest.approx(20.0, abs=3.0)
+
+
+def test_checkpoints_found_in_folders_and_bad_files_refused(tmp_path, session):
+    (tmp_path / "proxy").mkdir()
+    (tmp_path / "proxy" / "old.pt").write_bytes(b"x")
+    (tmp_path / "bfm").mkdir()
+    (tmp_path / "bfm" / "broken.pt").write_bytes(b"not a torch file")
+    entries = scan_checkpoints(tmp_path)
+    assert {e.id for e in entries} == {"proxy/old", "bfm/broken"}
+    assert preferred(entries).id == "bfm/broken"  # a BFM is preferred over a proxy
+    with pytest.raises(CheckpointError, match="could not load bfm"):
+        session.load_checkpoint("bfm", str(tmp_path / "bfm" / "broken.pt"))
+    with pytest.raises(CheckpointError, match="unknown checkpoint kind"):
+        session.load_checkpoint("dance", str(tmp_path / "bfm" / "broken.pt"))
+    assert session.snapshot()["policy"]["kind"] == "none"
+
+
+def test_job_parameters_are_validated():
+    assert validate_params("imitation", {"clips": ["a"]})["steps"] == 200
+    with pytest.raises(JobKindError, match="unknown job kind"):
+        validate_params("dance", {})
+    with pytest.raises(JobKindError, match="steps"):
+        validate_params("imitation", {"clips": ["a"], "steps": 0})
+    with pytest.raises(JobKindError, match="clips"):
+        validate_params("imitation", {"clips": []})
