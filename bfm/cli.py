@@ -24,6 +24,10 @@ def _registry() -> dict[str, dict[str, Command] | Command]:
         },
         "demo": {"track": demo_cmd.track},
     }
+    from bfm.commands import retarget_cmd
+
+    groups["retarget"] = retarget_cmd.bvh
+    groups["retarget-human"] = retarget_cmd.human
     # Later stages register here when their modules exist.
     try:
         from bfm.commands import train_cmd

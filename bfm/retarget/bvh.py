@@ -65,7 +65,10 @@ class Bvh:
 
     @property
     def fps(self) -> float:
-        return 1.0 / self.frame_time
+        """1 / frame time, snapped to a whole number when the file's frame time is one rounded
+        (LAFAN1 writes 0.033333 for 30 fps)."""
+        fps = 1.0 / self.frame_time
+        return float(round(fps)) if abs(fps - round(fps)) < 1e-4 * fps else fps
 
     @property
     def num_frames(self) -> int:
@@ -312,7 +315,7 @@ def format_bvh(bvh: Bvh, precision: int = 6) -> str:
         for child in children[i]:
             write(child, depth + 1)
         if joint.end_site is not None:
-            out += [f"{pad}\tEnd Site", f"{pad}\t{{", f"{pad}\t\tOFFSET {number(joint.end_site)}", f"{pad}\t}}"]
+            out.extend([f"{pad}\tEnd Site", f"{pad}\t{{", f"{pad}\t\tOFFSET {number(joint.end_site)}", f"{pad}\t}}"])
         out.append(f"{pad}}}")
 
     write(0, 0)

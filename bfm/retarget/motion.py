@@ -6,7 +6,7 @@ aggressive behaviors and ensure temporal smoothness", without the terms. Ours is
 - position: weighted squared distance between the G1's matched points and the human's;
 - smoothness: squared accelerations of the joints, the root position, and the root rotation's deviation
   from the human pelvis' (finite differences, per s^2);
-- floor: squared depth of any foot capsule below z = 0, weighted heavily;
+- floor: squared depth of any foot capsule below z = 0 (made exact afterwards by lifting the root);
 - contact: while the capture's foot is planted, the G1 sole's lowest point is pulled onto the floor and
   the sole points on the floor are kept from sliding;
 - a weak pull to the G1's standing pose, which settles redundant joints that the targets leave free.
@@ -54,7 +54,11 @@ class MotionWeights:
     joint_accel: float = 2e-7  # per (rad/s^2)^2
     root_accel: float = 2e-6  # per (m/s^2)^2
     rotation_accel: float = 2e-7  # per (rad/s^2)^2 of the root rotation's deviation from the human's
-    floor: float = 1e3  # per m^2 of a capsule point's depth below the floor
+    # Per m^2 of a capsule point's depth below the floor. Not stiffer: points resting on the floor leave
+    # the Gauss-Newton model's active set, and a stiff penalty then stalls LM (measured on a G1-shaped
+    # capture: stuck at 1.9x the true cost with 1e3, converged with 10). The lift after the fit makes the
+    # floor exact; it moved the root by 1.4 mm at most on 600 frames of LAFAN1 walking.
+    floor: float = 10.0
     contact_height: float = 10.0  # per m^2 of a planted sole's lowest point above the floor
     skate: float = 0.02  # per (m/s)^2 of a planted sole point's horizontal speed
     pose_prior: float = 1e-5  # per rad^2 away from the standing pose
@@ -310,7 +314,7 @@ def _banded(diag: np.ndarray, off1: np.ndarray, off2: np.ndarray) -> np.ndarray:
 
 def fit_motion(problem: MotionProblem, skeleton: SkeletonMap, fk: TorchG1Kinematics,
                weights: MotionWeights = MotionWeights(), iterations: int = 30, progress=None,
-               tolerance: float = 1e-4) -> MotionFit:
+               tolerance: float = 2e-3) -> MotionFit:
     """Levenberg-Marquardt on stage 2. ``progress`` (a tqdm bar, or None) advances once per iteration;
     it stops when an accepted step lowers the cost by less than ``tolerance`` (relative)."""
     # A banded Cholesky gains little from BLAS threads, and on a busy machine they thrash (measured: 1.4 s

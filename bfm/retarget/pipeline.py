@@ -57,8 +57,12 @@ def retarget_bvh(source: str | bytes | Path, config: RetargetConfig | None = Non
     skeleton = resolve_skeleton(config.skeleton, bvh.names, where)
     if bvh.names.index(skeleton.root) != 0:
         raise BvhError(f"{where}: the map's root '{skeleton.root}' is not the file's ROOT '{bvh.names[0]}'")
+    stop = bvh.num_frames if config.stop is None else min(config.stop, bvh.num_frames)
+    if stop - config.start < 2:
+        raise BvhError(f"{where}: frames {config.start}..{stop} leave fewer than 2 frames to retarget")
+    bvh = dataclasses.replace(bvh, motion=bvh.motion[config.start:stop])  # convert only what is used
     human = from_bvh(bvh, units=config.units, up=config.up)
-    return retarget_human(human, skeleton, config, kinematics)
+    return retarget_human(human, skeleton, dataclasses.replace(config, start=0, stop=None), kinematics)
 
 
 def retarget_human(human: HumanMotion, skeleton: SkeletonMap, config: RetargetConfig,

@@ -17,10 +17,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.optimize
 import torch
+from scipy.spatial.transform import Rotation
 
 from bfm.retarget.human import HumanMotion
-from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_on_bodies, rotvec_to_matrix
+from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_on_bodies
 from bfm.retarget.skeletons import SkeletonMap
 from bfm.robot import BODY_NAMES, JOINT_NAMES_29
 
@@ -76,43 +78,96 @@ def robot_rest(fk: TorchG1Kinematics, skeleton: SkeletonMap) -> tuple[np.ndarray
     return root, matched
 
 
-class _HumanRestModel(torch.nn.Module):
-    """Differentiable joint positions of the human skeleton for one pose, with grouped bone scales."""
+def _right_jacobian(v: np.ndarray) -> np.ndarray:
+    """J_r of SO(3) for rotation vectors (J, 3): exp(v + dv) = exp(v) exp(J_r dv) to first order."""
+    theta2 = (v * v).sum(-1)[:, None, None]
+    small = theta2 < 1e-8
+    theta = np.sqrt(np.where(small, 1.0, theta2))
+    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / theta**2)
+    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - np.sin(theta)) / theta**3)
+    k = _skew(v)
+    return np.eye(3) - a * k + b * (k @ k)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+class _HumanRestModel:
+    """The human skeleton in one pose with grouped bone scales, and the Jacobian of its joint positions.
+
+    Parameters (flat): a rotation vector per joint applied after its starting rotation (the root's is its
+    world rotation), the root position, and one log scale per group; bones outside every group take
+    the mean log scale."""
 
     def __init__(self, human: HumanMotion, skeleton: SkeletonMap, start_rot: np.ndarray, start_scale: float):
-        super().__init__()
         self.parents = [int(p) for p in human.parents]
-        self.offsets = torch.as_tensor(human.rest_offsets, dtype=torch.float64)
-        self.start_rot = torch.as_tensor(start_rot, dtype=torch.float64)
+        self.offsets = human.rest_offsets.copy()
+        self.start_rot = start_rot
         self.groups = list(skeleton.scale_groups)
-        # Bones outside every group take the mean scale of the groups.
-        self.group_of = [-1] * len(self.parents)
+        self.group_of = np.full(len(self.parents), -1)
         for g, joints in enumerate(skeleton.scale_groups.values()):
             for joint in joints:
                 self.group_of[human.index(joint)] = g
-        self.rotvec = torch.nn.Parameter(torch.zeros(len(self.parents), 3, dtype=torch.float64))
-        self.root_pos = torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))
-        self.log_scale = torch.nn.Parameter(torch.full((len(self.groups),), np.log(start_scale), dtype=torch.float64))
+        count = len(self.parents)
+        self.flat0 = np.concatenate([np.zeros(3 * count + 3), np.full(len(self.groups), np.log(start_scale))])
+        # ancestors[k, j]: joint j is a strict ancestor of joint k
+        self.ancestors = np.zeros((count, count), dtype=bool)
+        for k in range(count):
+            j = self.parents[k]
+            while j >= 0:
+                self.ancestors[k, j] = True
+                j = self.parents[j]
 
-    def rotations(self) -> torch.Tensor:
-        return self.start_rot @ rotvec_to_matrix(self.rotvec)
+    def unpack(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        count = len(self.parents)
+        return flat[: 3 * count].reshape(count, 3), flat[3 * count: 3 * count + 3], flat[3 * count + 3:]
 
-    def bone_scale(self) -> torch.Tensor:
-        padded = torch.cat((self.log_scale, self.log_scale.mean()[None]))
-        return torch.exp(padded[torch.as_tensor(self.group_of)])
+    def bone_scale(self, flat: np.ndarray) -> np.ndarray:
+        logs = self.unpack(flat)[2]
+        return np.exp(np.append(logs, logs.mean())[self.group_of])
 
-    def positions(self, scaled: bool = True) -> torch.Tensor:
-        rots = self.rotations()
-        offsets = self.offsets * (self.bone_scale()[:, None] if scaled else 1.0)
-        world, pos = [], []
+    def forward(self, flat: np.ndarray, scaled: bool = True):
+        """Joint positions (J, 3), world rotations (J, 3, 3), local rotations and the scaled offsets."""
+        rotvec, root, _ = self.unpack(flat)
+        local = self.start_rot @ Rotation.from_rotvec(rotvec).as_matrix()
+        offsets = self.offsets * (self.bone_scale(flat)[:, None] if scaled else 1.0)
+        world, pos = np.empty_like(local), np.empty((len(self.parents), 3))
         for j, p in enumerate(self.parents):
             if p < 0:
-                world.append(rots[j])
-                pos.append(self.root_pos)
+                world[j], pos[j] = local[j], root
             else:
-                world.append(world[p] @ rots[j])
-                pos.append(pos[p] + world[p] @ offsets[j])
-        return torch.stack(pos)
+                world[j] = world[p] @ local[j]
+                pos[j] = pos[p] + world[p] @ offsets[j]
+        return pos, world, offsets
+
+    def jacobian(self, flat: np.ndarray, joints: list[int]) -> np.ndarray:
+        """d positions[joints] / d flat, (3 len(joints), len(flat))."""
+        rotvec, _, logs = self.unpack(flat)
+        pos, world, offsets = self.forward(flat)
+        count, groups = len(self.parents), len(self.groups)
+        jac = np.zeros((len(joints), 3, len(flat)))
+        frame_jr = world @ _right_jacobian(rotvec)  # (J, 3, 3)
+        bone = np.zeros((count, 3))  # each bone's world vector
+        for j, p in enumerate(self.parents):
+            if p >= 0:
+                bone[j] = world[p] @ offsets[j]
+        for row, k in enumerate(joints):
+            jac[row, :, 3 * count: 3 * count + 3] = np.eye(3)
+            for j in np.flatnonzero(self.ancestors[k]):
+                jac[row, :, 3 * j: 3 * j + 3] = -_skew(pos[k] - pos[j]) @ frame_jr[j]
+            for i in np.append(np.flatnonzero(self.ancestors[k]), k):
+                if self.parents[i] < 0:
+                    continue
+                g = self.group_of[i]
+                if g >= 0:
+                    jac[row, :, 3 * count + 3 + g] += bone[i]
+                else:
+                    jac[row, :, 3 * count + 3:] += bone[i][:, None] / groups
+        return jac.reshape(3 * len(joints), len(flat))
 
 
 def _kabsch(source: np.ndarray, target: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -145,33 +200,42 @@ def _starting_pose(human: HumanMotion, human_idx: list[int], target: np.ndarray,
     return rotations, scale
 
 
-def fit_shape(human: HumanMotion, skeleton: SkeletonMap, fk: TorchG1Kinematics, iterations: int = 300) -> ShapeFit:
+def fit_shape(human: HumanMotion, skeleton: SkeletonMap, fk: TorchG1Kinematics, iterations: int = 100) -> ShapeFit:
     robot_root, target = robot_rest(fk, skeleton)
     weight = np.array([m.weight for m in skeleton.matches])
     human_idx = [human.index(m.human) for m in skeleton.matches]
     start_rot, start_scale = _starting_pose(human, human_idx, target, weight)
     model = _HumanRestModel(human, skeleton, start_rot, start_scale)
-    with torch.no_grad():  # start with the matched points' centroids together
-        w = torch.as_tensor(weight / weight.sum())[:, None]
-        model.root_pos += (w * (torch.as_tensor(target) - model.positions()[human_idx])).sum(0)
-    target_t, weight_t = torch.as_tensor(target), torch.as_tensor(weight / weight.sum())
-    opt = torch.optim.LBFGS(model.parameters(), max_iter=iterations, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-12, tolerance_change=1e-15)
+    count, groups = len(model.parents), len(model.groups)
+    flat = model.flat0.copy()
+    w = weight / weight.sum()  # start with the matched points' centroids together
+    flat[3 * count: 3 * count + 3] = (w[:, None] * (target - model.forward(flat)[0][human_idx])).sum(0)
+    sqrt_w = np.sqrt(w)[:, None]
+    centre = np.eye(groups) - 1.0 / groups
 
-    def closure():
-        opt.zero_grad()
-        err = ((model.positions()[human_idx] - target_t) ** 2).sum(-1)
-        loss = (weight_t * err).sum() + _POSE_PRIOR * (model.rotvec[1:] ** 2).sum()
-        loss = loss + _SCALE_PRIOR * ((model.log_scale - model.log_scale.mean()) ** 2).sum()
-        loss.backward()
-        return loss
+    def fun(x: np.ndarray, prior: float) -> np.ndarray:
+        rotvec, _, logs = model.unpack(x)
+        return np.concatenate(((sqrt_w * (model.forward(x)[0][human_idx] - target)).ravel(),
+                               np.sqrt(prior * _POSE_PRIOR) * rotvec[1:].ravel(),
+                               np.sqrt(prior * _SCALE_PRIOR) * (centre @ logs)))
 
-    opt.step(closure)
-    with torch.no_grad():
-        scaled = model.positions().numpy()
-        unscaled = model.positions(scaled=False).numpy()
-        bone_scale = model.bone_scale().numpy().copy()
-        rest_rot = model.rotations().numpy()
+    def jac(x: np.ndarray, prior: float) -> np.ndarray:
+        positions = np.repeat(sqrt_w, 3)[:, None] * model.jacobian(x, human_idx)
+        pose = np.zeros((3 * (count - 1), len(x)))
+        pose[:, 3:3 * count] = np.sqrt(prior * _POSE_PRIOR) * np.eye(3 * (count - 1))
+        scale = np.zeros((groups, len(x)))
+        scale[:, 3 * count + 3:] = np.sqrt(prior * _SCALE_PRIOR) * centre
+        return np.concatenate((positions, pose, scale))
+
+    # Two passes: with the priors, which pick the natural solution where the links leave a choice, then
+    # with them 100 times weaker, so they cost the fit nothing measurable where it is exact.
+    for prior in (1.0, 0.01):
+        flat = scipy.optimize.least_squares(fun, flat, jac=jac, args=(prior,), method="lm", xtol=1e-12,
+                                            ftol=1e-12, gtol=1e-12, max_nfev=iterations).x
+    scaled = model.forward(flat)[0]
+    unscaled = model.forward(flat, scaled=False)[0]
+    bone_scale = model.bone_scale(flat)
+    rest_rot = model.start_rot @ Rotation.from_rotvec(model.unpack(flat)[0]).as_matrix()
     bone_scale[0] = 1.0
     root = human.index(skeleton.root)
     ankles = [human.index(skeleton.left_foot[0]), human.index(skeleton.right_foot[0])]
@@ -179,7 +243,7 @@ def fit_shape(human: HumanMotion, skeleton: SkeletonMap, fk: TorchG1Kinematics, 
     raw_height = unscaled[root, 2] - unscaled[ankles, 2].mean()
     return ShapeFit(
         skeleton=skeleton, bone_scale=bone_scale,
-        group_scale={g: float(np.exp(v)) for g, v in zip(model.groups, model.log_scale.detach().numpy())},
+        group_scale={g: float(np.exp(v)) for g, v in zip(model.groups, model.unpack(flat)[2])},
         root_scale=float(height / raw_height),
         rest_error=np.linalg.norm(scaled[human_idx] - target, axis=1),
         human_rest_rot=rest_rot, human_rest_root_pos=scaled[0], robot_rest_root_pos=robot_root,

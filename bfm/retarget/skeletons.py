@@ -101,8 +101,11 @@ LAFAN1 = SkeletonMap(
     ]) + (LinkMatch("Neck", "torso_link", (0.0, 0.0, 0.28), 0.5),),
     scale_groups={
         "hips": ("LeftUpLeg", "RightUpLeg"), "thigh": ("LeftLeg", "RightLeg"), "shin": ("LeftFoot", "RightFoot"),
-        "foot": ("LeftToe", "RightToe"), "spine": ("Spine", "Spine1", "Spine2"), "neck": ("Neck", "Head"),
-        "chest": ("LeftShoulder", "RightShoulder"), "clavicle": ("LeftArm", "RightArm"),
+        "foot": ("LeftToe", "RightToe"),
+        # One scale for the spine's bones, the chest's bones to the clavicles and the neck's base: with a
+        # scale each, the spine could trade length for curvature and the fit would not be unique.
+        "torso": ("Spine", "Spine1", "Spine2", "LeftShoulder", "RightShoulder", "Neck"), "head": ("Head",),
+        "clavicle": ("LeftArm", "RightArm"),
         "upper_arm": ("LeftForeArm", "RightForeArm"), "forearm": ("LeftHand", "RightHand"),
     },
     left_foot=("LeftFoot", "LeftToe"),
