@@ -124,6 +124,11 @@ def _worker_alive(pid: int | None, job_id: str) -> bool:
     return not zombie and b"studio.worker" in cmdline and job_id.encode() in cmdline
 
 
+def _background() -> None:
+    """In a worker before exec: training is best-effort work, behind the studio's control loop."""
+    os.setpriority(os.PRIO_PROCESS, 0, 10)
+
+
 def log_tail(path: Path, lines: int = 40) -> str:
     if not path.exists():
         return ""
@@ -284,7 +289,7 @@ class JobManager:
         # Status moves to running here, so the concurrency limit holds before the worker is up.
         self.store.update(job_id, status="running", started=time.time(), message="starting the worker")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, env=env, cwd=os.getcwd())
+                                start_new_session=True, env=env, cwd=os.getcwd(), preexec_fn=_background)
         log.close()
         self.store.update(job_id, pid=proc.pid)
         self._procs[job_id] = proc

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import socket
 import sys
@@ -63,6 +64,16 @@ def _free_port(host: str, start: int) -> int:
     return port
 
 
+def _raise_priority() -> None:
+    """Threads started from here inherit nice -5 (the control loop takes -10): a thread holding the GIL is
+    then not preempted by a browser or a training run, which would stall the loop behind it. Workers drop
+    back to nice 10. Without the right to do so, everything runs at normal priority."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -5)
+    except (OSError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import torch
@@ -75,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     from studio.session import Session, SessionConfig, SessionError
 
     torch.set_num_threads(1)  # the loop's tensors are tiny; threads would only fight the physics
+    sys.setswitchinterval(0.001)  # the control loop waits at most ~1 ms for the GIL, not the default 5
+    _raise_priority()
     try:
         require_assets()
     except AssetError as exc:

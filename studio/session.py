@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 import threading
 import time
 from pathlib import Path
@@ -84,6 +85,7 @@ class Session:
         self.events: collections.deque = collections.deque(maxlen=200)
         self.metrics: collections.deque = collections.deque(maxlen=int(config.history_s * config.rate_hz))
         self.tick_ms: collections.deque = collections.deque(maxlen=5000)
+        self.tick_cpu_ms: collections.deque = collections.deque(maxlen=5000)  # CPU time of the loop thread
         self.period_ms: collections.deque = collections.deque(maxlen=5000)
         self.latency: collections.deque = collections.deque(maxlen=1000)  # (ms, ticks) change -> action
         self.overruns = 0
@@ -309,7 +311,7 @@ class Session:
                 self._tick()
 
     def _tick(self) -> None:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         env, version = self.env, self.version
         try:
             decision = control.decide(env, self.policy, self.controls)
@@ -346,6 +348,7 @@ class Session:
             self.metrics.append({"t": round(self.time, 3), **control.live_metrics(env, result, decision.goal,
                                                                                     self.controls)})
         self.tick_ms.append((time.perf_counter() - start) * 1000.0)
+        self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
 
     def start(self) -> None:
         if self._thread is None:
@@ -361,6 +364,10 @@ class Session:
             self._thread = None
 
     def _run(self) -> None:
+        try:  # ahead of other work on a busy 2-core machine (training, a software-rendering browser)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
+        except (OSError, AttributeError):
+            pass  # not permitted: run at normal priority
         period = 1.0 / self.config.rate_hz
         deadline = last = time.perf_counter()
         while not self._stop.is_set():
@@ -410,7 +417,7 @@ class Session:
 
     def stats(self) -> dict:
         with self.lock:
-            tick, period = np.array(self.tick_ms), np.array(self.period_ms)
+            tick, period, cpu = np.array(self.tick_ms), np.array(self.period_ms), np.array(self.tick_cpu_ms)
             lat = np.array(self.latency).reshape(-1, 2)
 
         def pct(a: np.ndarray, q: float) -> float | None:
@@ -419,6 +426,7 @@ class Session:
         return {
             "ticks": self.ticks, "overruns": self.overruns, "rate_hz": self.config.rate_hz,
             "tick_ms": {"p50": pct(tick, 50), "p99": pct(tick, 99), "max": pct(tick, 100), "n": len(tick)},
+            "tick_cpu_ms": {"p50": pct(cpu, 50), "p99": pct(cpu, 99), "max": pct(cpu, 100)},
             "period_ms": {"p50": pct(period, 50), "p99": pct(period, 99), "n": len(period)},
             "change_to_action_ms": {"p50": pct(lat[:, 0], 50), "p99": pct(lat[:, 0], 99), "n": len(lat)},
             "change_to_action_ticks": {"max": int(lat[:, 1].max()) if len(lat) else None,
@@ -428,6 +436,7 @@ class Session:
     def clear_stats(self) -> None:
         with self.lock:
             self.tick_ms.clear()
+            self.tick_cpu_ms.clear()
             self.period_ms.clear()
             self.latency.clear()
             self.overruns = 0

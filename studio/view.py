@@ -5,9 +5,9 @@ Every control calls a session (or job manager) method; every displayed value is 
 things kept here are the viser handles and what is needed not to echo a value back (the value last
 pushed, the last time a person dragged a gizmo).
 
-Drawing: the G1's visual meshes (trimesh, decimated for software WebGL), one handle per body, poses by
-forward kinematics of the robot's and the reference's qpos, pushed in one ``atomic()`` batch at
-``POSE_HZ``; the reference robot is drawn translucent.
+Drawing: the G1's visual meshes (trimesh, decimated for software WebGL), one batched handle per body
+holding the robot and its translucent reference, poses by forward kinematics of both qpos, pushed in one
+``atomic()`` batch at ``POSE_HZ``, and not at all while nothing moves.
 """
 
 from __future__ import annotations
@@ -81,27 +81,34 @@ def _decimated_meshes(model: mujoco.MjModel, faces_per_body: int) -> dict[int, t
     return out
 
 
-class _Robot:
-    """One drawn G1: a mesh handle per body, placed by forward kinematics of a qpos."""
+class _Robots:
+    """The robot and its translucent reference: one batched handle per body with two instances, placed by
+    forward kinematics (one message per body and frame for both, not one per robot)."""
 
-    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, meshes: dict[int, trimesh.Trimesh],
-                 name: str, color, opacity: float | None):
+    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, meshes: dict[int, trimesh.Trimesh]):
         self.model, self.data = model, mujoco.MjData(model)
         self.bodies = sorted(meshes)
-        self.handles = [server.scene.add_mesh_simple(f"/{name}/{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b)}",
-                                                     meshes[b].vertices.astype(np.float32),
-                                                     meshes[b].faces.astype(np.uint32), color=color, opacity=opacity,
-                                                     cast_shadow=opacity is None, receive_shadow=opacity is None)
-                        for b in self.bodies]
+        colors = np.array([ROBOT_COLOR, GHOST_COLOR], dtype=np.uint8)
+        self.handles = [
+            server.scene.add_batched_meshes_simple(
+                f"/g1/{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b)}", meshes[b].vertices.astype(np.float32),
+                meshes[b].faces.astype(np.uint32), batched_wxyzs=np.tile([1.0, 0, 0, 0], (2, 1)),
+                batched_positions=np.zeros((2, 3)), batched_colors=colors, batched_opacities=np.array([1.0, 0.3]),
+                lod="off", cast_shadow=True, receive_shadow=True)
+            for b in self.bodies]
 
-    def pose(self, qpos: np.ndarray) -> None:
-        if not np.all(np.isfinite(qpos)):
-            return
+    def _fk(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, self.data)
-        for handle, b in zip(self.handles, self.bodies):
-            handle.position = self.data.xpos[b]
-            handle.wxyz = self.data.xquat[b]
+        return self.data.xpos[self.bodies].copy(), self.data.xquat[self.bodies].copy()
+
+    def pose(self, robot_qpos: np.ndarray, ref_qpos: np.ndarray) -> None:
+        if not (np.all(np.isfinite(robot_qpos)) and np.all(np.isfinite(ref_qpos))):
+            return
+        (p0, q0), (p1, q1) = self._fk(robot_qpos), self._fk(ref_qpos)
+        for k, handle in enumerate(self.handles):
+            handle.batched_positions = np.stack((p0[k], p1[k]))
+            handle.batched_wxyzs = np.stack((q0[k], q1[k]))
 
 
 class StudioView:
@@ -118,8 +125,7 @@ class StudioView:
         meshes = body_meshes(model, faces_per_body)
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=0.5, plane="xy")
-        self.robot = _Robot(server, model, meshes, "robot", ROBOT_COLOR, None)
-        self.ghost = _Robot(server, model, meshes, "reference", GHOST_COLOR, 0.3)
+        self.robots = _Robots(server, model, meshes)
         self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.3, disable_rotations=True,
                                                               depth_test=False, visible=False) for n in VR_TARGETS}
         for name, gizmo in self.gizmos.items():
@@ -301,9 +307,13 @@ class StudioView:
         self.look_at_robot(client)
 
     def look_at_robot(self, client) -> None:
-        root = self.session.render_state()["robot_qpos"][:3]
-        client.camera.position = tuple(root + np.array([2.0, -2.0, 0.6]))
-        client.camera.look_at = (float(root[0]), float(root[1]), 0.7)
+        """Camera in front of the robot and to its left, looking at its waist."""
+        qpos = self.session.render_state()["robot_qpos"]
+        w, x, y, z = qpos[3:7]
+        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        offset = np.array([1.9 * np.cos(yaw) - 1.3 * np.sin(yaw), 1.9 * np.sin(yaw) + 1.3 * np.cos(yaw), 0.5])
+        client.camera.position = tuple(qpos[:3] + offset)
+        client.camera.look_at = (float(qpos[0]), float(qpos[1]), 0.75)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="viser-view", daemon=True)
@@ -339,8 +349,7 @@ class StudioView:
             return  # nothing moved (paused): send nothing
         self._pushed["poses"] = key
         with self.server.atomic():
-            self.robot.pose(state["robot_qpos"])
-            self.ghost.pose(state["ref_qpos"])
+            self.robots.pose(state["robot_qpos"], state["ref_qpos"])
             for k, name in enumerate(VR_TARGETS):
                 if time.time() - self._dragged_at.get(name, 0.0) > 0.5:
                     target = state["vr_targets"][k]

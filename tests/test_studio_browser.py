@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHRO
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory, assets):
-    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", "--paused", "--mesh-faces", "400",
+    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", "--paused", "--mesh-faces", "800",
                        viewer=True,
                        checkpoints=tmp_path_factory.mktemp("empty")) as proc:
         yield proc
@@ -106,7 +106,7 @@ def test_studio_in_a_browser(studio, browser, tmp_path):
         page.mouse.up()
         wait_for(lambda: api.get("/api/session").json()["vr"]["targets"]["head"][2] > z_before + 0.05, 20,
                  what="head target raised by the drag")
-        api.post("/api/session/step", json={"steps": 12})  # the robot a little behind its translucent reference
+        api.post("/api/session/step", json={"steps": 15})  # the robot a little behind its translucent reference
         for close in page.locator(".mantine-Notification-closeButton").all():
             close.click()
         page.wait_for_timeout(1500)

@@ -1,0 +1,134 @@
+"""Does the studio hold real time? Tick time of the 50 Hz loop and change-to-action latency, measured on a
+real ``bfm-studio`` process with a browser connected to its 3D view, while mask and goal changes arrive
+through the REST API.
+
+    .venv/bin/python benchmarks/studio_loop.py [--seconds 30] [--no-browser] [--model untrained-bfm|none|auto]
+
+- tick time: compute of one control step (policy or BFM with blend and λ, physics, checks, metrics),
+  from the session's own timer; goal p99 < 20 ms.
+- change to action: from a command changing the session (mask, VR target, velocity) to the first action
+  computed with it, in ms and in ticks (goal: the next tick, i.e. 1).
+- request time: the HTTP round trip of those commands, seen by this client.
+``--model untrained-bfm`` (the default) writes a freshly initialised BFM so that the measured path is the
+BFM's (three prior passes with blend and λ on), whatever checkpoint the repository has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from studio.testing import StudioProcess  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+def untrained_bfm(folder: Path) -> Path:
+    from bfm.cvae import BFMCVAE
+    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.robot import G1
+    from bfm.sim import observations as obs
+
+    cfg = BFMTrainConfig()
+    nb, nj = len(G1.tracked_bodies), G1.num_joints
+    privileged = obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj)
+    model = BFMCVAE(cfg.env.history_length * obs.real_proprio_frame_dim(nj), privileged, nj, cfg.cvae)
+    return BFMPolicy(model, cfg).save(folder / "bfm" / "untrained.pt")
+
+
+def open_browser(url: str):
+    from playwright.sync_api import sync_playwright
+
+    p = sync_playwright().start()
+    browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(url)
+    page.get_by_text("Model:").first.wait_for(timeout=90_000)
+    return p, browser
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--no-browser", action="store_true")
+    parser.add_argument("--model", choices=("untrained-bfm", "none", "auto"), default="untrained-bfm")
+    parser.add_argument("--mesh-faces", type=int, default=1500, help="triangles per body in the 3D view")
+    parser.add_argument("--changes-per-s", type=float, default=4.0)
+    parser.add_argument("--output", type=Path, default=Path("runs/benchmarks/studio_loop.json"))
+    args = parser.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="studio-bench-"))
+    extra, checkpoints = ["--mesh-faces", str(args.mesh_faces)], None
+    if args.model == "untrained-bfm":
+        checkpoints = work / "checkpoints"
+        untrained_bfm(checkpoints)
+    elif args.model == "none":
+        extra += ["--checkpoint", "none"]
+    browser_on = not args.no_browser and Path(CHROMIUM).exists()
+    pw = browser = None
+    with StudioProcess(work / "state", *extra, viewer=True, checkpoints=checkpoints, clips=None) as studio, \
+            studio.client() as api:
+        if browser_on:
+            pw, browser = open_browser(studio.urls["viewer"])
+        api.put("/api/blend", json={"enabled": args.model != "none", "alpha": 0.5})
+        api.put("/api/guidance", json={"lam": 0.5})
+        time.sleep(2.0)
+        api.post("/api/session/stats/clear")
+        rng = random.Random(0)
+        names = [e["name"] for e in api.get("/api/interface").json()["elements"]]
+        request_ms, start = [], time.time()
+        while time.time() - start < args.seconds:
+            kind = rng.choice(("mask", "vr", "velocity"))
+            t0 = time.perf_counter()
+            if kind == "mask":
+                api.patch("/api/control/mask", json={"changes": {rng.choice(names): rng.random() < 0.5}})
+            elif kind == "vr":
+                api.put("/api/goals/vr", json={"enabled": True, "head": [rng.uniform(-1, 1), rng.uniform(-1, 1), 1.1]})
+            else:
+                api.put("/api/goals/velocity", json={"enabled": True, "vx": rng.uniform(-1, 1)})
+            request_ms.append((time.perf_counter() - t0) * 1000.0)
+            time.sleep(rng.expovariate(args.changes_per_s))
+        stats = api.get("/api/session/stats").json()
+        model = api.get("/api/session").json()["policy"]["label"]
+        if browser is not None:
+            browser.close()
+            pw.stop()
+    shutil.rmtree(work, ignore_errors=True)
+
+    result = {"seconds": args.seconds, "browser": browser_on, "model": model, "changes": len(request_ms),
+              "tick_ms": stats["tick_ms"], "tick_cpu_ms": stats["tick_cpu_ms"], "period_ms": stats["period_ms"], "overruns": stats["overruns"],
+              "change_to_action_ms": stats["change_to_action_ms"],
+              "change_to_action_ticks": stats["change_to_action_ticks"],
+              "request_ms": {"p50": round(float(np.percentile(request_ms, 50)), 2),
+                             "p99": round(float(np.percentile(request_ms, 99)), 2)}}
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2))
+    t, c = result["tick_ms"], result["change_to_action_ms"]
+    print(f"studio loop, {args.seconds:.0f} s, model {model}, browser {'on' if browser_on else 'off'}")
+    print(f"  tick time         p50 {t['p50']:.2f} ms   p99 {t['p99']:.2f} ms   max {t['max']:.2f} ms   "
+          f"({t['n']} ticks; goal p99 < 20 ms: {'met' if t['p99'] < 20 else 'NOT met'})")
+    print(f"  tick CPU time     p50 {result['tick_cpu_ms']['p50']:.2f} ms   p99 {result['tick_cpu_ms']['p99']:.2f} ms "
+          "(the loop thread's own CPU; the rest of the tick time is waiting for a core or the GIL)")
+    print(f"  tick period       p50 {result['period_ms']['p50']:.2f} ms   p99 {result['period_ms']['p99']:.2f} ms   "
+          f"overruns {result['overruns']}")
+    print(f"  change -> action  p50 {c['p50']:.2f} ms   p99 {c['p99']:.2f} ms   ({c['n']} changes); "
+          f"ticks: max {result['change_to_action_ticks']['max']} (goal: the next tick, 1)")
+    print(f"  API request       p50 {result['request_ms']['p50']:.2f} ms   p99 {result['request_ms']['p99']:.2f} ms")
+    print(f"  written to {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
