@@ -345,7 +345,7 @@ class Session:
                 self.paused = True
                 self._event("clip_end", f"'{self.clip_name}' ended; paused")
         else:
-            self.metrics.append({"t": round(self.time, 3), **control.live_metrics(env, result, decision.goal,
+            self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **control.live_metrics(env, result, decision.goal,
                                                                                     self.controls)})
         self.tick_ms.append((time.perf_counter() - start) * 1000.0)
         self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)

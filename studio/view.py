@@ -178,6 +178,7 @@ class StudioView:
             reset.on_click(lambda e: self._call(s.reset))
             look = gui.add_button("Look at the robot")
             look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
+            self.follow = gui.add_checkbox("Camera follows the robot", True)
             self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
             self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
             with gui.add_folder("Model", expand_by_default=False):
@@ -259,7 +260,7 @@ class StudioView:
             empty = np.zeros(1)
             self.plot = gui.add_uplot(
                 (empty, empty, empty),
-                ({"label": "t (s)"}, {"label": "keypoint error (mm)", "stroke": "#e4572e", "scale": "mm"},
+                ({"label": "session time (s)"}, {"label": "keypoint error (mm)", "stroke": "#e4572e", "scale": "mm"},
                  {"label": "velocity error (m/s)", "stroke": "#2e86ab", "scale": "mps"}),
                 scales={"x": {"time": False}, "mm": {"auto": True}, "mps": {"auto": True}},
                 axes=({}, {"scale": "mm"}, {"scale": "mps", "side": 1}), aspect=1.6)
@@ -356,7 +357,25 @@ class StudioView:
                     if np.linalg.norm(self.gizmos[name].position - target) > 1e-3:
                         self.gizmos[name].position = target
 
+    def _follow_robot(self) -> None:
+        """Carry every camera along with the robot's horizontal motion (a reset onto the clip jumps)."""
+        root = self.session.render_state()["robot_qpos"][:3].copy()
+        last = self._pushed.get("camera_root")
+        self._pushed["camera_root"] = root
+        if last is None or not self.follow.value:
+            return
+        delta = np.array([root[0] - last[0], root[1] - last[1], 0.0])
+        if np.linalg.norm(delta) > 0.5:  # a teleport onto the clip: look at the robot again
+            for client in self.server.get_clients().values():
+                self.look_at_robot(client)
+            return
+        for client in self.server.get_clients().values():
+            with client.atomic():
+                client.camera.position = tuple(np.asarray(client.camera.position) + delta)
+                client.camera.look_at = tuple(np.asarray(client.camera.look_at) + delta)
+
     def _refresh_gui(self) -> None:
+        self._follow_robot()
         snap = self.session.snapshot()
         policy = snap["policy"]["label"]
         warn = f"**⚠ {snap['notice']}**: the robot holds PD targets at the reference's joints.  \n" if snap["notice"] else ""
@@ -393,7 +412,7 @@ class StudioView:
         with self.session.lock:
             history = list(self.session.metrics)[-250:]
         if len(history) > 1:
-            self.plot.data = (np.array([m["t"] for m in history]),
+            self.plot.data = (np.array([m["session_t"] for m in history]),
                               np.array([m["keypoint_error_mm"] for m in history]),
                               np.array([m["velocity_error_mps"] for m in history]))
         ids = ("(none)",) + tuple(e.id for e in self._checkpoints())
