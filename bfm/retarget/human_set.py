@@ -13,7 +13,7 @@ from pathlib import Path
 from bfm.retarget.pipeline import RetargetConfig, retarget_bvh
 
 # Bump when the retargeter's output changes, so cached clips are remade.
-RETARGET_VERSION = 1
+RETARGET_VERSION = 2
 
 
 def _report_path(clip_path: Path) -> Path:

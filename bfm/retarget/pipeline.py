@@ -25,6 +25,7 @@ from bfm.retarget.skeletons import SkeletonMap, resolve_skeleton
 from bfm.robot import G1
 
 _FLAT_FOOT_PERCENTILE = 5  # a foot joint's height this low in the clip is taken as the foot flat on the floor
+_LIFT_WINDOW = 3  # frames each side over which the floor-clearing lift is smoothed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,18 +91,27 @@ def retarget_human(human: HumanMotion, skeleton: SkeletonMap, config: RetargetCo
         if bar is not None:
             bar.close()
 
-    # Clear the floor exactly: lift any frame whose deepest capsule point is below z = 0 (the floor term
-    # leaves at most a fraction of a millimetre; the lift is reported).
+    # Clear the floor exactly: lift the root wherever a foot capsule is below z = 0 (the floor term leaves
+    # millimetres; the lift is reported), by a smooth envelope of the needed lift so that it adds no jerk.
     _, height = sole_heights(fk, fit.root_pos, fit.root_rot, fit.joint_pos)
-    lift = np.maximum(-height.min(axis=(1, 2)), 0.0)
+    needed = np.maximum(-height.min(axis=(1, 2)), 0.0)
+    lift = smooth_envelope(np.where(needed > 0, needed + 1e-6, 0.0), _LIFT_WINDOW)  # +1 um survives float32
     root_pos = fit.root_pos.copy()
-    root_pos[:, 2] += lift + np.where(lift > 0, 1e-6, 0.0)  # a micrometre more survives float32 storage
+    root_pos[:, 2] += lift
     quat = Rotation.from_matrix(fit.root_rot).as_quat(scalar_first=True)
     clip = MotionClip(name=config.name or human.name, fps=human.fps, root_pos=root_pos, root_quat=quat,
                       joint_pos=fit.joint_pos,
                       source=f"retargeted to the G1 by bfm.retarget from {human.source} (map '{skeleton.name}')")
     report = measure(clip, problem, skeleton, shape, fk, stage1, fit, lift)
     return clip, report
+
+
+def smooth_envelope(x: np.ndarray, half: int) -> np.ndarray:
+    """A smooth curve never below x: the moving average of x's moving maximum over the same window
+    (each average includes the maximum over a window that contains the frame itself)."""
+    size = 2 * half + 1
+    peak = scipy.ndimage.maximum_filter1d(x, size=size, mode="nearest")
+    return scipy.ndimage.uniform_filter1d(peak, size=size, mode="nearest")
 
 
 def build_problem(human: HumanMotion, skeleton: SkeletonMap, shape: ShapeFit, config: RetargetConfig) -> MotionProblem:

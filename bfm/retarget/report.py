@@ -15,7 +15,7 @@ from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_
 from bfm.retarget.skeletons import SkeletonMap
 from bfm.robot import BODY_NAMES, G1
 
-LOW_FOOT = 0.01  # m: a G1 sole point this close to the floor counts as touching it
+LOW_FOOT = 0.001  # m: a G1 sole point this close to the floor counts as touching it
 
 
 @dataclasses.dataclass
@@ -41,7 +41,7 @@ class RetargetReport:
     lift_max_m: float  # the largest per-frame root lift applied after the fit to clear the floor
     contact_fraction: float  # share of foot-frames planted in the capture
     foot_skating_mps: float  # mean horizontal speed of the planted sole's lowest point (capture's contacts)
-    foot_skating_low_mps: float  # the same over frames where the G1 sole touches the floor (< 1 cm)
+    foot_skating_low_mps: float  # the same over frames where the G1's own sole is on the floor (< 1 mm)
     jerk_joint: float  # mean |d3q/dt3| over frames and the 23 joints, rad/s^3
     jerk_link: float  # mean |d3x/dt3| of the matched points, m/s^3
     target_jerk_link: float  # the same for the scaled human's matched joints (the input), m/s^3
@@ -66,9 +66,9 @@ class RetargetReport:
             "    per link (cm): " + ", ".join(f"{k} {v * 100:.1f}" for k, v in self.link_error_m.items()),
             f"  joint-limit violations: {self.joint_limit_violations}",
             f"  foot penetration: max {self.foot_penetration_max_m * 1000:.2f} mm, mean "
-            f"{self.foot_penetration_mean_m * 1000:.3f} mm (largest root lift {self.lift_max_m * 1000:.2f} mm)",
+            f"{self.foot_penetration_mean_m * 1000:.3f} mm (after a root lift of at most {self.lift_max_m * 1000:.2f} mm)",
             f"  foot skating while planted: {self.foot_skating_mps:.3f} m/s (capture's contacts, "
-            f"{self.contact_fraction * 100:.0f}% of foot-frames), {self.foot_skating_low_mps:.3f} m/s (sole on floor)",
+            f"{self.contact_fraction * 100:.0f}% of foot-frames), {self.foot_skating_low_mps:.3f} m/s (G1 sole within 1 mm)",
             f"  jerk: joints {self.jerk_joint:.0f} rad/s^3, links {self.jerk_link:.1f} m/s^3 "
             f"(human input {self.target_jerk_link:.1f} m/s^3)",
         ]
