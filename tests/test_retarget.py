@@ -17,7 +17,6 @@ from bfm.retarget import BvhError, LinkMatch, RetargetConfig, SkeletonMap, retar
 from bfm.retarget.bvh import Bvh, BvhJoint, format_bvh
 from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_on_bodies
 from bfm.retarget.motion import MotionObjective, MotionWeights
-from bfm.retarget.pipeline import build_problem
 from bfm.retarget.shape import fit_shape
 from bfm.robot import BODY_NAMES, G1, JOINT_NAMES_29
 

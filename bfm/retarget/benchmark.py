@@ -75,7 +75,7 @@ def _pinocchio_point_jacobians(pk, objective, x: np.ndarray, root_rot: np.ndarra
     """Stage 2's (T, P, 3, 29) Jacobians from Pinocchio: frame Jacobians (LOCAL_WORLD_ALIGNED) of the
     points' bodies, moved to each point and to stage 2's variables (world root position, rotation
     vector through the right Jacobian, controlled joints)."""
-    from bfm.retarget.motion import _skew, right_jacobian
+    from bfm.retarget.kinematics import right_jacobian, skew
     from bfm.robot import G1
 
     model, data = pk.model, pk.data
@@ -99,7 +99,7 @@ def _pinocchio_point_jacobians(pk, objective, x: np.ndarray, root_rot: np.ndarra
     slot = np.array(objective.point_slot)
     body_jac, offsets = jac[:, slot], objective.point_offset.numpy()
     lever = np.einsum("tpij,pj->tpi", rot[:, slot], offsets)
-    linear = body_jac[:, :, :3] - np.einsum("tpij,tpjk->tpik", _skew(torch.as_tensor(lever)).numpy(), body_jac[:, :, 3:])
+    linear = body_jac[:, :, :3] - np.einsum("tpij,tpjk->tpik", skew(torch.as_tensor(lever)).numpy(), body_jac[:, :, 3:])
     out = np.empty(linear.shape[:3] + (29,))
     out[..., :3] = np.einsum("tpij,tkj->tpik", linear[..., :3], root_rot)  # base velocity is in the base frame
     out[..., 3:6] = np.einsum("tpij,tjk->tpik", linear[..., 3:6], right_jacobian(torch.as_tensor(x[:, 3:6])).numpy())

@@ -181,3 +181,20 @@ def rotvec_to_matrix(v: torch.Tensor) -> torch.Tensor:
 def points_on_bodies(pos: torch.Tensor, rot: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """World positions (T, B, K, 3) of points (B, K, 3) fixed in bodies with poses (T, B, 3) and (T, B, 3, 3)."""
     return pos[:, :, None] + torch.einsum("tbij,bkj->tbki", rot, points)
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), -1).reshape(v.shape[:-1] + (3, 3))
+
+
+def right_jacobian(v: torch.Tensor) -> torch.Tensor:
+    """J_r(v) of SO(3): exp(v + dv) = exp(v) exp(J_r(v) dv) to first order."""
+    theta2 = (v * v).sum(-1)[..., None, None]
+    small = theta2 < 1e-8
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    a = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta**2)
+    b = torch.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - torch.sin(theta)) / theta**3)
+    k = skew(v)
+    return torch.eye(3, dtype=v.dtype) - a * k + b * (k @ k)

@@ -34,7 +34,7 @@ import torch
 from scipy.spatial import ConvexHull
 from threadpoolctl import threadpool_limits
 
-from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, rotvec_to_matrix
+from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, right_jacobian, rotvec_to_matrix, skew
 from bfm.retarget.skeletons import SkeletonMap
 from bfm.robot import BODY_NAMES, G1, JOINT_NAMES_29
 
@@ -84,23 +84,6 @@ class MotionFit:
     loss: float
     terms: dict[str, float]
     history: list[float]
-
-
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    x, y, z = v.unbind(-1)
-    zero = torch.zeros_like(x)
-    return torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), -1).reshape(v.shape[:-1] + (3, 3))
-
-
-def right_jacobian(v: torch.Tensor) -> torch.Tensor:
-    """J_r(v) of SO(3): exp(v + dv) = exp(v) exp(J_r(v) dv) to first order."""
-    theta2 = (v * v).sum(-1)[..., None, None]
-    small = theta2 < 1e-8
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
-    a = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta**2)
-    b = torch.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - torch.sin(theta)) / theta**3)
-    k = _skew(v)
-    return torch.eye(3, dtype=v.dtype) - a * k + b * (k @ k)
 
 
 def sole_hull(points: np.ndarray) -> np.ndarray:
@@ -183,11 +166,11 @@ class MotionObjective:
             return points, None
         chunk, count = points.shape[:2]
         rel = points - x[:, None, :3]
-        j_rot = -_skew(rel) @ (rot @ right_jacobian(x[:, 3:6]))[:, None]
+        j_rot = -skew(rel) @ (rot @ right_jacobian(x[:, 3:6]))[:, None]
         # d p / d q_j = a_j x (p - o_j) = -[p]x a_j - a_j x o_j, as one batched matmul for all points.
         axis = out["joint_axis"][:, self.controlled]  # (C, 23, 3)
         moment = torch.cross(axis, out["joint_origin"][:, self.controlled], dim=-1)
-        j_q = -_skew(points) @ axis.transpose(1, 2)[:, None] - moment.transpose(1, 2)[:, None]
+        j_q = -skew(points) @ axis.transpose(1, 2)[:, None] - moment.transpose(1, 2)[:, None]
         j_q = j_q * self.point_joint_mask[None, :, None, :]
         eye = torch.eye(3, dtype=x.dtype).expand(chunk, count, 3, 3)
         return points, torch.cat((eye, j_rot, j_q), dim=-1)

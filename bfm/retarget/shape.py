@@ -22,7 +22,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bfm.retarget.human import HumanMotion
-from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_on_bodies
+from bfm.retarget.kinematics import TorchG1Kinematics, foot_sole_points, points_on_bodies, right_jacobian, skew
 from bfm.retarget.skeletons import SkeletonMap
 from bfm.robot import BODY_NAMES, JOINT_NAMES_29
 
@@ -76,24 +76,6 @@ def robot_rest(fk: TorchG1Kinematics, skeleton: SkeletonMap) -> tuple[np.ndarray
     root = np.array([0.0, 0.0, radius - lowest])
     matched = match_points(fk, skeleton, torch.as_tensor(root)[None], eye, joints)[0].numpy()
     return root, matched
-
-
-def _right_jacobian(v: np.ndarray) -> np.ndarray:
-    """J_r of SO(3) for rotation vectors (J, 3): exp(v + dv) = exp(v) exp(J_r dv) to first order."""
-    theta2 = (v * v).sum(-1)[:, None, None]
-    small = theta2 < 1e-8
-    theta = np.sqrt(np.where(small, 1.0, theta2))
-    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / theta**2)
-    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - np.sin(theta)) / theta**3)
-    k = _skew(v)
-    return np.eye(3) - a * k + b * (k @ k)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return out
 
 
 class _HumanRestModel:
@@ -150,15 +132,16 @@ class _HumanRestModel:
         pos, world, offsets = self.forward(flat)
         count, groups = len(self.parents), len(self.groups)
         jac = np.zeros((len(joints), 3, len(flat)))
-        frame_jr = world @ _right_jacobian(rotvec)  # (J, 3, 3)
+        frame_jr = world @ right_jacobian(torch.as_tensor(rotvec)).numpy()  # (J, 3, 3)
         bone = np.zeros((count, 3))  # each bone's world vector
         for j, p in enumerate(self.parents):
             if p >= 0:
                 bone[j] = world[p] @ offsets[j]
+        cross = skew(torch.as_tensor(pos[:, None] - pos[None])).numpy()  # [p_k - p_j]x, (J, J, 3, 3)
         for row, k in enumerate(joints):
             jac[row, :, 3 * count: 3 * count + 3] = np.eye(3)
             for j in np.flatnonzero(self.ancestors[k]):
-                jac[row, :, 3 * j: 3 * j + 3] = -_skew(pos[k] - pos[j]) @ frame_jr[j]
+                jac[row, :, 3 * j: 3 * j + 3] = -cross[k, j] @ frame_jr[j]
             for i in np.append(np.flatnonzero(self.ancestors[k]), k):
                 if self.parents[i] < 0:
                     continue
