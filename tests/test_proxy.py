@@ -112,3 +112,14 @@ def test_evaluation_reports_every_clip(tiny_lib):
     for c in result.clips:
         assert c.metrics["mpkpe"] > 0 and c.steps > 0
     assert "overall" in result.table()
+
+
+def test_a_new_run_can_start_from_a_policy_file(tiny_lib, tmp_path):
+    trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
+    trainer.train(1, progress=False)
+    path = trainer.policy().save(tmp_path / "proxy.pt")
+    fresh = ProxyTrainer(TINY, tmp_path / "b", library=MotionLibrary(tiny_lib.clips))
+    fresh.init_actor_from(path)
+    obs = trainer.env.privileged_observation()
+    torch.testing.assert_close(fresh.policy().act(obs), trainer.policy().act(obs))
+    fresh.train(1, progress=False)

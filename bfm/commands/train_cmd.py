@@ -15,7 +15,8 @@ from bfm.residual import ResidualTrainConfig
 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
-                iterations: int = 1000, resume: bool = False, progress: bool = True) -> int:
+                iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
+                progress: bool = True) -> int:
     """Train the proxy agent with PPO (resumable; TensorBoard logs under LOG_DIR/tb).
 
     Args:
@@ -23,9 +24,16 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl, filtered_clips.json.
         iterations: PPO iterations to run in this call (each num_envs x num_steps_per_env samples).
         resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there).
+        init_from: Start a new run from a proxy policy file's actor (e.g. checkpoints/proxy/proxy.pt).
         progress: Show a progress bar.
     """
     from bfm.proxy.trainer import ProxyTrainer
+
+    if init_from is not None:
+        from bfm.proxy.policy import ProxyPolicy
+
+        saved = ProxyPolicy.load(init_from).config
+        config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env)
 
     if resume:
         latest = log_dir / "checkpoints" / "latest.pt"
@@ -40,6 +48,9 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
     if resume:
         trainer.resume_latest()
         print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
+    elif init_from is not None:
+        trainer.init_actor_from(init_from)
+        print(f"actor initialised from {init_from}")
     (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     trainer.train(iterations, progress=progress)
     print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")

@@ -113,6 +113,18 @@ class ProxyTrainer:
         self.env.generator.set_state(state["env_rng"])
         self.env.randomizer.rng.bit_generator.state = state["randomizer_rng"]
 
+    def init_actor_from(self, path: str | Path) -> None:
+        """Warm-start the actor (weights and observation normaliser) from a policy file; the critic and
+        optimiser start fresh. For continuing training when only the small committed policy survived."""
+        policy = ProxyPolicy.load(path)
+        if policy.obs_dim != self.obs_dim or policy.config.ppo.actor_hidden_dims != self.config.ppo.actor_hidden_dims:
+            raise ValueError(f"{path}: its actor shape differs from this run's")
+        self.alg.get_policy().load_state_dict(policy.actor.state_dict())
+        critic_norm = getattr(self.alg.critic, "obs_normalizer", None)
+        if critic_norm is not None and hasattr(critic_norm, "_mean"):
+            critic_norm.load_state_dict(policy.actor.obs_normalizer.state_dict())
+        self.config_init_from = str(path)
+
     def resume_latest(self) -> bool:
         latest = self.checkpoint_dir / "latest.pt"
         if latest.exists():
@@ -162,7 +174,7 @@ class ProxyTrainer:
 
     def train(self, iterations: int, progress: bool = True) -> None:
         cfg = self.config
-        if self.iteration == 0 and cfg.normalizer_warmup_steps > 0:
+        if self.iteration == 0 and cfg.normalizer_warmup_steps > 0 and not getattr(self, "config_init_from", None):
             self.warm_normalizers()
         obs = self.vec.get_observations()
         target = min(self.iteration + iterations, cfg.max_iterations)
