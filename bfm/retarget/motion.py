@@ -57,7 +57,7 @@ class MotionWeights:
     # Per m^2 of a capsule point's depth below the floor. Not stiffer: points resting on the floor leave
     # the Gauss-Newton model's active set, and a stiff penalty then stalls LM (measured on a G1-shaped
     # capture: stuck at 1.9x the true cost with 1e3, converged with 10). The lift after the fit makes the
-    # floor exact; it moved the root by 1.4 mm at most on 600 frames of LAFAN1 walking.
+    # floor exact; on the two fetched LAFAN1-skeleton captures it moved the root by 3.1 and 7.5 mm at most.
     floor: float = 10.0
     contact_height: float = 10.0  # per m^2 of a planted sole's lowest point above the floor
     skate: float = 0.02  # per (m/s)^2 of a planted sole point's horizontal speed
@@ -148,17 +148,18 @@ class MotionObjective:
         x = np.concatenate([self.p.init_root_pos, np.zeros((self.frames, 3)), joints], axis=1)
         return np.clip(x, self.lower, self.upper)
 
-    def unpack(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Root position (T, 3), root rotation (T, 3, 3) and the 29 joints (T, 29), wrists 0."""
-        rot = self.init_rot[: x.shape[0]] @ rotvec_to_matrix(x[:, 3:6])
+    def unpack(self, x: torch.Tensor, rot0: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Root position (C, 3), root rotation (C, 3, 3) and the 29 joints (C, 29, wrists 0) of frames x;
+        rot0 is their start rotation (default: the first C frames')."""
+        rot0 = self.init_rot[: x.shape[0]] if rot0 is None else rot0
         q29 = torch.zeros(x.shape[0], len(JOINT_NAMES_29), dtype=x.dtype).index_copy(1, self.controlled, x[:, 6:])
-        return x[:, :3], rot, q29
+        return x[:, :3], rot0 @ rotvec_to_matrix(x[:, 3:6]), q29
 
     # --- per-frame quantities -----------------------------------------------------------------------
     def _points(self, x: torch.Tensor, rot0: torch.Tensor, jacobian: bool):
         """World points (C, P, 3) and, if asked, their Jacobians (C, P, 3, NV)."""
-        rot = rot0 @ rotvec_to_matrix(x[:, 3:6])
-        q29 = torch.zeros(x.shape[0], len(JOINT_NAMES_29), dtype=x.dtype).index_copy(1, self.controlled, x[:, 6:])
+        _, rot, q29 = self.unpack(x, rot0)
         out = self.fk.forward(x[:, :3], rot, q29, bodies=self.bodies, freeze_wrists=True)
         pos, brot = out["body_pos"][:, self.point_slot], out["body_rot"][:, self.point_slot]
         points = pos + (brot @ self.point_offset[..., None])[..., 0]
@@ -321,9 +322,9 @@ def _fit_motion(problem, skeleton, fk, weights, iterations, progress, tolerance)
         flat_x, flat_g = x.ravel(), grad.ravel()
         # A joint at a bound whose gradient pushes it out stays put this step.
         pinned = ((flat_x <= lower + 1e-12) & (flat_g > 0)) | ((flat_x >= upper - 1e-12) & (flat_g < 0))
-        accepted = None
+        accepted, system = None, _banded(diag, off1, off2)
         for _ in range(4):  # raise the damping only when a backtracking line search finds no decrease
-            ab = _banded(diag, off1, off2)
+            ab = system.copy()
             ab[_BAND] += damping * ab[_BAND] + 1e-9
             ab[_BAND, pinned] = 1e12
             step = scipy.linalg.solveh_banded(ab, -np.where(pinned, 0.0, flat_g), lower=False,
