@@ -278,6 +278,29 @@ def test_unknown_skeleton_is_a_clear_error(fk):
         retarget_bvh(text, RetargetConfig(skeleton="lafan1"), fk)
 
 
+def test_json_mapping_table_and_progress_callback(tmp_path, fk):
+    import dataclasses
+
+    from bfm.retarget.skeletons import LAFAN1
+
+    table = {"name": "lafan1_json", "root": LAFAN1.root, "matches": [dataclasses.asdict(m) for m in LAFAN1.matches],
+             "scale_groups": {g: list(j) for g, j in LAFAN1.scale_groups.items()},
+             "left_foot": list(LAFAN1.left_foot), "right_foot": list(LAFAN1.right_foot)}
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps(table))
+    calls = []
+    text = lafan_like_bvh(frames=20)
+    clip, report = retarget_bvh(text, RetargetConfig(skeleton=str(path)), fk, on_progress=lambda *a: calls.append(a))
+    assert report.skeleton == "lafan1_json" and calls[0] == (1, RetargetConfig().iterations)
+    assert len(calls) == report.iterations
+    reference, _ = retarget_bvh(text, RetargetConfig(), fk)
+    np.testing.assert_allclose(clip.joint_pos, reference.joint_pos, atol=1e-9)
+    del table["root"]
+    path.write_text(json.dumps(table))
+    with pytest.raises(ValueError, match="missing field root"):
+        retarget_bvh(text, RetargetConfig(skeleton=str(path)), fk)
+
+
 def test_too_short_a_slice_is_refused(fk):
     with pytest.raises(ValueError, match="fewer than 2 frames"):
         retarget_bvh(lafan_like_bvh(frames=5), RetargetConfig(start=4), fk)

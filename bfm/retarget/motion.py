@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -297,10 +298,11 @@ def _banded(diag: np.ndarray, off1: np.ndarray, off2: np.ndarray) -> np.ndarray:
 
 
 def fit_motion(problem: MotionProblem, skeleton: SkeletonMap, fk: TorchG1Kinematics,
-               weights: MotionWeights = MotionWeights(), iterations: int = 30, progress=None,
+               weights: MotionWeights = MotionWeights(), iterations: int = 30,
+               progress: Callable[[int, float], None] | None = None,
                tolerance: float = 2e-3) -> MotionFit:
-    """Levenberg-Marquardt on stage 2. ``progress`` (a tqdm bar, or None) advances once per iteration;
-    it stops when an accepted step lowers the cost by less than ``tolerance`` (relative)."""
+    """Levenberg-Marquardt on stage 2. ``progress(iteration, cost)``, if given, is called after each
+    iteration; it stops when an accepted step lowers the cost by less than ``tolerance`` (relative)."""
     # A banded Cholesky gains little from BLAS threads, and on a busy machine they thrash (measured: 1.4 s
     # a solve with OpenBLAS' threads against 0.05 s with one, 600 frames, 2 loaded cores).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -339,8 +341,7 @@ def _fit_motion(problem, skeleton, fk, weights, iterations, progress, tolerance)
                 break
             damping *= 10.0
         if progress is not None:
-            progress.update(1)
-            progress.set_postfix(cost=f"{cost:.4g}")
+            progress(done, cost)
         if accepted is None:
             break
         x, new_cost, alpha = accepted

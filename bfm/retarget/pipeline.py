@@ -8,6 +8,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import scipy.ndimage
@@ -46,12 +47,17 @@ class RetargetConfig:
     progress: bool = False  # a tqdm bar over stage 2's iterations on stderr
 
 
+Progress = Callable[[int, int], None]  # (stage 2 iterations done, at most), e.g. for a job's progress bar
+
+
 def retarget_bvh(source: str | bytes | Path, config: RetargetConfig | None = None,
-                 kinematics: TorchG1Kinematics | None = None) -> tuple[MotionClip, RetargetReport]:
+                 kinematics: TorchG1Kinematics | None = None,
+                 on_progress: Progress | None = None) -> tuple[MotionClip, RetargetReport]:
     """Retarget a BVH capture (a path, or the file's bytes or text) to the G1.
 
     Returns the clip in the project's format and the report. Raises BvhError (a ClipError) naming the
-    problem for a malformed file or an unknown skeleton."""
+    problem for a malformed file or an unknown skeleton. ``on_progress`` is called after each stage-2
+    iteration (stage 2 is nearly all the time)."""
     config = config or RetargetConfig()
     bvh = parse_bvh(source, name=config.name)
     where = f"BVH '{bvh.name}'"
@@ -63,11 +69,12 @@ def retarget_bvh(source: str | bytes | Path, config: RetargetConfig | None = Non
         raise BvhError(f"{where}: frames {config.start}..{stop} leave fewer than 2 frames to retarget")
     bvh = dataclasses.replace(bvh, motion=bvh.motion[config.start:stop])  # convert only what is used
     human = from_bvh(bvh, units=config.units, up=config.up)
-    return retarget_human(human, skeleton, dataclasses.replace(config, start=0, stop=None), kinematics)
+    return retarget_human(human, skeleton, dataclasses.replace(config, start=0, stop=None), kinematics, on_progress)
 
 
 def retarget_human(human: HumanMotion, skeleton: SkeletonMap, config: RetargetConfig,
-                   kinematics: TorchG1Kinematics | None = None) -> tuple[MotionClip, RetargetReport]:
+                   kinematics: TorchG1Kinematics | None = None,
+                   on_progress: Progress | None = None) -> tuple[MotionClip, RetargetReport]:
     """Both stages on a human motion (from a BVH, or any other source that builds a HumanMotion)."""
     stop = human.num_frames if config.stop is None else min(config.stop, human.num_frames)
     if stop - config.start < 2:
@@ -85,8 +92,16 @@ def retarget_human(human: HumanMotion, skeleton: SkeletonMap, config: RetargetCo
 
         bar = tqdm(total=config.iterations, desc=f"retarget {human.name}: stage 2", unit="it", file=sys.stderr,
                    leave=False)
+
+    def progress(done: int, cost: float) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(cost=f"{cost:.4g}")
+        if on_progress is not None:
+            on_progress(done, config.iterations)
+
     try:
-        fit = fit_motion(problem, skeleton, fk, config.weights, config.iterations, progress=bar)
+        fit = fit_motion(problem, skeleton, fk, config.weights, config.iterations, progress=progress)
     finally:
         if bar is not None:
             bar.close()
