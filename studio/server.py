@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--paused", action="store_true", help="start with the loop paused")
     p.add_argument("--mesh-faces", type=int, default=1500,
                    help="triangles per G1 body in the 3D view (fewer draw faster in software WebGL)")
+    p.add_argument("--lite-render", action="store_true",
+                   help="no environment lighting and no shadows: for browsers without a GPU")
     return p.parse_args(argv)
 
 
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         viser_server = viser.ViserServer(host=args.host, port=_free_port(args.host, args.viser_port) if args.viser_port
                                          else _free_port(args.host, 0), verbose=False)
         urls["viewer"] = f"http://{host_for_urls}:{viser_server.get_port()}"
-        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces)
+        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces, args.lite_render)
 
     app = create_app(session, jobs, args.checkpoints.resolve(), upload_dir,
                      [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls)

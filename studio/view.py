@@ -113,7 +113,7 @@ class _Robots:
 
 class StudioView:
     def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None,
-                 faces_per_body: int = FACES_PER_BODY):
+                 faces_per_body: int = FACES_PER_BODY, lite: bool = False):
         self.server, self.session, self.jobs = server, session, jobs
         self.checkpoint_root = checkpoint_root
         self._stop = threading.Event()
@@ -124,6 +124,11 @@ class StudioView:
         model = build_model(PhysicsConfig(), keep_visual_geoms=True)
         meshes = body_meshes(model, faces_per_body)
         server.scene.set_up_direction("+z")
+        if lite:  # software WebGL: no image-based lighting, no shadow maps
+            server.scene.configure_environment_map(hdri=None)
+            server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            server.scene.add_light_hemisphere("/sky", sky_color=(235, 240, 255), ground_color=(120, 110, 100),
+                                              intensity=1.2, position=(0.0, 0.0, 10.0))
         server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=0.5, plane="xy")
         self.robots = _Robots(server, model, meshes)
         self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.3, disable_rotations=True,

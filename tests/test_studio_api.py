@@ -293,20 +293,17 @@ def test_job_whose_worker_is_killed_fails_with_its_log(api):
 def test_server_restart_keeps_the_store_and_resumes(tmp_path, assets):
     state = tmp_path / "state"
     with StudioProcess(state, "--checkpoint", "none") as first, first.client() as api:
-        quick = ok(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": 5,
-                                                                               "batch": 4}}), 201)
-        assert _finished(api, quick["id"])["status"] == "succeeded"
         job = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+        queued = ok(api.post("/api/jobs", json=LONG_JOB), 201)
+        ok(api.post(f"/api/jobs/{queued['id']}/cancel"))
         wait_for(lambda: (state / "jobs" / job["id"] / "train_state.pt").exists(), 90, what="a checkpoint")
         first.stop()
     with StudioProcess(state, "--checkpoint", "none") as second, second.client() as api:
         jobs = {j["id"]: j for j in ok(api.get("/api/jobs"))}
-        assert jobs[quick["id"]]["status"] == "succeeded" and f"job/{quick['id']}" in [
-            c["id"] for c in ok(api.get("/api/checkpoints"))["checkpoints"]]
+        assert jobs[queued["id"]]["status"] == "cancelled" and jobs[job["id"]]["params"]["steps"] == 100000
         wait_for(lambda: "resumed at step" in api.get(f"/api/jobs/{job['id']}/logs").text, 90, what="resume")
         resumed = ok(api.get(f"/api/jobs/{job['id']}"))
-        assert resumed["attempts"] == 2 and resumed["resume"]
-        log = api.get(f"/api/jobs/{job['id']}/logs").text
-        assert "stopped: interrupted" in log
+        assert resumed["attempts"] == 2 and resumed["resume"] and resumed["status"] == "running"
+        assert "stopped: interrupted" in api.get(f"/api/jobs/{job['id']}/logs").text
         ok(api.post(f"/api/jobs/{job['id']}/cancel"))
         assert _finished(api, job["id"], 30)["status"] == "cancelled"

@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHRO
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory, assets):
-    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", "--paused", "--mesh-faces", "800",
+    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", "--paused", "--mesh-faces", "800", "--lite-render",
                        viewer=True,
                        checkpoints=tmp_path_factory.mktemp("empty")) as proc:
         yield proc
@@ -69,7 +69,7 @@ def test_studio_in_a_browser(studio, browser, tmp_path):
         head = api.get("/api/session").json()["vr"]["targets"]["head"]
         api.put("/api/goals/vr", json={"enabled": True, "head": [head[0], head[1], head[2] + 0.7]})
 
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page = browser.new_page(viewport={"width": 1120, "height": 720})
         page.goto(studio.urls["viewer"])
         page.get_by_text("no checkpoint loaded").first.wait_for(timeout=90_000)
 
@@ -96,7 +96,7 @@ def test_studio_in_a_browser(studio, browser, tmp_path):
         page.wait_for_timeout(2000)  # the view pushes the gizmo poses a few times a second
         shot = tmp_path / "before.png"
         page.screenshot(path=str(shot))
-        x, y = _topmost_gizmo_arrow(shot, panel_x=900)
+        x, y = _topmost_gizmo_arrow(shot, panel_x=760)
         z_before = api.get("/api/session").json()["vr"]["targets"]["head"][2]
         page.mouse.move(x, y)
         page.mouse.down()
@@ -109,6 +109,9 @@ def test_studio_in_a_browser(studio, browser, tmp_path):
         api.post("/api/session/step", json={"steps": 15})  # the robot a little behind its translucent reference
         for close in page.locator(".mantine-Notification-closeButton").all():
             close.click()
+        page.get_by_role("tab", name="Play").click()
+        page.get_by_role("button", name="Look at the robot").click()  # a drag may have turned the camera
+        page.get_by_role("tab", name="Blend").click()
         page.wait_for_timeout(1500)
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SCREENSHOT))
