@@ -280,21 +280,22 @@ class MotionObjective:
         return grad.numpy(), diag.numpy(), off1.numpy(), off2.numpy()
 
 
+_UPPER = np.triu_indices(NV)  # (a, b) with a <= b: the diagonal block's upper triangle
+_ALL = np.indices((NV, NV)).reshape(2, -1)
+
+
 def _banded(diag: np.ndarray, off1: np.ndarray, off2: np.ndarray) -> np.ndarray:
-    """Upper banded storage (for scipy.linalg.solveh_banded) of the block-banded matrix."""
+    """Upper banded storage (for scipy.linalg.solveh_banded): ab[BAND + i - j, j] = H[i, j] for i <= j.
+    Filled as its transpose, (column j = frame t, variable b; band offset), where each frame's entries
+    are one contiguous block; the transpose is Fortran-ordered, as LAPACK takes it, so it is not copied."""
     frames = diag.shape[0]
-    ab = np.zeros((_BAND + 1, frames * NV))
-    a, b = np.meshgrid(np.arange(NV), np.arange(NV), indexing="ij")
-    for d, blocks in ((0, diag), (1, off1)):
-        keep = d * NV + b - a >= 0
-        rows, cols = (_BAND - d * NV + a - b)[keep], (d * NV + b)[keep]
-        base = NV * np.arange(blocks.shape[0])[:, None]
-        ab[rows[None, :], base + cols[None, :]] = blocks[:, a[keep], b[keep]]
-    if off2.shape[0]:
-        idx = np.arange(NV)
-        base = NV * np.arange(off2.shape[0])[:, None]
-        ab[_BAND - 2 * NV, base + 2 * NV + idx[None, :]] = off2
-    return ab
+    buf = np.zeros((frames, NV, _BAND + 1))
+    a, b = _UPPER
+    buf[:, b, _BAND + a - b] = diag[:, a, b]  # H[t, t]
+    a, b = _ALL
+    buf[1:, b, _BAND - NV + a - b] = off1[:, a, b]  # H[t, t + 1], stored in frame t + 1's columns
+    buf[2:, :, _BAND - 2 * NV] = off2  # H[t, t + 2], diagonal
+    return buf.reshape(frames * NV, _BAND + 1).T
 
 
 def fit_motion(problem: MotionProblem, skeleton: SkeletonMap, fk: TorchG1Kinematics,
@@ -326,7 +327,7 @@ def _fit_motion(problem, skeleton, fk, weights, iterations, progress, tolerance)
         pinned = ((flat_x <= lower + 1e-12) & (flat_g > 0)) | ((flat_x >= upper - 1e-12) & (flat_g < 0))
         accepted, system = None, _banded(diag, off1, off2)
         for _ in range(4):  # raise the damping only when a backtracking line search finds no decrease
-            ab = system.copy()
+            ab = system.copy(order="F")
             ab[_BAND] += damping * ab[_BAND] + 1e-9
             ab[_BAND, pinned] = 1e12
             step = scipy.linalg.solveh_banded(ab, -np.where(pinned, 0.0, flat_g), lower=False,
