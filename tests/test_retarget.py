@@ -356,3 +356,35 @@ def test_human_set_is_cached_and_versioned(tmp_path, monkeypatch, fk):
     assert human_set.human_clip_paths(kinematics=fk) == paths and paths[0].stat().st_mtime_ns == stamp  # cached
     monkeypatch.setattr(human_set, "RETARGET_VERSION", human_set.RETARGET_VERSION + 1)
     assert not human_set.is_current(paths[0])
+
+
+def test_banded_storage_matches_the_dense_matrix():
+    from bfm.retarget.motion import _BAND, NV, _banded
+
+    rng = np.random.default_rng(1)
+    frames = 5
+    diag = rng.normal(size=(frames, NV, NV))
+    diag = diag + diag.transpose(0, 2, 1)
+    off1, off2 = rng.normal(size=(frames - 1, NV, NV)), rng.normal(size=(frames - 2, NV))
+    dense = np.zeros((frames * NV, frames * NV))
+    for t in range(frames):
+        dense[t * NV:(t + 1) * NV, t * NV:(t + 1) * NV] = diag[t]
+    for t in range(frames - 1):
+        dense[t * NV:(t + 1) * NV, (t + 1) * NV:(t + 2) * NV] = off1[t]
+    for t in range(frames - 2):
+        dense[t * NV:(t + 1) * NV, (t + 2) * NV:(t + 3) * NV] = np.diag(off2[t])
+    ab = _banded(diag, off1, off2)
+    i, j = np.triu_indices(frames * NV)
+    near = j - i <= _BAND
+    np.testing.assert_array_equal(ab[_BAND + i[near] - j[near], j[near]], dense[i[near], j[near]])
+    assert np.all(dense[i[~near], j[~near]] == 0) and ab.flags["F_CONTIGUOUS"]
+
+
+def test_floor_lift_envelope_is_smooth_and_never_below_the_need():
+    from bfm.retarget.pipeline import smooth_envelope
+
+    need = np.zeros(40)
+    need[[10, 11, 25]] = [0.004, 0.002, 0.007]
+    lift = smooth_envelope(need, 3)
+    assert np.all(lift >= need) and lift.max() == pytest.approx(0.007)
+    assert np.abs(np.diff(lift)).max() < 0.0011  # ramps over the window instead of stepping
