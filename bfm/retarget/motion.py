@@ -43,7 +43,7 @@ from bfm.robot import BODY_NAMES, G1, JOINT_NAMES_29
 LIMIT_MARGIN = 1e-5
 NV = 6 + 23  # variables per frame: root position, root rotation vector, the 23 controlled joints
 _BAND = 3 * NV - 1  # upper bandwidth of the Gauss-Newton matrix (frames t..t+2 coupled)
-_CHUNK = 1024  # frames linearised at once (bounds memory: ~0.3 GB at 1024 frames)
+_CHUNK = 1024  # frames linearised at once: bounds the Jacobians' memory on long clips
 _FLOOR_TOUCH = 0.01  # m: skating counts fully for sole points this close to the floor, fading above
 
 
