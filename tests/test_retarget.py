@@ -295,6 +295,9 @@ def test_json_mapping_table_and_progress_callback(tmp_path, fk):
     assert len(calls) == report.iterations
     reference, _ = retarget_bvh(text, RetargetConfig(), fk)
     np.testing.assert_allclose(clip.joint_pos, reference.joint_pos, atol=1e-9)
+    path.write_text(json.dumps({**table, "root": "Spine"}))
+    with pytest.raises(ValueError, match="the map's root 'Spine' is not the skeleton's root 'Hips'"):
+        retarget_bvh(text, RetargetConfig(skeleton=str(path)), fk)
     del table["root"]
     path.write_text(json.dumps(table))
     with pytest.raises(ValueError, match="missing field root"):

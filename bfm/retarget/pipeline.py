@@ -62,8 +62,6 @@ def retarget_bvh(source: str | bytes | Path, config: RetargetConfig | None = Non
     bvh = parse_bvh(source, name=config.name)
     where = f"BVH '{bvh.name}'"
     skeleton = resolve_skeleton(config.skeleton, bvh.names, where)
-    if bvh.names.index(skeleton.root) != 0:
-        raise BvhError(f"{where}: the map's root '{skeleton.root}' is not the file's ROOT '{bvh.names[0]}'")
     stop = bvh.num_frames if config.stop is None else min(config.stop, bvh.num_frames)
     if stop - config.start < 2:
         raise BvhError(f"{where}: frames {config.start}..{stop} leave fewer than 2 frames to retarget")
@@ -76,6 +74,9 @@ def retarget_human(human: HumanMotion, skeleton: SkeletonMap, config: RetargetCo
                    kinematics: TorchG1Kinematics | None = None,
                    on_progress: Progress | None = None) -> tuple[MotionClip, RetargetReport]:
     """Both stages on a human motion (from a BVH, or any other source that builds a HumanMotion)."""
+    if human.index(skeleton.root) != 0:
+        raise ClipError(f"'{human.name}': the map's root '{skeleton.root}' is not the skeleton's root "
+                        f"'{human.names[0]}'")
     stop = human.num_frames if config.stop is None else min(config.stop, human.num_frames)
     if stop - config.start < 2:
         raise ClipError(f"'{human.name}': frames {config.start}..{stop} leave fewer than 2 frames to retarget")
