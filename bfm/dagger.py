@@ -21,6 +21,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from bfm.checkpoints import save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
 from bfm.evaluation import evaluate, make_eval_env
@@ -283,7 +284,6 @@ class DAggerTrainer:
         return self.log_dir / "checkpoints"
 
     def save(self) -> Path:
-        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         state = {
             "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config),
             "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
@@ -294,15 +294,7 @@ class DAggerTrainer:
             "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
         }
-        path = self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
-        torch.save(state, path.with_suffix(".tmp"))
-        path.with_suffix(".tmp").replace(path)
-        latest = self.checkpoint_dir / "latest.pt"
-        torch.save(state, latest.with_suffix(".tmp"))
-        latest.with_suffix(".tmp").replace(latest)
-        for old in sorted(self.checkpoint_dir.glob("model_*.pt"))[:-3]:
-            old.unlink()
-        return path
+        return save_rotating(state, self.checkpoint_dir, self.iteration)
 
     def load(self, path: str | Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)

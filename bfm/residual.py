@@ -14,7 +14,6 @@ import dataclasses
 from pathlib import Path
 
 import torch
-from rsl_rl.env import VecEnv
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
@@ -24,6 +23,7 @@ from bfm.modes import mode_mask
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig
 from bfm.proxy.trainer import ProxyTrainer
+from bfm.proxy.vecenv import ProxyVecEnv
 from bfm.robot import G1
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.rewards import TerminationCurriculumConfig
@@ -54,28 +54,14 @@ class ResidualTrainConfig:
         return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)
 
 
-class ResidualVecEnv(VecEnv):
+class ResidualVecEnv(ProxyVecEnv):
     """Actor input [s^{p,real}, z]; critic input the privileged state; action delta_a on top of the BFM."""
 
     def __init__(self, env: TrackingEnv, bfm: BFMPolicy):
-        self.env = env
+        super().__init__(env)
         self.bfm = bfm
-        self.num_envs = env.num_envs
-        self.num_actions = G1.num_joints
-        self.device = env.device
-        self.cfg = env.cfg
-        self.max_episode_length = int(round(env.cfg.max_episode_s / env.dt))
         self.mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
-        self.last_result = None
         self._base_action = None
-
-    @property
-    def episode_length_buf(self) -> torch.Tensor:
-        return self.env.episode_steps
-
-    @episode_length_buf.setter
-    def episode_length_buf(self, value: torch.Tensor) -> None:
-        self.env.episode_steps[:] = value
 
     @torch.no_grad()
     def get_observations(self) -> TensorDict:

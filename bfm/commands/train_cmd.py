@@ -9,6 +9,7 @@ from typing import Literal
 
 from tyro.conf import Positional
 
+from bfm.checkpoints import stored_config
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
@@ -36,14 +37,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env)
 
     if resume:
-        latest = log_dir / "checkpoints" / "latest.pt"
-        if not latest.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
-        import torch
-
-        from bfm.configs import from_dict
-
-        config = from_dict(ProxyTrainConfig, torch.load(latest, map_location="cpu", weights_only=False)["config"])
+        config, _ = stored_config(log_dir, ProxyTrainConfig)
     trainer = ProxyTrainer(config, log_dir)
     if resume:
         trainer.resume_latest()
@@ -121,17 +115,10 @@ def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrain
         resume: Continue from LOG_DIR/checkpoints/latest.pt with the config stored there.
         progress: Show a progress bar.
     """
-    import torch
-
-    from bfm.configs import from_dict
     from bfm.dagger import DAggerTrainer
 
     if resume:
-        latest = log_dir / "checkpoints" / "latest.pt"
-        if not latest.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
-        state = torch.load(latest, map_location="cpu", weights_only=False)
-        config = from_dict(BFMTrainConfig, state["config"])
+        config, state = stored_config(log_dir, BFMTrainConfig)
         proxy = Path(state["proxy_checkpoint"])
     trainer = DAggerTrainer(config, proxy, log_dir)
     if resume:
@@ -211,16 +198,10 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
         progress: Show a progress bar.
         output: Also write the BFM-plus-residual policy file here at the end.
     """
-    import torch
-
-    from bfm.configs import from_dict
     from bfm.residual import ResidualTrainer
 
     if resume:
-        latest = log_dir / "checkpoints" / "latest.pt"
-        if not latest.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
-        config = from_dict(ResidualTrainConfig, torch.load(latest, map_location="cpu", weights_only=False)["config"])
+        config, _ = stored_config(log_dir, ResidualTrainConfig)
     trainer = ResidualTrainer(config, log_dir)
     if resume:
         trainer.resume_latest()

@@ -14,6 +14,7 @@ from rsl_rl.storage import RolloutStorage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from bfm.checkpoints import save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
@@ -74,7 +75,6 @@ class ProxyTrainer:
         return self.log_dir / "checkpoints"
 
     def save(self) -> Path:
-        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         state = {
             "kind": self.checkpoint_kind, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
@@ -83,16 +83,7 @@ class ProxyTrainer:
             "torch_rng": torch.get_rng_state(),
             "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
         }
-        path = self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
-        latest = self.checkpoint_dir / "latest.pt"
-        torch.save(state, latest.with_suffix(".tmp"))
-        latest.with_suffix(".tmp").replace(latest)
-        for old in sorted(self.checkpoint_dir.glob("model_*.pt"))[:-3]:
-            old.unlink()  # keep the last three
-        return path
+        return save_rotating(state, self.checkpoint_dir, self.iteration)
 
     def load(self, path: str | Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)

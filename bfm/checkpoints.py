@@ -1,0 +1,30 @@
+"""Training checkpoints written atomically, with the last few kept and ``latest.pt`` beside them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+
+def save_rotating(state: dict, directory: Path, iteration: int, keep: int = 3) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"model_{iteration:06d}.pt"
+    for target in (path, directory / "latest.pt"):
+        tmp = target.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(target)  # a crash mid-write never leaves a truncated checkpoint
+    for old in sorted(directory.glob("model_*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+def stored_config(log_dir: Path, config_type):
+    """The typed config inside LOG_DIR/checkpoints/latest.pt, for ``--resume``."""
+    from bfm.configs import from_dict
+
+    latest = log_dir / "checkpoints" / "latest.pt"
+    if not latest.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
+    state = torch.load(latest, map_location="cpu", weights_only=False)
+    return from_dict(config_type, state["config"]), state
