@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import shutil
 import sys
@@ -65,12 +66,13 @@ def main() -> int:
     parser.add_argument("--no-browser", action="store_true")
     parser.add_argument("--model", choices=("untrained-bfm", "none", "auto"), default="untrained-bfm")
     parser.add_argument("--mesh-faces", type=int, default=1500, help="triangles per body in the 3D view")
+    parser.add_argument("--lite-render", action="store_true", help="the studio's --lite-render (no shadows, no IBL)")
     parser.add_argument("--changes-per-s", type=float, default=4.0)
     parser.add_argument("--output", type=Path, default=Path("runs/benchmarks/studio_loop.json"))
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="studio-bench-"))
-    extra, checkpoints = ["--mesh-faces", str(args.mesh_faces)], None
+    extra, checkpoints = ["--mesh-faces", str(args.mesh_faces)] + (["--lite-render"] if args.lite_render else []), None
     if args.model == "untrained-bfm":
         checkpoints = work / "checkpoints"
         untrained_bfm(checkpoints)
@@ -107,8 +109,9 @@ def main() -> int:
             pw.stop()
     shutil.rmtree(work, ignore_errors=True)
 
-    result = {"seconds": args.seconds, "browser": browser_on, "model": model, "changes": len(request_ms),
-              "tick_ms": stats["tick_ms"], "tick_cpu_ms": stats["tick_cpu_ms"], "period_ms": stats["period_ms"], "overruns": stats["overruns"],
+    result = {"seconds": args.seconds, "browser": browser_on, "lite_render": args.lite_render,
+              "load_average": os.getloadavg()[0], "model": model, "changes": len(request_ms),
+              "tick_ms": stats["tick_ms"], "tick_cpu_ms": stats["tick_cpu_ms"], "period_ms": stats["period_ms"], "overruns": stats["overruns"], "scheduling": stats["scheduling"],
               "change_to_action_ms": stats["change_to_action_ms"],
               "change_to_action_ticks": stats["change_to_action_ticks"],
               "request_ms": {"p50": round(float(np.percentile(request_ms, 50)), 2),
@@ -116,7 +119,8 @@ def main() -> int:
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(result, indent=2))
     t, c = result["tick_ms"], result["change_to_action_ms"]
-    print(f"studio loop, {args.seconds:.0f} s, model {model}, browser {'on' if browser_on else 'off'}")
+    print(f"studio loop, {args.seconds:.0f} s, model {model}, browser {'on' if browser_on else 'off'}"
+          f"{' (lite render)' if args.lite_render else ''}, load average {os.getloadavg()[0]:.1f}")
     print(f"  tick time         p50 {t['p50']:.2f} ms   p99 {t['p99']:.2f} ms   max {t['max']:.2f} ms   "
           f"({t['n']} ticks; goal p99 < 20 ms: {'met' if t['p99'] < 20 else 'NOT met'})")
     print(f"  tick CPU time     p50 {result['tick_cpu_ms']['p50']:.2f} ms   p99 {result['tick_cpu_ms']['p99']:.2f} ms "
@@ -126,6 +130,7 @@ def main() -> int:
     print(f"  change -> action  p50 {c['p50']:.2f} ms   p99 {c['p99']:.2f} ms   ({c['n']} changes); "
           f"ticks: max {result['change_to_action_ticks']['max']} (goal: the next tick, 1)")
     print(f"  API request       p50 {result['request_ms']['p50']:.2f} ms   p99 {result['request_ms']['p99']:.2f} ms")
+    print(f"  loop scheduling   {stats['scheduling']}")
     print(f"  written to {args.output}")
     return 0
 

@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--paused", action="store_true", help="start with the loop paused")
     p.add_argument("--mesh-faces", type=int, default=1500,
                    help="triangles per G1 body in the 3D view (fewer draw faster in software WebGL)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="do not ask for real-time scheduling of the control loop (it then runs at nice -10)")
     p.add_argument("--lite-render", action="store_true",
                    help="no environment lighting and no shadows: for browsers without a GPU")
     return p.parse_args(argv)
@@ -99,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     upload_dir = state_dir / "clips"
     clips = tuple(c for c in args.clips.split(",") if c) if args.clips else None
     try:
-        session = Session(SessionConfig(clips=clips, clip=args.clip, upload_dir=upload_dir))
+        session = Session(SessionConfig(clips=clips, clip=args.clip, upload_dir=upload_dir,
+                                        realtime=not args.no_realtime))
     except (SessionError, KeyError) as exc:
         print(f"bfm-studio: {exc}", file=sys.stderr)
         return 1
@@ -154,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  web pages:          {urls['pages']}")
     print(f"  REST API:           {urls['api']}   (OpenAPI docs: {urls['docs']})")
     print(f"  model:              {policy}")
+    print(f"  control loop:       {session.config.rate_hz:.0f} Hz, scheduling {session.scheduling}")
     print(f"  job store:          {jobs.store.path}")
     print("STUDIO_URLS " + json.dumps(urls), flush=True)
 

@@ -47,6 +47,25 @@ class SessionConfig:
     rate_hz: float = 50.0
     loop_clip: bool = True
     history_s: float = 10.0  # live metrics kept for the plot
+    realtime: bool = True  # try real-time scheduling for the control loop thread
+
+
+def _prioritise_this_thread(realtime: bool) -> str:
+    """Put the control loop ahead of other work on a busy 2-core machine (training runs, a browser
+    rendering in software): real-time FIFO scheduling where allowed (Linux throttles real-time threads,
+    and the loop sleeps most of each period), else nice -10, else nothing."""
+    tid = threading.get_native_id()
+    if realtime:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
+            return "SCHED_FIFO 10"
+        except (OSError, AttributeError):
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, -10)
+        return "nice -10"
+    except (OSError, AttributeError):
+        return "normal"
 
 
 def _env_config() -> EnvConfig:
@@ -89,6 +108,7 @@ class Session:
         self.period_ms: collections.deque = collections.deque(maxlen=5000)
         self.latency: collections.deque = collections.deque(maxlen=1000)  # (ms, ticks) change -> action
         self.overruns = 0
+        self.scheduling = "not started"
         self.falls = 0
         self.version = 0
         self._pending: list[tuple[int, float, int]] = []  # (version, time, tick) of unapplied changes
@@ -364,10 +384,7 @@ class Session:
             self._thread = None
 
     def _run(self) -> None:
-        try:  # ahead of other work on a busy 2-core machine (training, a software-rendering browser)
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
-        except (OSError, AttributeError):
-            pass  # not permitted: run at normal priority
+        self.scheduling = _prioritise_this_thread(self.config.realtime)
         period = 1.0 / self.config.rate_hz
         deadline = last = time.perf_counter()
         while not self._stop.is_set():
@@ -425,6 +442,7 @@ class Session:
 
         return {
             "ticks": self.ticks, "overruns": self.overruns, "rate_hz": self.config.rate_hz,
+            "scheduling": self.scheduling,
             "tick_ms": {"p50": pct(tick, 50), "p99": pct(tick, 99), "max": pct(tick, 100), "n": len(tick)},
             "tick_cpu_ms": {"p50": pct(cpu, 50), "p99": pct(cpu, 99), "max": pct(cpu, 100)},
             "period_ms": {"p50": pct(period, 50), "p99": pct(period, 99), "n": len(period)},
