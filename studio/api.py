@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import re
 import tempfile
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import FastAPI, File, HTTPException, Request, UploadFile
+from fastapi.encoders import jsonable_encoder
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -26,7 +28,7 @@ from studio import latents
 from studio.control import MODE_PATTERNS, MODES, VR_TARGETS
 from studio.job_kinds import JobKindError, describe
 from studio.jobs import FINAL, JobError, JobManager
-from studio.policy import CheckpointError, preferred, scan_checkpoints
+from studio.policy import CheckpointError, bfm_for_jobs, preferred, scan_checkpoints
 from studio.session import ConflictError, Session, SessionError
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "studio_web"
@@ -35,6 +37,22 @@ _SAFE_NAME = re.compile(r"[^A-Za-z0-9_.-]+")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 ModeName = Literal[tuple(MODES)]  # type: ignore[valid-type]
+
+
+def _finite(value):
+    """JSON has no NaN or infinity: they become null (a metric that is undefined, e.g. no episode ended)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+class SafeJSONResponse(JSONResponse):
+    def render(self, content) -> bytes:
+        return super().render(_finite(jsonable_encoder(content)))
 
 
 class Strict(BaseModel):
@@ -151,7 +169,7 @@ class TsneRequest(Strict):
 
 def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload_dir: Path,
                eval_dirs: list[Path], urls: dict | None = None) -> FastAPI:
-    app = FastAPI(title="BFM Studio", version="0.1.0",
+    app = FastAPI(title="BFM Studio", version="0.1.0", default_response_class=SafeJSONResponse,
                   description="Steer the G1 Behavior Foundation Model: session, control, goals, blend and λ, "
                               "rollouts, clips, checkpoints, t-SNE and jobs.")
     upload_dir.mkdir(parents=True, exist_ok=True)
@@ -434,7 +452,12 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
                    and c not in session.library.names]
         if unknown:
             raise SessionError(f"unknown clips {unknown}; clips are {session.library.names}")
-        return jobs.submit(req.kind, req.params)
+        params = dict(req.params)
+        if req.kind == "residual" and params.get("bfm_checkpoint") is None:
+            params["bfm_checkpoint"] = bfm_for_jobs(session.policy, all_checkpoints())
+            if params["bfm_checkpoint"] is None:
+                raise JobKindError("residual fine-tuning needs a BFM: load one or put it under checkpoints/bfm/")
+        return jobs.submit(req.kind, params)
 
     @app.get("/api/jobs/{job_id}")
     def get_job(job_id: str):

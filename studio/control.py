@@ -2,9 +2,9 @@
 
 - Modes are the named element masks of ``bfm.modes`` (``MODES``); any other mask is "custom".
 - The goal is the reference's full goal (``ControlInterface.goal_from_reference``) with two live
-  overrides: VR targets (world positions of head and hands) replace those keypoints, and a velocity
-  command replaces (root.lin_vel.x, root.lin_vel.y, root.ang_vel.z).
-- With a latent model (the BFM), z comes from the prior:
+  overrides from ``bfm.goals``: VR targets (world positions of head and hands) replace those keypoints,
+  and a velocity command replaces the locomotion elements (planar velocity, yaw rate, height, level trunk).
+- With a latent model (the BFM), z comes from the prior through ``bfm.latent.LatentRule``:
   composition ``z = (1 - α) μ(s, g⊙m_A) + α μ(s, g⊙m_B)`` (paper V.C, interpolation),
   modulation ``z = (1 + λ) z_0 - λ μ(s, ∅)`` (classifier-free-guidance-like extrapolation), where z_0 is
   μ(s, g⊙m) or the composition; then the decoder gives the action.
@@ -17,7 +17,9 @@ import dataclasses
 import numpy as np
 import torch
 
+from bfm.goals import velocity_goal, vr_goal
 from bfm.interface import INTERFACE, MaskError
+from bfm.latent import LatentRule
 from bfm.modes import MODES as BFM_MODES
 from bfm.robot import G1
 from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_quat
@@ -27,7 +29,6 @@ from studio.policy import LoadedPolicy
 MODE_PATTERNS: dict[str, tuple[str, ...]] = dict(BFM_MODES)  # the library's one definition of the modes
 MODES: dict[str, np.ndarray] = {name: INTERFACE.select(list(p)) for name, p in MODE_PATTERNS.items()}
 VR_TARGETS = ("head", "left_hand", "right_hand")
-VR_ELEMENTS = ("keypoints.torso", "keypoints.left_hand", "keypoints.right_hand")  # G1.vr_bodies in order
 
 
 def mode_of(mask: np.ndarray) -> str:
@@ -67,25 +68,24 @@ class Controls:
                                    velocity=self.velocity.copy())
 
 
-_ELEMENT = {e.name: e for e in INTERFACE.elements}
-_SLICES = {name: _ELEMENT[name].slice for name in VR_ELEMENTS}
-_VEL = [_ELEMENT[n].start for n in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")]
+_VEL = [INTERFACE.element(n).start for n in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")]
+_VR_DIMS = INTERFACE.expand(torch.as_tensor(MODES["vr"]))
+_LOCOMOTION_DIMS = INTERFACE.expand(torch.as_tensor(MODES["locomotion"]))
 
 
 def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> torch.Tensor:
-    """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied."""
+    """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied: VR targets
+    (``bfm.goals.vr_goal``) and the velocity command (``bfm.goals.velocity_goal``) replace their elements."""
     goal = env.control_goal()
     if not overrides:
         return goal
     robot = env.robot
     if controls.vr_enabled:
-        heading = yaw_quat(robot.root_quat)
-        targets = torch.as_tensor(controls.vr_targets, dtype=goal.dtype)
-        for k, name in enumerate(VR_ELEMENTS):
-            rel = quat_rotate_inverse(heading, targets[k].expand_as(robot.root_pos) - robot.root_pos)
-            goal[:, _SLICES[name]] = rel
+        vr, _ = vr_goal(robot.root_pos, robot.root_quat, *controls.vr_targets)
+        goal[:, _VR_DIMS] = vr[:, _VR_DIMS]
     if controls.velocity_enabled:
-        goal[:, _VEL] = torch.as_tensor(controls.velocity, dtype=goal.dtype)
+        vel, _ = velocity_goal(goal.shape[0], *map(float, controls.velocity))
+        goal[:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
     return goal
 
 
@@ -96,24 +96,16 @@ class Decision:
     z: torch.Tensor | None  # (N, latent) when a latent model decided
 
 
-def _prior_mean(model, proprio: torch.Tensor, goal: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
-    m = torch.as_tensor(mask, dtype=torch.bool).expand(proprio.shape[0], -1)
-    mu, _ = model.encode_prior(proprio, INTERFACE.masked(goal, m), m)
-    return mu
+def latent_rule(controls: Controls) -> LatentRule:
+    """The session's mask, or its composition of two modes, with its λ (``bfm.latent``)."""
+    if controls.blend_enabled:
+        return LatentRule(torch.as_tensor(mask_from_mode(controls.blend_a)),
+                          torch.as_tensor(mask_from_mode(controls.blend_b)), controls.alpha, controls.lam)
+    return LatentRule(torch.as_tensor(controls.mask), None, 0.0, controls.lam)
 
 
 def latent(model, proprio: torch.Tensor, goal: torch.Tensor, controls: Controls) -> torch.Tensor:
-    """z from the prior under the session's mask, or its composition of two modes, then modulation."""
-    if controls.blend_enabled:
-        mu_a = _prior_mean(model, proprio, goal, mask_from_mode(controls.blend_a))
-        mu_b = _prior_mean(model, proprio, goal, mask_from_mode(controls.blend_b))
-        z = (1.0 - controls.alpha) * mu_a + controls.alpha * mu_b
-    else:
-        z = _prior_mean(model, proprio, goal, controls.mask)
-    if controls.lam != 0.0:
-        empty = _prior_mean(model, proprio, torch.zeros_like(goal), np.zeros(INTERFACE.num_elements, bool))
-        z = (1.0 + controls.lam) * z - controls.lam * empty
-    return z
+    return latent_rule(controls).latent(model, proprio, goal)
 
 
 def action_to_targets(env: TrackingEnv, model, action: torch.Tensor) -> torch.Tensor:

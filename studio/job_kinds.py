@@ -39,6 +39,14 @@ class ProxyParams(_Params):
     seed: int = 0
 
 
+class ResidualParams(_Params):
+    clips: list[str] = Field(min_length=1, max_length=16, description="the new behaviour's clips")
+    bfm_checkpoint: str | None = Field(None, description="the frozen BFM (default: the session's, or the newest)")
+    iterations: int = Field(10, ge=1, le=100_000, description="PPO iterations")
+    num_envs: int = Field(32, ge=2, le=1024)
+    seed: int = 0
+
+
 class TsneParams(_Params):
     clips: list[str] = Field(min_length=1, max_length=16)
     checkpoint_kind: str | None = Field(None, description="a latent model's kind (bfm) or null: goal space")
@@ -60,15 +68,17 @@ class JobKind:
 JOB_KINDS: dict[str, JobKind] = {
     "imitation": JobKind(
         "studio.train_jobs:train_imitation", ImitationParams, True,
-        "supervised MLP on reference states -> next reference joint targets (a short real training run; "
-        "the stand-in until residual fine-tuning lands)"),
+        "supervised MLP on reference states -> next reference joint targets (a short real training run that "
+        "needs no BFM)"),
     "proxy": JobKind(
         "studio.train_jobs:train_proxy", ProxyParams, True,
         "PPO training of the proxy tracking agent on the chosen clips (bfm.proxy)"),
     "tsne": JobKind(
         "studio.latents:tsne_job", TsneParams, False,
         "t-SNE of the BFM's prior latents (or of goals, with no BFM) over reference clips"),
-    # "residual": JobKind("bfm.residual.jobs:train_residual", ResidualParams, True, "residual fine-tuning"),
+    "residual": JobKind(
+        "studio.train_jobs:train_residual", ResidualParams, True,
+        "residual fine-tuning (paper V.D): PPO of a residual decoder on the frozen BFM for new clips (bfm.residual)"),
 }
 
 

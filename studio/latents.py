@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from bfm.interface import INTERFACE
+from bfm.tsne import project
 from bfm.motion.library import MotionLibrary
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
@@ -59,13 +60,6 @@ def _latent_features(library: MotionLibrary, policy, seconds: float, stride: int
     return np.concatenate(feats), np.concatenate(labels), np.concatenate(times)
 
 
-def embed(features: np.ndarray, perplexity: float, seed: int) -> np.ndarray:
-    from openTSNE import TSNE
-
-    perplexity = max(2.0, min(perplexity, (len(features) - 1) / 3.0))
-    return np.asarray(TSNE(perplexity=perplexity, n_jobs=1, random_state=seed, verbose=False).fit(features))
-
-
 def tsne_job(ctx, clips: list[str], checkpoint_kind: str | None, checkpoint_path: str | None, seconds: float,
              stride: int, perplexity: float, seed: int) -> dict:
     library = MotionLibrary.from_files(ctx.clip_paths(clips))
@@ -83,7 +77,7 @@ def tsne_job(ctx, clips: list[str], checkpoint_kind: str | None, checkpoint_path
         features, labels, times = _goal_features(library, seconds, stride, 0.02)
     ctx.log(f"{len(features)} {space} vectors of size {features.shape[1]} from {library.names}")
     ctx.progress(0.4, f"t-SNE of {len(features)} points", force=True)
-    points = embed(features, perplexity, seed)
+    points = project(features, perplexity=perplexity, seed=seed)
     np.save(ctx.job_dir / "features.npy", features.astype(np.float32))
     result = {"space": space, "clips": library.names, "labels": labels.tolist(), "times": times.round(3).tolist(),
               "points": points.round(4).tolist(), "checkpoint": checkpoint_path}

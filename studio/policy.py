@@ -74,6 +74,7 @@ NONE = LoadedPolicy("none", HoldReference())
 LOADERS: dict[str, str] = {
     "bfm": "studio.policy:load_bfm",
     "proxy": "bfm.proxy.policy:ProxyPolicy.load",
+    "residual": "bfm.residual:ResidualPolicy.load",  # BFM + residual, a tracker in tracking mode
     "imitation": "studio.train_jobs:ImitationPolicy.load",
 }
 # Preference when the studio starts without being told which checkpoint to load.
@@ -163,6 +164,14 @@ def scan_checkpoints(root: Path, registered: list[dict] = ()) -> list[Checkpoint
                                     f"job:{row['job_id']}", stat.st_size, stat.st_mtime)
             found[entry.id] = entry
     return list(found.values())
+
+
+def bfm_for_jobs(loaded: LoadedPolicy, entries: list[CheckpointEntry]) -> str | None:
+    """The BFM a residual job builds on: the one loaded in the session, else the newest BFM found."""
+    if loaded.kind == "bfm":
+        return loaded.path
+    bfms = [e for e in entries if e.kind == "bfm"]
+    return max(bfms, key=lambda e: e.modified).path if bfms else None
 
 
 def preferred(entries: list[CheckpointEntry]) -> CheckpointEntry | None:

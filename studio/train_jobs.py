@@ -6,6 +6,7 @@
   load: in effect a learned PD-to-reference, so it does not balance better than no model. It exists so
   that the job system runs real training end to end until residual fine-tuning lands.
 - ``train_proxy``: the proxy agent's PPO (``bfm.proxy``) on the chosen clips, resumable.
+- ``train_residual``: residual fine-tuning on the frozen BFM (``bfm.residual``) for new clips, resumable.
 """
 
 from __future__ import annotations
@@ -115,13 +116,8 @@ def train_imitation(ctx, clips: list[str], steps: int, batch: int, learning_rate
     return {"checkpoint": str(out), "kind": "imitation", "final_loss": loss.item(), "steps": step}
 
 
-def train_proxy(ctx, clips: list[str], iterations: int, num_envs: int, seed: int) -> dict:
-    from bfm.proxy.config import ProxyTrainConfig
-    from bfm.proxy.trainer import ProxyTrainer
-
-    config = ProxyTrainConfig(env=EnvConfig(num_envs=num_envs, seed=seed), seed=seed)
-    library = MotionLibrary.from_files(ctx.clip_paths(clips))
-    trainer = ProxyTrainer(config, ctx.job_dir / "run", library=library)
+def _ppo_job(ctx, trainer, iterations: int, output: str, kind: str, card: dict) -> dict:
+    """Drive a bfm PPO trainer (proxy or residual) one iteration at a time, reporting its progress log."""
     if ctx.resume and trainer.resume_latest():
         ctx.log(f"resumed at iteration {trainer.iteration}")
     while trainer.iteration < iterations:
@@ -132,6 +128,32 @@ def train_proxy(ctx, clips: list[str], iterations: int, num_envs: int, seed: int
         ctx.progress(trainer.iteration / iterations,
                      f"iteration {trainer.iteration}/{iterations}, reward {reward:.3f}, episode {length:.0f} steps",
                      step=trainer.iteration, env_steps=trainer.env_steps, reward=reward, episode_length=length)
-    out = trainer.policy().save(ctx.job_dir / "proxy.pt", card={"clips": library.names, "iterations": iterations})
-    ctx.register_checkpoint(out, "proxy")
-    return {"checkpoint": str(out), "kind": "proxy", "iterations": trainer.iteration}
+    out = trainer.policy().save(ctx.job_dir / output, card={**card, "iterations": trainer.iteration})
+    ctx.register_checkpoint(out, kind)
+    return {"checkpoint": str(out), "kind": kind, "iterations": trainer.iteration}
+
+
+def train_proxy(ctx, clips: list[str], iterations: int, num_envs: int, seed: int) -> dict:
+    from bfm.proxy.config import ProxyTrainConfig
+    from bfm.proxy.trainer import ProxyTrainer
+
+    config = ProxyTrainConfig(env=EnvConfig(num_envs=num_envs, seed=seed), seed=seed)
+    library = MotionLibrary.from_files(ctx.clip_paths(clips))
+    trainer = ProxyTrainer(config, ctx.job_dir / "run", library=library)
+    return _ppo_job(ctx, trainer, iterations, "proxy.pt", "proxy", {"clips": library.names})
+
+
+def train_residual(ctx, clips: list[str], bfm_checkpoint: str | None, iterations: int, num_envs: int,
+                   seed: int) -> dict:
+    from bfm.residual import ResidualTrainConfig, ResidualTrainer
+
+    if bfm_checkpoint is None:
+        raise ValueError("residual fine-tuning needs a BFM checkpoint, and none was given or found")
+    defaults = ResidualTrainConfig()
+    config = dataclasses.replace(defaults, bfm_checkpoint=bfm_checkpoint, clip=clips[0], seed=seed,
+                                 env=dataclasses.replace(defaults.env, num_envs=num_envs, seed=seed))
+    library = MotionLibrary.from_files(ctx.clip_paths(clips))
+    trainer = ResidualTrainer(config, ctx.job_dir / "run", library=library)
+    ctx.log(f"residual on the frozen BFM {bfm_checkpoint} for {library.names}")
+    return _ppo_job(ctx, trainer, iterations, "residual.pt", "residual",
+                    {"clips": library.names, "bfm": bfm_checkpoint})

@@ -26,7 +26,7 @@ from bfm.sim.model import PhysicsConfig, build_model
 from studio import latents
 from studio.control import MODES, VR_TARGETS
 from studio.job_kinds import JOB_KINDS
-from studio.policy import scan_checkpoints
+from studio.policy import bfm_for_jobs, scan_checkpoints
 
 POSE_HZ = 25.0
 GUI_HZ = 4.0
@@ -246,7 +246,7 @@ class StudioView:
             self._tsne_job = None
 
         with tabs.add_tab("Jobs"):
-            self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="imitation")
+            self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="residual")
             with gui.add_folder("Clips", expand_by_default=False):
                 self.job_clips = {n: gui.add_checkbox(n, k == 0) for k, n in enumerate(s.library.names)}
             self.job_steps = gui.add_number("Steps / iterations", 200, min=1, max=100_000, step=1)
@@ -280,7 +280,11 @@ class StudioView:
         kind = self.job_kind.value
         n = int(self.job_steps.value)
         params = {"imitation": {"clips": clips, "steps": n}, "proxy": {"clips": clips, "iterations": n},
+                  "residual": {"clips": clips, "iterations": n, "bfm_checkpoint": bfm_for_jobs(
+                      self.session.policy, self._checkpoints())},
                   "tsne": {"clips": clips}}[kind]
+        if kind == "residual" and params["bfm_checkpoint"] is None:
+            raise ValueError("residual fine-tuning needs a BFM: load one or put it under checkpoints/bfm/")
         job = self.jobs.submit(kind, params)
         self._refresh_jobs(select=job["id"])
 

@@ -40,6 +40,7 @@ def checkpoints(tmp_path_factory, assets):
 def studio(tmp_path_factory, checkpoints):
     with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", checkpoints=checkpoints) as proc:
         yield proc
+        print("\n".join(proc.output[-60:]))  # shown when a test of this module failed
 
 
 @pytest.fixture
@@ -258,6 +259,20 @@ def test_job_submitted_progresses_finishes_and_loads(api):
     state = ok(api.post(f"/api/jobs/{job['id']}/load"))
     assert state["policy"]["kind"] == "imitation" and state["notice"] == ""
     refused(api.get("/api/jobs/nope"), 404)
+    ok(api.post("/api/checkpoints/unload"))
+
+
+def test_residual_fine_tuning_job_on_the_bfm(api):
+    refused(api.post("/api/jobs", json={"kind": "residual", "params": {"clips": [CLIP], "iterations": 0}}), 422)
+    job = ok(api.post("/api/jobs", json={"kind": "residual", "params": {"clips": [CLIP], "iterations": 1,
+                                                                        "num_envs": 4}}), 201)
+    assert job["params"]["bfm_checkpoint"].endswith("bfm/untrained.pt")  # the newest BFM found
+    done = _finished(api, job["id"], 180)
+    assert done["status"] == "succeeded", done["error"]
+    assert done["result"]["kind"] == "residual" and done["result"]["iterations"] == 1
+    assert ok(api.get(f"/api/jobs/{job['id']}/curve"))[0]["step"] == 1
+    state = ok(api.post(f"/api/jobs/{job['id']}/load"))
+    assert state["policy"]["kind"] == "residual" and not state["policy"]["latent"]
     ok(api.post("/api/checkpoints/unload"))
 
 
