@@ -35,6 +35,7 @@ def _registry() -> dict[str, dict[str, Command] | Command]:
         groups["train"] = train_cmd.COMMANDS
         groups["eval"] = train_cmd.EVAL_COMMANDS
         groups["tsne"] = train_cmd.tsne
+        groups["report"] = train_cmd.REPORT_COMMANDS
     except ImportError:
         pass
     return groups

@@ -236,3 +236,20 @@ def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path(
 
 
 COMMANDS["residual"] = train_residual
+
+
+def curve(run: Positional[Path], output: Path = Path("reports/curve.png"), title: str = "") -> int:
+    """Plot a training run's learning curve (episode length, return, link distance, mining evals).
+
+    Args:
+        run: A run folder with progress.jsonl.
+        output: The PNG to write.
+        title: Figure title.
+    """
+    from bfm.reports import learning_curve
+
+    print(f"wrote {learning_curve(run, output, title)}")
+    return 0
+
+
+REPORT_COMMANDS = {"curve": curve}

@@ -1,0 +1,58 @@
+"""Figures from training logs: learning curves of a run (progress.jsonl, mining.jsonl)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def learning_curve(run: Path, output: Path, title: str = "") -> Path:
+    """Episode length, return and mean link distance over environment steps, with the mining evals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_jsonl(run / "progress.jsonl")
+    if not rows:
+        raise FileNotFoundError(f"no progress.jsonl in {run}")
+    mining = read_jsonl(run / "mining.jsonl")
+    steps = [r["env_steps"] / 1e6 for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
+
+    def smooth(values, k=10):
+        out, acc = [], []
+        for v in values:
+            acc.append(v)
+            acc = acc[-k:]
+            finite = [a for a in acc if a == a]
+            out.append(sum(finite) / len(finite) if finite else float("nan"))
+        return out
+
+    axes[0].plot(steps, smooth([r["episode_length"] for r in rows]))
+    axes[0].set_ylabel("episode length (control steps)")
+    axes[1].plot(steps, smooth([r["episode_return"] for r in rows]))
+    axes[1].set_ylabel("episode return")
+    if any("mean_link_distance_mm" in r for r in rows):
+        axes[2].plot(steps, smooth([r.get("mean_link_distance_mm", float("nan")) for r in rows]), label="training")
+    if mining:
+        by_iter = {r["iteration"]: r["env_steps"] for r in rows}
+        xs = [by_iter.get(m["iteration"], float("nan")) / 1e6 for m in mining]
+        axes[2].plot(xs, [m["mpkpe_mm"] for m in mining], "o-", label="eval (all clips, DR on)")
+    axes[2].set_ylabel("mean link distance / MPKPE (mm)")
+    axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.set_xlabel("environment steps (millions)")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title or str(run))
+    fig.tight_layout()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output)
+    plt.close(fig)
+    return output
