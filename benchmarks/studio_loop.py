@@ -111,7 +111,7 @@ def main() -> int:
 
     result = {"seconds": args.seconds, "browser": browser_on, "lite_render": args.lite_render,
               "load_average": os.getloadavg()[0], "model": model, "changes": len(request_ms),
-              "tick_ms": stats["tick_ms"], "tick_cpu_ms": stats["tick_cpu_ms"], "period_ms": stats["period_ms"], "overruns": stats["overruns"], "scheduling": stats["scheduling"],
+              **{k: stats[k] for k in ("tick_ms", "tick_cpu_ms", "period_ms", "overruns", "scheduling")},
               "change_to_action_ms": stats["change_to_action_ms"],
               "change_to_action_ticks": stats["change_to_action_ticks"],
               "request_ms": {"p50": round(float(np.percentile(request_ms, 50)), 2),

@@ -174,6 +174,16 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
                               "rollouts, clips, checkpoints, t-SNE and jobs.")
     upload_dir.mkdir(parents=True, exist_ok=True)
     evaluations_dir = eval_dirs[0]
+
+    @app.middleware("http")
+    async def refuse_large_uploads(request: Request, call_next):
+        # Before the multipart body is read and spooled anywhere: a declared size over the limit is refused.
+        if request.method == "POST" and request.url.path == "/api/clips":
+            declared = request.headers.get("content-length")
+            if declared is not None and declared.isdigit() and int(declared) > MAX_UPLOAD_BYTES + 64 * 1024:
+                return JSONResponse(status_code=413, content={
+                    "detail": f"clip files are limited to {MAX_UPLOAD_BYTES // (1024 * 1024)} MB"})
+        return await call_next(request)
     urls = urls if urls is not None else {}
 
     # --- errors -----------------------------------------------------------------------------------
@@ -354,12 +364,13 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
             c = session.library.clip_index(name)
             info = clip_info(c)
             clip = session.library.clips[c]
-            info["root_height"] = [round(float(clip.root_pos[:, 2].min()), 3), round(float(clip.root_pos[:, 2].max()), 3)]
+            heights = clip.root_pos[:, 2]
+            info["root_height"] = [round(float(heights.min()), 3), round(float(heights.max()), 3)]
             info["distance_m"] = round(float(((clip.root_pos[-1, :2] - clip.root_pos[0, :2]) ** 2).sum() ** 0.5), 3)
             return info
 
     @app.post("/api/clips", status_code=201)
-    async def upload_clip(file: UploadFile = File(...)):
+    async def upload_clip(file: Annotated[UploadFile, File()]):
         stem = _SAFE_NAME.sub("_", Path(file.filename or "clip").stem).strip("._")[:80]
         if not stem:
             raise HTTPException(422, "the file name has no usable characters")

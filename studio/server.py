@@ -110,8 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     jobs = JobManager(state_dir, max_workers=args.workers, upload_dir=upload_dir)
 
     entries = scan_checkpoints(args.checkpoints, jobs.checkpoints())
-    choice = None if args.checkpoint == "none" else (
-        preferred(entries) if args.checkpoint == "auto" else next((e for e in entries if e.id == args.checkpoint), None))
+    if args.checkpoint == "none":
+        choice = None
+    elif args.checkpoint == "auto":
+        choice = preferred(entries)
+    else:
+        choice = next((e for e in entries if e.id == args.checkpoint), None)
     if args.checkpoint not in ("auto", "none") and choice is None:
         print(f"bfm-studio: no checkpoint '{args.checkpoint}'; found {[e.id for e in entries]}", file=sys.stderr)
         return 1

@@ -319,7 +319,8 @@ class Session:
             controls.lam = lam
         rows = control.rollout(library, policy, controls, [library.clip_index(c) for c in clips], seconds)
         return {"policy": policy.label, "mode": controls.mode, "mask": INTERFACE.names_of(controls.mask),
-                "blend": controls.blend_enabled and policy.is_latent, "lambda": controls.lam if policy.is_latent else 0.0,
+                "blend": controls.blend_enabled and policy.is_latent,
+                "lambda": controls.lam if policy.is_latent else 0.0,
                 "seconds": seconds, "clips": rows,
                 "note": "" if policy.is_latent else "masks, blend and λ do not reach a tracker or no model: "
                                                      "these rows are tracking of the reference"}
@@ -365,8 +366,8 @@ class Session:
                 self.paused = True
                 self._event("clip_end", f"'{self.clip_name}' ended; paused")
         else:
-            self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **control.live_metrics(env, result, decision.goal,
-                                                                                    self.controls)})
+            metrics = control.live_metrics(env, result, decision.goal, self.controls)
+            self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **metrics})
         self.tick_ms.append((time.perf_counter() - start) * 1000.0)
         self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
 

@@ -21,7 +21,6 @@ import trimesh
 import viser
 
 from bfm.interface import INTERFACE
-from bfm.robot import G1
 from bfm.sim.model import PhysicsConfig, build_model
 from studio import latents
 from studio.control import MODES, VR_TARGETS
@@ -33,7 +32,6 @@ GUI_HZ = 4.0
 FACES_PER_BODY = 1500
 ROBOT_COLOR = (170, 180, 200)
 GHOST_COLOR = (255, 150, 60)
-_VR_BODY = dict(zip(VR_TARGETS, G1.vr_bodies))
 
 
 def body_meshes(model: mujoco.MjModel, faces_per_body: int = FACES_PER_BODY) -> dict[int, trimesh.Trimesh]:
@@ -216,9 +214,11 @@ class StudioView:
             snap_btn.on_click(lambda e: self._call(s.snap_vr))
             gui.add_markdown("**Locomotion** command")
             self.vel_on = gui.add_checkbox("Velocity command on", snap["velocity"]["enabled"])
-            self.vel_on.on_update(lambda e: self._from_person(e) and self._call(s.set_velocity, bool(self.vel_on.value)))
+            self.vel_on.on_update(lambda e: self._from_person(e)
+                                  and self._call(s.set_velocity, bool(self.vel_on.value)))
             self.vel = {}
-            for key, label, lim in (("vx", "vx (m/s)", 1.5), ("vy", "vy (m/s)", 1.0), ("yaw_rate", "yaw rate (rad/s)", 1.5)):
+            commands = (("vx", "vx (m/s)", 1.5), ("vy", "vy (m/s)", 1.0), ("yaw_rate", "yaw rate (rad/s)", 1.5))
+            for key, label, lim in commands:
                 slider = gui.add_slider(label, -lim, lim, 0.05, snap["velocity"][key])
                 slider.on_update(lambda e, k=key, sl=slider: self._from_person(e)
                                  and self._call(s.set_velocity, **{k: float(sl.value)}))
@@ -227,13 +227,15 @@ class StudioView:
         with tabs.add_tab("Blend"):
             self.latent_note = gui.add_markdown("")
             self.blend_on = gui.add_checkbox("Compose two modes", snap["blend"]["enabled"])
-            self.blend_on.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, bool(self.blend_on.value)))
+            self.blend_on.on_update(lambda e: self._from_person(e)
+                                    and self._call(s.set_blend, bool(self.blend_on.value)))
             self.mode_a = gui.add_dropdown("Mode A", tuple(MODES), initial_value=snap["blend"]["mode_a"])
             self.mode_a.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_a=self.mode_a.value))
             self.mode_b = gui.add_dropdown("Mode B", tuple(MODES), initial_value=snap["blend"]["mode_b"])
             self.mode_b.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_b=self.mode_b.value))
             self.alpha = gui.add_slider("α (A → B)", 0.0, 1.0, 0.05, snap["blend"]["alpha"])
-            self.alpha.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, alpha=float(self.alpha.value)))
+            self.alpha.on_update(lambda e: self._from_person(e)
+                                 and self._call(s.set_blend, alpha=float(self.alpha.value)))
             self.lam = gui.add_slider("λ (modulation)", 0.0, 3.0, 0.05, snap["lambda"]["value"])
             self.lam.on_update(lambda e: self._from_person(e) and self._call(s.set_lambda, float(self.lam.value)))
 
@@ -354,7 +356,8 @@ class StudioView:
         if not self.server.get_clients():
             return
         state = self.session.render_state()
-        key = (state["ticks"], state["robot_qpos"][:3].tobytes(), state["vr_targets"].tobytes(), len(self.server.get_clients()))
+        key = (state["ticks"], state["robot_qpos"][:3].tobytes(), state["vr_targets"].tobytes(),
+               len(self.server.get_clients()))
         if self._pushed.get("poses") == key:
             return  # nothing moved (paused): send nothing
         self._pushed["poses"] = key
@@ -387,7 +390,8 @@ class StudioView:
         self._follow_robot()
         snap = self.session.snapshot()
         policy = snap["policy"]["label"]
-        warn = f"**⚠ {snap['notice']}**: the robot holds PD targets at the reference's joints.  \n" if snap["notice"] else ""
+        warn = (f"**⚠ {snap['notice']}**: the robot holds PD targets at the reference's joints.  \n"
+                if snap["notice"] else "")
         event = snap["last_event"]
         self.status.content = (f"{warn}Model: `{policy}` · mode **{snap['mode']}** · "
                                f"{'paused' if snap['paused'] else 'running'} · t = {snap['time']:.2f} s  \n"

@@ -10,7 +10,6 @@ import signal
 
 import numpy as np
 import pytest
-import torch
 
 from studio.testing import TEST_CLIPS, StudioProcess, wait_for
 

@@ -6,6 +6,7 @@ the 3D studio goes to docs/screenshot.png for the README."""
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +25,8 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHRO
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory, assets):
-    with StudioProcess(tmp_path_factory.mktemp("state"), "--checkpoint", "none", "--paused", "--mesh-faces", "800", "--lite-render",
-                       viewer=True,
+    flags = ("--checkpoint", "none", "--paused", "--mesh-faces", "800", "--lite-render")
+    with StudioProcess(tmp_path_factory.mktemp("state"), *flags, viewer=True,
                        checkpoints=tmp_path_factory.mktemp("empty")) as proc:
         yield proc
 
@@ -56,9 +57,11 @@ def _topmost_gizmo_arrow(png: Path, panel_x: int) -> tuple[int, int]:
 
 
 def test_studio_in_a_browser(studio, browser, tmp_path):
-    import time
     t0 = time.time()
-    mark = lambda what: print(f"{time.time() - t0:6.1f} s  {what}", flush=True)
+
+    def mark(what: str) -> None:  # where the time goes, with -s
+        print(f"{time.time() - t0:6.1f} s  {what}", flush=True)
+
     with studio.client() as api:
         api.post("/api/jobs", json={"kind": "imitation",
                                     "params": {"clips": ["walk_forward_loop_002__A022"], "steps": 5, "batch": 4}})
