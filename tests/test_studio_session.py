@@ -184,6 +184,20 @@ def test_checkpoints_found_in_folders_and_bad_files_refused(tmp_path, session):
     assert session.snapshot()["policy"]["kind"] == "none"
 
 
+def test_a_proxy_checkpoint_loads_and_drives_the_session(tmp_path, session):
+    from bfm.proxy.config import ProxyTrainConfig
+    from bfm.proxy.policy import ProxyPolicy, build_actor
+
+    config = ProxyTrainConfig()
+    dim = session.env.privileged_dim
+    path = ProxyPolicy(build_actor(dim, config.ppo), config, dim).save(tmp_path / "proxy" / "p.pt")
+    session.load_checkpoint("proxy", str(path))
+    session.tick()
+    snap = session.snapshot()
+    assert snap["policy"]["kind"] == "proxy" and not snap["policy"]["latent"] and snap["notice"] == ""
+    assert "once a BFM is loaded" in snap["latent_note"]
+
+
 def test_job_parameters_are_validated():
     assert validate_params("imitation", {"clips": ["a"]})["steps"] == 200
     with pytest.raises(JobKindError, match="unknown job kind"):
