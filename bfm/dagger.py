@@ -149,6 +149,9 @@ class DAggerTrainer:
         # The teacher's actions only make sense with the action parameterisation it was trained with.
         penv = self.proxy.config.env
         env_cfg = dataclasses.replace(config.env, action_anchor=penv.action_anchor, action_scale=penv.action_scale)
+        # The stored config says what was really used, so a saved BFM decodes its actions the same way.
+        config = dataclasses.replace(config, env=env_cfg)
+        self.config = config
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.library = library if library is not None else MotionLibrary.from_split(config.split)

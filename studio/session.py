@@ -290,7 +290,7 @@ class Session:
             if [c.name for c in library.clips[:-1]] != self.library.names:
                 raise ConflictError("the library changed meanwhile; upload again")
             self.library = library
-            self.env.library = library
+            self.env.set_library(library)
             self._event("clip", f"added clip '{clip.name}'")
         return clip.name
 
@@ -337,7 +337,7 @@ class Session:
         try:
             decision = control.decide(env, self.policy, self.controls)
             applied = time.perf_counter()
-            result = env.step_targets(decision.targets, auto_reset=False)
+            result = env.step_targets(decision.targets, auto_reset=False, with_reward=False)
         except Exception as exc:  # a model or the physics failing must not stop the loop
             self.ticks += 1
             self._reset_on_clip(self.time, "error", f"{type(exc).__name__}: {exc}; reset onto the clip")
@@ -348,8 +348,7 @@ class Session:
                 self.latency.append(((applied - t_change) * 1000.0, self.ticks - tick_change))
         self._pending = [p for p in self._pending if p[0] > version]
         if self.speed != 1.0:
-            env.times += (self.speed - 1.0) * self.dt
-            env.ref_next = env.reference(self.dt)
+            env.advance_time((self.speed - 1.0) * self.dt)
         self.z = None if decision.z is None else decision.z[0].numpy().copy()
         self.last_goal = decision.goal[0]
         ref = result.ref

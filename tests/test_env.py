@@ -199,3 +199,20 @@ def test_randomized_env_runs(small_lib):
         result = env.step(torch.zeros(3, 23))
     assert torch.isfinite(result.reward).all()
     env.close()
+
+
+def test_public_clock_library_and_reward_free_steps(small_lib):
+    env = make_env(small_lib, n=2)
+    env.reset_to(torch.arange(2), torch.tensor([0, 1]), torch.zeros(2))
+    env.advance_time(0.5)
+    assert torch.allclose(env.times, torch.full((2,), 0.5))
+    torch.testing.assert_close(env.ref_next.root_pos, env.reference(env.dt).root_pos)
+    result = env.step(torch.zeros(2, 23))
+    quiet = env.step_targets(env.action_to_target(torch.zeros(2, 23)), with_reward=False)
+    assert quiet.reward_terms == {} and torch.all(quiet.reward == 0) and result.reward_terms
+    bigger = MotionLibrary(list(small_lib.clips) + [synthetic_clip("extra", seconds=1.0)])
+    env.set_library(bigger)
+    assert env.library.num_clips == 3
+    with pytest.raises(ValueError, match="keep the current clips"):
+        env.set_library(MotionLibrary([synthetic_clip("other")]))
+    env.close()

@@ -143,6 +143,19 @@ class TrackingEnv:
     def reference(self, offset_s: float = 0.0) -> ReferenceState:
         return self.library.state(self.clip_ids, self.times + offset_s)
 
+    def set_library(self, library: MotionLibrary) -> None:
+        """Swap in a library that extends the current one (e.g. after a clip upload); worlds keep their clips."""
+        if list(library.names[: len(self.library.names)]) != list(self.library.names):
+            raise ValueError("the new library must keep the current clips, in order, as its first clips")
+        self.library = library
+        self._refresh_reference()
+
+    def advance_time(self, seconds: float | torch.Tensor) -> None:
+        """Move the worlds' reference clocks (playback speed, scrubbing) without touching their state."""
+        self.times += torch.as_tensor(seconds, dtype=torch.float32, device=self.device)
+        self.times.clamp_(min=0.0)
+        self._refresh_reference()
+
     def _refresh_reference(self) -> None:
         # The next control step's reference, computed once and shared by actions, observations, goals
         # and the next reward (one library lookup per step).
@@ -207,9 +220,10 @@ class TrackingEnv:
         return self.step_targets(self.action_to_target(action), action=action, auto_reset=auto_reset)
 
     def step_targets(self, targets: torch.Tensor, action: torch.Tensor | None = None,
-                     auto_reset: bool = True) -> StepResult:
+                     auto_reset: bool = True, with_reward: bool = True) -> StepResult:
         """One control step from absolute joint targets (N, 23); ``action`` is what the policy emitted
-        (for the action-rate term), by default the normalised targets."""
+        (for the action-rate term), by default the normalised targets. Without ``with_reward`` (an
+        interactive session) the reward is zeros and no terms are computed; termination still is."""
         targets = torch.as_tensor(targets, dtype=torch.float32, device=self.device)
         if targets.shape != (self.num_envs, G1.num_joints):
             raise ValueError(f"targets must have shape ({self.num_envs}, {G1.num_joints}), got {tuple(targets.shape)}")
@@ -241,11 +255,14 @@ class TrackingEnv:
         terminated = (distance > self.termination.distance) | unstable
         max_steps = int(round(self.cfg.max_episode_s / self.dt))
         truncated = ~terminated & (self.library.ended(self.clip_ids, self.times) | (self.episode_steps >= max_steps))
-        inputs = RewardInputs(
-            robot=robot, ref=ref, action=self.action, last_action=self.last_action, terminated=terminated,
-            foot_contact=contact, first_contact=first_contact, air_time=air_time, **self._static,
-        )
-        reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
+        if with_reward:
+            inputs = RewardInputs(
+                robot=robot, ref=ref, action=self.action, last_action=self.last_action, terminated=terminated,
+                foot_contact=contact, first_contact=first_contact, air_time=air_time, **self._static,
+            )
+            reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
+        else:
+            reward, terms = torch.zeros(self.num_envs, device=self.device), {}
         reward = torch.where(unstable, torch.full_like(reward, self.cfg.reward.termination), reward)
         reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
 
