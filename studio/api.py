@@ -374,7 +374,9 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
         stem = _SAFE_NAME.sub("_", Path(file.filename or "clip").stem).strip("._")[:80]
         if not stem:
             raise HTTPException(422, "the file name has no usable characters")
-        with tempfile.NamedTemporaryFile(dir=upload_dir, prefix=".upload-", suffix=".npz", delete=False) as tmp:
+        is_bvh = Path(file.filename or "").suffix.lower() == ".bvh"
+        suffix = ".bvh" if is_bvh else ".npz"
+        with tempfile.NamedTemporaryFile(dir=upload_dir, prefix=".upload-", suffix=suffix, delete=False) as tmp:
             size = 0
             while chunk := await file.read(1 << 16):
                 size += len(chunk)
@@ -384,8 +386,15 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
                     raise HTTPException(413, f"clip files are limited to {MAX_UPLOAD_BYTES // (1024 * 1024)} MB")
                 tmp.write(chunk)
         tmp_path = Path(tmp.name)
+        report = None
         try:
-            clip = load_clip(tmp_path)
+            if is_bvh:
+                # A human capture: the two-stage retargeting to the G1 (seconds per thousand frames).
+                from bfm.retarget.pipeline import RetargetConfig, retarget_bvh
+
+                clip, report = await asyncio.to_thread(retarget_bvh, tmp_path, RetargetConfig(name=stem))
+            else:
+                clip = load_clip(tmp_path)
             clip.name = stem
             target = (upload_dir / f"{stem}.npz").resolve()
             if target.parent != upload_dir.resolve():
@@ -401,7 +410,10 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
             target.unlink(missing_ok=True)
             raise
         with session.lock:
-            return clip_info(session.library.clip_index(name))
+            info = clip_info(session.library.clip_index(name))
+        if report is not None:
+            info["retarget_report"] = report.to_dict()
+        return info
 
     # --- checkpoints ------------------------------------------------------------------------------
     def all_checkpoints():

@@ -196,6 +196,18 @@ def test_clips_list_inspect_and_upload(api, studio):
     ok(api.put("/api/goals/clip", json={"clip": CLIP}))
 
 
+def test_bvh_upload_is_retargeted(api, studio):
+    from test_retarget import lafan_like_bvh
+
+    added = ok(api.post("/api/clips", files={"file": ("walk capture.bvh", lafan_like_bvh(frames=30).encode())}), 201)
+    assert added["name"] == "walk_capture" and added["frames"] == 30
+    report = added["retarget_report"]
+    assert report["joint_limit_violations"] == 0
+    assert (studio.state_dir / "clips" / "walk_capture.npz").exists()
+    refused(api.post("/api/clips", files={"file": ("broken.bvh", b"HIERARCHY\nROOT Hips\n{")}), 422)
+    assert not list((studio.state_dir / "clips").glob(".upload-*"))
+
+
 def test_checkpoints_list_load_and_latent_controls(api):
     listed = ok(api.get("/api/checkpoints"))
     assert [c["id"] for c in listed["checkpoints"]] == ["bfm/untrained"] and listed["preferred"] == "bfm/untrained"
