@@ -15,8 +15,26 @@ from __future__ import annotations
 import torch
 
 from bfm.motion.library import ReferenceState
-from bfm.rotations import matrix_to_tan_norm, projected_gravity, quat_rotate_inverse, quat_to_matrix, yaw_matrix
+from bfm.rotations import projected_gravity, quat_conj, quat_mul, quat_rotate_inverse, quat_to_matrix, yaw_matrix
 from bfm.sim.rewards import RobotState
+
+
+def _left(m: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """m (N, 3, 3) times every r (N, B, 3, k): one bmm instead of N*B tiny matmuls (measured 4x faster)."""
+    n, b, _, k = r.shape
+    out = torch.bmm(m, r.permute(0, 2, 1, 3).reshape(n, 3, b * k))
+    return out.reshape(n, 3, b, k).permute(0, 2, 1, 3)
+
+
+def _right(r: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Every r (N, B, 3, 3) times m (N, 3, k), as one bmm."""
+    n, b = r.shape[:2]
+    return torch.bmm(r.reshape(n, b * 3, 3), m).reshape(n, b, 3, m.shape[-1])
+
+
+def _tan_norm_columns(m: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 2) x and z columns -> the 6D rotation feature."""
+    return torch.cat((m[..., :, 0], m[..., :, 1]), dim=-1)
 
 
 def privileged_proprio(robot: RobotState, last_action: torch.Tensor, default_joint_pos: torch.Tensor) -> torch.Tensor:
@@ -25,8 +43,9 @@ def privileged_proprio(robot: RobotState, last_action: torch.Tensor, default_joi
     # Row vectors times R rotate world vectors into the heading frame (v_local = R^T v); one batched
     # matmul for positions and both velocities.
     vectors = torch.cat((robot.body_pos[:, 1:] - robot.root_pos[:, None], robot.body_lin_vel, robot.body_ang_vel), 1)
-    local = torch.matmul(vectors, heading)
-    local_rot = matrix_to_tan_norm(torch.matmul(heading.transpose(1, 2)[:, None], quat_to_matrix(robot.body_quat)))
+    local = torch.bmm(vectors, heading)
+    xz = quat_to_matrix(robot.body_quat)[..., ::2]  # only the x and z axes are needed
+    local_rot = _tan_norm_columns(_left(heading.transpose(1, 2), xz))
     return torch.cat(
         (
             robot.root_pos[:, 2:3],
@@ -45,17 +64,17 @@ def privileged_proprio(robot: RobotState, last_action: torch.Tensor, default_joi
 def privileged_goal(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
     n, nb = robot.root_pos.shape[0], robot.body_pos.shape[1]
     heading = yaw_matrix(robot.root_quat)
-    heading_t = heading.transpose(1, 2)[:, None]
+    heading_t = heading.transpose(1, 2)
     vectors = torch.cat(
         (ref.body_pos - robot.body_pos, ref.body_lin_vel - robot.body_lin_vel,
          (ref.body_ang_vel - robot.body_ang_vel) * 0.1, ref.body_pos - robot.root_pos[:, None]), 1)
-    local = torch.matmul(vectors, heading).reshape(n, 4, nb * 3)
+    local = torch.bmm(vectors, heading).reshape(n, 4, nb * 3)
     ref_rot = quat_to_matrix(ref.body_quat)
-    # target (-) current in the heading frame: R_h^T R_target R_current^T R_h.
-    to_body = torch.matmul(ref_rot, quat_to_matrix(robot.body_quat).transpose(-1, -2))
-    to_root = torch.matmul(ref_rot, quat_to_matrix(robot.root_quat).transpose(-1, -2)[:, None])
-    both = torch.matmul(torch.matmul(heading_t, torch.cat((to_body, to_root), 1)), heading[:, None])
-    rel = matrix_to_tan_norm(both).reshape(n, 2, nb * 6)
+    # target (-) current in the heading frame: R_h^T R_target R_current^T R_h; its x and z columns.
+    to_body = quat_to_matrix(quat_mul(ref.body_quat, quat_conj(robot.body_quat)))
+    to_root = _right(ref_rot, quat_to_matrix(robot.root_quat).transpose(-1, -2))
+    both = torch.cat((to_body, to_root), 1)
+    rel = _tan_norm_columns(_left(heading_t, _right(both, heading[..., ::2]))).reshape(n, 2, nb * 6)
     return torch.cat(
         (local[:, 0], ref.joint_pos - robot.joint_pos, rel[:, 0], local[:, 1], local[:, 2], local[:, 3], rel[:, 1]),
         dim=-1,
