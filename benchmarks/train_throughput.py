@@ -62,6 +62,7 @@ def main() -> None:
         start = time.perf_counter()
         trainer.train(args.iterations, progress=False)
         total = time.perf_counter() - start
+        measured = dict(timers.totals)  # before the env-only runs below add to the counters
         samples = args.iterations * config.env.num_envs * config.ppo.num_steps_per_env
         env = trainer.env
         recorder = sim_throughput.RecordingBackend(env)
@@ -73,7 +74,7 @@ def main() -> None:
     print(f"env alone:    {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
     print(f"raw rollout:  {raw_fps:8.0f} env steps/s (same states and controls)")
     print(f"ratios: training / env {samples / total / sim_fps:.2f}, training / raw {samples / total / raw_fps:.2f}")
-    t = timers.totals
+    t = collections.Counter(measured)
     inside_env = t["physics (rollout)"] + t["resets (RSI, randomisation)"] + t["rewards"]
     shares = {
         "physics (mujoco.rollout)": t["physics (rollout)"],
