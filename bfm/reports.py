@@ -7,9 +7,19 @@ from pathlib import Path
 
 
 def read_jsonl(path: Path) -> list[dict]:
+    """Rows of a log; after a resume from an earlier checkpoint, the rows it superseded are dropped."""
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows: list[dict] = []
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        row = json.loads(line)
+        if "iteration" in row:
+            while rows and rows[-1].get("iteration", -1) >= row["iteration"]:
+                rows.pop()
+        rows.append(row)
+    return rows
 
 
 def learning_curve(run: Path, output: Path, title: str = "") -> Path:
