@@ -68,7 +68,7 @@ def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/p
 
 def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
                randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
-               output: Path | None = None) -> int:
+               output: Path | None = None, motion_dir: Path | None = None) -> int:
     """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
 
     Args:
@@ -77,13 +77,14 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
         randomize: Domain randomisation off, on, or both (two tables).
         repeats: Worlds per clip (with randomisation, each draws other dynamics).
         output: Also write the results as JSON here.
+        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
     """
     from bfm.evaluation import evaluate, make_eval_env
     from bfm.motion.library import MotionLibrary
     from bfm.proxy.policy import ProxyPolicy
 
     policy = ProxyPolicy.load(checkpoint)
-    library = MotionLibrary.from_split(split)
+    library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
@@ -151,7 +152,8 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
 
 
 def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
-             randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None) -> int:
+             randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
+             motion_dir: Path | None = None) -> int:
     """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
 
     Args:
@@ -161,13 +163,14 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
         randomize: Domain randomisation off, on, or both.
         repeats: Worlds per clip.
         output: Also write the results as JSON here.
+        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
     """
     from bfm.dagger import BFMPolicy
     from bfm.evaluation import evaluate, make_eval_env
     from bfm.motion.library import MotionLibrary
 
     policy = BFMPolicy.load(checkpoint).with_mode(mode)
-    library = MotionLibrary.from_split(split)
+    library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)

@@ -180,7 +180,7 @@ def split_paths(split: str, motion_dir: str | Path | None = None) -> list[Path]:
     files = sorted(directory.glob("*.npz"))
     if not files:
         raise ClipError(f"no clips in {directory}: run `bfm assets fetch`")
-    if split == "all":
+    if split == "all" or motion_dir is not None:  # the documented split names only the fetched clips
         return files
     test = set(load_splits()["test"])
     if split == "test":

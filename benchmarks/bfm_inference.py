@@ -1,0 +1,76 @@
+"""Latency of the BFM's deployable path, ``act(proprio, goal, mask)`` (prior mean, then decoder), on the CPU.
+
+    python benchmarks/bfm_inference.py [--checkpoint checkpoints/bfm/bfm.pt]
+
+Without a checkpoint it times a freshly initialised model of the default config (same shapes, same cost).
+Prints median and p99 for batch 1 and batch 256, beside the ONNX Runtime export of the same model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bfm.cvae import BFMCVAE, CVAEConfig
+from bfm.interface import INTERFACE
+from bfm.robot import G1
+from bfm.sim import observations as obs
+
+
+def timings(fn, repeats: int) -> np.ndarray:
+    for _ in range(20):
+        fn()
+    out = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - start
+    return out * 1000.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--repeats", type=int, default=500)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.checkpoint is not None:
+        from bfm.dagger import BFMPolicy
+
+        model, label = BFMPolicy.load(args.checkpoint).model, str(args.checkpoint)
+    else:
+        nb, nj = len(G1.tracked_bodies), G1.num_joints
+        model = BFMCVAE(25 * obs.real_proprio_frame_dim(nj),
+                        obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj), nj, CVAEConfig())
+        label = "untrained default config"
+    model.eval()
+    import onnxruntime as ort
+
+    from bfm.onnx_export import export_onnx
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model, Path(tmp) / "bfm.onnx")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = args.threads
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        print(f"BFM act() latency, {label}, {args.threads} thread(s), {args.repeats} calls")
+        print(f"{'batch':>5s} {'torch p50 ms':>13s} {'torch p99 ms':>13s} {'onnx p50 ms':>12s} {'onnx p99 ms':>12s}")
+        for batch in (1, 256):
+            proprio = torch.randn(batch, model.proprio_dim)
+            goal = torch.randn(batch, INTERFACE.goal_dim)
+            mask = torch.rand(batch, INTERFACE.num_elements) < 0.5
+            t = timings(lambda: model.act(proprio, goal, mask), args.repeats)
+            feeds = {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()}
+            o = timings(lambda: session.run(None, feeds), args.repeats)
+            print(f"{batch:5d} {np.median(t):13.3f} {np.percentile(t, 99):13.3f} {np.median(o):12.3f} "
+                  f"{np.percentile(o, 99):12.3f}")
+
+
+if __name__ == "__main__":
+    main()
