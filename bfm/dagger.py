@@ -15,6 +15,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -38,6 +39,13 @@ CHECKPOINT_KIND = "bfm.cvae"
 
 @dataclasses.dataclass(frozen=True)
 class MaskCurriculumConfig:
+    """How masks are drawn. ``bernoulli`` is the paper's BFM; ``fixed`` gives a specialist (one mode's mask
+    always); ``hover`` is HOVER's two-stage strategy (a mode first, then each of its elements kept with
+    probability p), the baselines of the paper's tables."""
+
+    strategy: Literal["bernoulli", "fixed", "hover"] = "bernoulli"
+    mode: str = "tracking"  # the specialist's mode (strategy "fixed")
+    hover_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "root_only", "keypoints_only", "joints_only")
     initial_p: float = 1.0
     final_p: float = 0.5
     decay: float = 0.9  # p <- final + (p - final) * decay on each iteration above the threshold
@@ -82,8 +90,19 @@ class MaskCurriculum:
         return self.p
 
     def sample(self, n: int, interface, generator: torch.Generator) -> torch.Tensor:
+        c = self.config
+        if c.strategy == "fixed":
+            return torch.as_tensor(mode_mask(c.mode, interface)).expand(n, -1).clone()
         masks = interface.sample_masks(n, self.p, generator)
-        empty = torch.rand(n, generator=generator) < self.config.empty_mask_prob
+        if c.strategy == "hover":
+            modes = torch.stack([torch.as_tensor(mode_mask(m, interface)) for m in c.hover_modes])
+            chosen = torch.randint(len(c.hover_modes), (n,), generator=generator)
+            masks &= modes[chosen]
+            # never leave a world with nothing to follow: keep at least the mode's first element
+            first = modes[chosen].float().argmax(-1)
+            masks[torch.arange(n), first] |= ~masks.any(-1)
+            return masks
+        empty = torch.rand(n, generator=generator) < c.empty_mask_prob
         masks[empty] = False
         return masks
 

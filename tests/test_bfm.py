@@ -151,3 +151,15 @@ def test_named_modes():
 
     with pytest.raises(MaskError, match="unknown control mode"):
         mode_mask("dance")
+
+
+def test_baseline_mask_strategies():
+    gen = torch.Generator().manual_seed(0)
+    fixed = MaskCurriculum(MaskCurriculumConfig(strategy="fixed", mode="vr")).sample(50, INTERFACE, gen)
+    assert torch.equal(fixed, torch.as_tensor(mode_mask("vr")).expand(50, -1))
+    hover_cfg = MaskCurriculumConfig(strategy="hover", initial_p=0.5)
+    hover = MaskCurriculum(hover_cfg).sample(400, INTERFACE, gen)
+    modes = [torch.as_tensor(mode_mask(m)) for m in hover_cfg.hover_modes]
+    for row in hover:
+        assert row.any() and any(torch.equal(row & m, row) for m in modes)  # within one mode
+    assert hover.float().mean() < 0.5  # sparser than a full mode
