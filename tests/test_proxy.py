@@ -77,6 +77,14 @@ def test_checkpoint_saves_loads_and_resumes_to_the_same_state(tiny_lib, tmp_path
     assert json.loads(lines[-1])["iteration"] == 3
 
 
+def test_no_filtering_while_the_policy_is_still_learning(tiny_lib):
+    lib = MotionLibrary(tiny_lib.clips)
+    miner = HardNegativeMiner(MiningConfig(plateau_patience=2, filter_after_failures=3), lib)
+    for it in range(8):  # success stays at 0.5 < filter_min_success 0.6: a plateau, but not a capable policy
+        assert miner.update(_result(lib.names, [0.0, 1.0]), iteration=it) == []
+    assert miner.filtered == [] and lib.weights[0] > 0
+
+
 def _result(names, successes):
     return EvalResult([ClipResult(n, s, 10, {m: 1.0 for m in ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")})
                        for n, s in zip(names, successes)])
@@ -92,7 +100,8 @@ def test_mining_raises_failed_and_lowers_tracked_weights(tiny_lib):
 
 def test_persistent_failures_are_filtered_and_reported_on_a_plateau(tiny_lib):
     lib = MotionLibrary(tiny_lib.clips)
-    miner = HardNegativeMiner(MiningConfig(plateau_patience=2, filter_after_failures=3), lib)
+    miner = HardNegativeMiner(MiningConfig(plateau_patience=2, filter_after_failures=3, filter_min_success=0.5,
+                                           max_filter_fraction=0.5), lib)
     new = []
     for it in range(6):
         new += miner.update(_result(lib.names, [0.0, 1.0]), iteration=it)

@@ -48,6 +48,11 @@ class MiningConfig:
     plateau_patience: int = 5  # evaluations without a better success rate before filtering
     plateau_tolerance: float = 0.01
     filter_after_failures: int = 5  # consecutive failed evaluations that mark a clip implausible
+    # Filtering judges clips "beyond the capabilities of the current proxy"; that only means something once
+    # the proxy tracks most of the set. Without these guards a policy still learning plateaued at 7%
+    # success and 13 of 14 clips were filtered (seen).
+    filter_min_success: float = 0.6
+    max_filter_fraction: float = 0.25  # of the enabled clips, per filtering event
 
 
 @dataclasses.dataclass(frozen=True)

@@ -55,13 +55,14 @@ class HardNegativeMiner:
         else:
             self.evals_since_best += 1
         new: list[FilteredClip] = []
-        if self.evals_since_best >= c.plateau_patience:
+        if self.evals_since_best >= c.plateau_patience and self.best_success >= c.filter_min_success:
             for i, name in enumerate(self.library.names):
                 if enabled[i] and self.consecutive_failures[i] >= c.filter_after_failures:
                     new.append(FilteredClip(name, iteration, int(self.consecutive_failures[i]),
                                             by_name[name].metrics["mpkpe"]))
-            if len(new) == int(enabled.sum()):
-                new = []  # never filter the whole set: it means the policy is not there yet
+            # the worst first, and never more than a share of the set at once
+            new.sort(key=lambda f: -f.last_mpkpe_mm)
+            new = new[: int(c.max_filter_fraction * int(enabled.sum()))]
             self.filtered.extend(new)
         self.library.set_enabled(self.enabled_clips)
         self.history.append({
