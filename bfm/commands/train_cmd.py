@@ -90,7 +90,7 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
-        print(result.table(f"proxy on {split}, randomisation {setting}"))
+        print(result.table(f"proxy on {motion_dir or split}, randomisation {setting}"))
         print()
         results[setting] = result.to_dict()
     if output is not None:
@@ -176,7 +176,7 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
-        print(result.table(f"BFM ({mode}) on {split}, randomisation {setting}"))
+        print(result.table(f"BFM ({mode}) on {motion_dir or split}, randomisation {setting}"))
         results[setting] = result.to_dict()
     if output is not None:
         output.parent.mkdir(parents=True, exist_ok=True)
