@@ -79,18 +79,24 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
         output: Also write the results as JSON here.
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
     """
-    from bfm.evaluation import evaluate, make_eval_env
-    from bfm.motion.library import MotionLibrary
     from bfm.proxy.policy import ProxyPolicy
 
-    policy = ProxyPolicy.load(checkpoint)
+    return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output)
+
+
+def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
+                         output: Path | None) -> int:
+    """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
+    from bfm.evaluation import evaluate, make_eval_env
+    from bfm.motion.library import MotionLibrary
+
     library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
-        print(result.table(f"proxy on {motion_dir or split}, randomisation {setting}"))
+        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}"))
         print()
         results[setting] = result.to_dict()
     if output is not None:
@@ -166,22 +172,9 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
     """
     from bfm.dagger import BFMPolicy
-    from bfm.evaluation import evaluate, make_eval_env
-    from bfm.motion.library import MotionLibrary
 
     policy = BFMPolicy.load(checkpoint).with_mode(mode)
-    library = MotionLibrary.from_split(split, motion_dir)
-    results = {}
-    for setting in (("off", "on") if randomize == "both" else (randomize,)):
-        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
-        result = evaluate(policy, env, repeats=repeats)
-        env.close()
-        print(result.table(f"BFM ({mode}) on {motion_dir or split}, randomisation {setting}"))
-        results[setting] = result.to_dict()
-    if output is not None:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(json.dumps(results, indent=2))
-    return 0
+    return _evaluate_and_report(policy, f"BFM ({mode})", split, motion_dir, randomize, repeats, output)
 
 
 COMMANDS["bfm"] = train_bfm
