@@ -28,3 +28,15 @@ def stored_config(log_dir: Path, config_type):
         raise FileNotFoundError(f"--resume: no checkpoint at {latest}")
     state = torch.load(latest, map_location="cpu", weights_only=False)
     return from_dict(config_type, state["config"]), state
+
+
+def load_checkpoint(path: str | Path, kinds: tuple[str, ...], what: str) -> dict:
+    """A saved dict whose ``kind`` is one of ``kinds``, or a clear error naming what was expected."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no {what} checkpoint at {path}")
+    data = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(data, dict) or data.get("kind") not in kinds:
+        found = data.get("kind") if isinstance(data, dict) else type(data).__name__
+        raise ValueError(f"{path} is not a {what} checkpoint (found kind {found!r})")
+    return data

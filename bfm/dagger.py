@@ -22,7 +22,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import save_rotating
+from bfm.checkpoints import load_checkpoint, save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
 from bfm.evaluation import evaluate, make_eval_env
@@ -144,12 +144,7 @@ class BFMPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> "BFMPolicy":
-        path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no BFM checkpoint at {path}")
-        data = torch.load(path, map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("kind") not in (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"):
-            raise ValueError(f"{path} is not a BFM checkpoint")
+        data = load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM")
         config = from_dict(BFMTrainConfig, data["config"])
         dims = data["dims"]
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)

@@ -167,12 +167,9 @@ class ResidualPolicy:
         from bfm.cvae import BFMCVAE
         from bfm.dagger import BFMTrainConfig
 
-        path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no residual checkpoint at {path}")
-        data = torch.load(path, map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("kind") != CHECKPOINT_KIND:
-            raise ValueError(f"{path} is not a residual policy file")
+        from bfm.checkpoints import load_checkpoint
+
+        data = load_checkpoint(path, (CHECKPOINT_KIND,), "residual")
         bfm_cfg = from_dict(BFMTrainConfig, data["bfm"]["config"])
         dims = data["bfm"]["dims"]
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], bfm_cfg.cvae)

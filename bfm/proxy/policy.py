@@ -62,12 +62,9 @@ class ProxyPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> "ProxyPolicy":
-        path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no proxy checkpoint at {path}")
-        data = torch.load(path, map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("kind") not in (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"):
-            raise ValueError(f"{path} is not a proxy checkpoint (kind {data.get('kind') if isinstance(data, dict) else type(data)})")
+        from bfm.checkpoints import load_checkpoint
+
+        data = load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "proxy")
         config = from_dict(ProxyTrainConfig, data["config"])
         actor = build_actor(data["obs_dim"], config.ppo)
         state = data["actor"] if "actor" in data else data["alg"]["actor_state_dict"]
