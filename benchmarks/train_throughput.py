@@ -5,7 +5,10 @@ physics (the rollout call), observations, rewards and resets (the rest of the en
 inference and the network update; then the bare simulator (env steps with zero actions) and raw
 mujoco.rollout over the same states, for the same N.
 
-    python benchmarks/train_throughput.py [--num-envs 256] [--iterations 5]
+    python benchmarks/train_throughput.py [--num-envs 256] [--iterations 5] [--precision off on]
+
+With two precisions (fp32 "off", bf16 autocast "on") it trains both in the same run and prints the
+speed-up of the bf16 update beside the fp32 one.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import time
 
 import torch
 
-from bfm.proxy.config import ProxyTrainConfig
+import dataclasses
+
+from bfm.proxy.config import ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim import env as env_module
@@ -46,8 +51,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--precision", nargs="+", default=["off", "on"], choices=["off", "on", "auto"],
+                        help="PPO update precision(s) to measure, in this order")
     args = parser.parse_args()
-    config = ProxyTrainConfig(env=EnvConfig(num_envs=args.num_envs))
+    if "on" in args.precision and not mixed_precision_enabled("auto"):
+        print("this CPU reports no bf16 support: measuring fp32 only")
+        args.precision = ["off"]
+    fps = {}
+    for precision in args.precision:
+        fps[precision] = measure(args, precision)
+    if "off" in fps and "on" in fps:
+        print(f"\nbf16 update vs fp32: training throughput x{fps['on'] / fps['off']:.2f} "
+              f"({fps['on']:.0f} vs {fps['off']:.0f} env steps/s)")
+
+
+def measure(args, precision: str) -> float:
+    base = ProxyTrainConfig(env=EnvConfig(num_envs=args.num_envs))
+    config = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, mixed_precision=precision))
     timers = Timers()
     with tempfile.TemporaryDirectory() as tmp:
         trainer = ProxyTrainer(config, tmp)
@@ -69,7 +89,8 @@ def main() -> None:
         env.backend.step = recorder
         sim_fps = sim_throughput.env_steps(env, 50)
         raw_fps = sim_throughput.raw_rollout(env, recorder.records)
-    print(f"N={config.env.num_envs}, {args.iterations} PPO iterations of {config.ppo.num_steps_per_env} steps")
+    print(f"\n== update precision {precision}: N={config.env.num_envs}, {args.iterations} PPO iterations "
+          f"of {config.ppo.num_steps_per_env} steps")
     print(f"PPO training: {samples / total:8.0f} env steps/s")
     print(f"env alone:    {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
     print(f"raw rollout:  {raw_fps:8.0f} env steps/s (same states and controls)")
@@ -90,6 +111,7 @@ def main() -> None:
     print("share of training time:")
     for label, seconds in shares.items():
         print(f"  {label:34s} {seconds / total:6.1%}")
+    return samples / total
 
 
 if __name__ == "__main__":

@@ -32,6 +32,24 @@ class PPOConfig:
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"
     obs_normalization: bool = True
+    # bf16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``). On this machine's AMX/AVX512-bf16
+    # CPU a minibatch of the 1104-dim actor + critic takes 23 ms instead of 65-75 ms (measured); the update
+    # was 60% of an iteration. "auto" turns it on only where oneDNN reports bf16 support.
+    mixed_precision: str = "auto"  # "auto" | "on" | "off"
+
+
+def mixed_precision_enabled(setting: str) -> bool:
+    if setting not in ("auto", "on", "off"):
+        raise ValueError(f"mixed_precision must be auto, on or off, got {setting!r}")
+    if setting == "auto":
+        import torch
+
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return setting == "on"
+
+
+# Fields of PPOConfig that shape the networks: a checkpoint resumes under any other change.
+NETWORK_FIELDS = ("actor_hidden_dims", "critic_hidden_dims", "activation", "obs_normalization")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,7 +18,7 @@ from bfm.checkpoints import save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
-from bfm.proxy.config import ProxyTrainConfig
+from bfm.proxy.config import NETWORK_FIELDS, ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, build_actor, build_critic
 from bfm.proxy.vecenv import ProxyVecEnv
@@ -52,6 +52,7 @@ class ProxyTrainer:
             clip_param=ppo.clip_param, gamma=ppo.gamma, lam=ppo.lam, value_loss_coef=ppo.value_loss_coef,
             entropy_coef=ppo.entropy_coef, learning_rate=ppo.learning_rate, max_grad_norm=ppo.max_grad_norm,
             schedule=ppo.schedule, desired_kl=ppo.desired_kl, device="cpu",
+            use_mixed_precision=mixed_precision_enabled(ppo.mixed_precision),
         )
         self.miner = HardNegativeMiner(config.mining, self.library)
         self._eval_env: TrackingEnv | None = None
@@ -90,7 +91,8 @@ class ProxyTrainer:
         if state.get("kind") != self.checkpoint_kind:
             raise ValueError(f"{path} is not a {self.checkpoint_kind} checkpoint")
         saved = from_dict(type(self.config), state["config"])
-        if saved.ppo != self.config.ppo or state["obs_dim"] != self.obs_dim:
+        if (any(getattr(saved.ppo, f) != getattr(self.config.ppo, f) for f in NETWORK_FIELDS)
+                or state["obs_dim"] != self.obs_dim):
             raise ValueError("the checkpoint's network config differs from this run's; resume with its config")
         self.alg.load(state["alg"], None, strict=True)
         self.alg.learning_rate = state["learning_rate"]
