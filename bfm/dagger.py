@@ -28,7 +28,7 @@ from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.modes import mode_mask
 from bfm.motion.library import MotionLibrary
-from bfm.proxy.config import MiningConfig
+from bfm.proxy.config import MiningConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.robot import G1
@@ -61,6 +61,8 @@ class DAggerConfig:
     learning_rate: float = 3.0e-4
     kl_weight: float = 0.01  # lambda_KL
     max_grad_norm: float = 1.0
+    # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
+    mixed_precision: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +175,7 @@ class DAggerTrainer:
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate)
         self.masks_curriculum = MaskCurriculum(config.masks)
+        self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.seed + 1)
         self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
         self.miner = HardNegativeMiner(config.mining, self.library)
@@ -209,6 +212,8 @@ class DAggerTrainer:
         mu_q, sigma_q = model.encode_posterior(batch["privileged"], batch["mask"], mu_p)
         z = mu_q + sigma_q * torch.randn_like(mu_q)
         action = model.decode(batch["proprio"], z)
+        # the losses in fp32 even when the networks ran under bf16 autocast
+        action, mu_q, sigma_q, mu_p, sigma_p = (t.float() for t in (action, mu_q, sigma_q, mu_p, sigma_p))
         dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
         loss = dagger + self.config.dagger.kl_weight * kl
@@ -225,7 +230,8 @@ class DAggerTrainer:
             order = torch.randperm(n, generator=self.generator)
             for k in range(cfg.num_mini_batches):
                 idx = order[k * size:(k + 1) * size]
-                loss, parts = self.loss({key: value[idx] for key, value in batch.items()})
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16):
+                    loss, parts = self.loss({key: value[idx] for key, value in batch.items()})
                 self.optimizer.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
