@@ -120,18 +120,31 @@ def denormalize_actions(env: TrackingEnv, actions: torch.Tensor) -> torch.Tensor
 class BFMPolicy:
     """A trained BFM driving an env in a control mode (the evaluation runner's policy signature)."""
 
-    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None):
+    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None, lam: float = 0.0):
+        if lam < 0:
+            raise ValueError(f"lambda must be >= 0, got {lam}")
         self.model = model.eval()
         self.config = config
         self.mask = torch.as_tensor(mode_mask("tracking") if mask is None else mask)
+        self.lam = float(lam)
 
     def with_mode(self, mode) -> "BFMPolicy":
-        return BFMPolicy(self.model, self.config, mode_mask(mode))
+        return BFMPolicy(self.model, self.config, mode_mask(mode), self.lam)
+
+    def with_modulation(self, lam: float) -> "BFMPolicy":
+        """Behaviour modulation: z = (1 + lam) mu(s, g) - lam mu(s, empty) in this policy's mode."""
+        return BFMPolicy(self.model, self.config, self.mask.numpy(), lam)
 
     @torch.no_grad()
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
+        from bfm.latent import modulate
+
         mask = self.mask.expand(env.num_envs, -1)
-        action = self.model.act(env.real_proprio(), env.control_goal(), mask)
+        proprio, goal = env.real_proprio(), env.control_goal()
+        if self.lam:
+            action = self.model.decode(proprio, modulate(self.model, proprio, goal, mask, self.lam))
+        else:
+            action = self.model.act(proprio, goal, mask)
         return denormalize_actions(env, action)
 
     def save(self, path: str | Path, card: dict | None = None) -> Path:

@@ -15,12 +15,16 @@ import torch
 from bfm.cvae import BFMCVAE
 
 
-def compose(model: BFMCVAE, proprio, goal, mask_a, mask_b, alpha: float) -> torch.Tensor:
-    if not 0.0 <= alpha <= 1.0:
+def compose(model: BFMCVAE, proprio, goal, mask_a, mask_b, alpha: float | torch.Tensor) -> torch.Tensor:
+    """``alpha`` is one number or one per world (N,), so a sweep over alpha runs as one batch."""
+    alpha_t = torch.as_tensor(alpha, dtype=proprio.dtype)
+    if not bool(((alpha_t >= 0.0) & (alpha_t <= 1.0)).all()):
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    if alpha_t.ndim == 1:
+        alpha_t = alpha_t.unsqueeze(-1)
     mu_a, _ = model.encode_prior(proprio, goal, mask_a)
     mu_b, _ = model.encode_prior(proprio, goal, mask_b)
-    return (1.0 - alpha) * mu_a + alpha * mu_b
+    return (1.0 - alpha_t) * mu_a + alpha_t * mu_b
 
 
 def modulate(model: BFMCVAE, proprio, goal, mask, lam: float) -> torch.Tensor:
@@ -40,7 +44,7 @@ class LatentRule:
 
     mask: torch.Tensor  # (E,) or (N, E) bool
     mask_b: torch.Tensor | None = None
-    alpha: float = 0.0
+    alpha: float | torch.Tensor = 0.0  # one value or one per world
     lam: float = 0.0
 
     @torch.no_grad()

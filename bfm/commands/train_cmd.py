@@ -13,6 +13,7 @@ from bfm.checkpoints import stored_config
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
+from bfm.tables import TablesConfig
 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
@@ -249,3 +250,65 @@ def curve(run: Positional[Path], output: Path = Path("reports/curve.png"), title
 
 
 REPORT_COMMANDS = {"curve": curve}
+
+
+def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
+    """Write the paper's Table III (VR teleoperation, motion tracking) and Table IV (locomotion) on our data.
+
+    Rows: proxy, specialist per task, HOVER-style, BFM by RL from scratch, BFM, BFM with modulation lambda;
+    columns: train split, test split, held-out human clips. Rows whose model path is empty say "not
+    trained". Writes table3.md/.csv, table4.md/.csv and tables.json under OUTPUT.
+
+    Args:
+        config: Which policy files fill which rows (--config.models.hover PATH, ...), lambdas, sets.
+        output: Folder for the tables.
+    """
+    import shlex
+    import sys
+
+    from bfm.tables import TableBuilder, write_tables
+
+    builder = TableBuilder(config)
+    command = "bfm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for path in write_tables(builder, output, command):
+        print(f"wrote {path}")
+    print((output / "table3.md").read_text())
+    print((output / "table4.md").read_text())
+    return 0
+
+
+def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_only", mode_b: str = "keypoints_only",
+                 steps: int = 11, seconds: float | None = None, output: Path = Path("reports/composition")) -> int:
+    """Composition sweep: alpha from 0 to 1 between two control modes on one clip; PNG and JSON.
+
+    Args:
+        checkpoint: A BFM policy file.
+        clip: A clip name of the fetched set (see `bfm motions list`).
+        mode_a: The mode at alpha = 0.
+        mode_b: The mode at alpha = 1.
+        steps: Number of alphas, evenly from 0 to 1.
+        seconds: Track only the clip's first SECONDS.
+        output: Folder for composition.png and composition.json.
+    """
+    import numpy as np
+
+    from bfm.dagger import BFMPolicy
+    from bfm.motion.library import MotionLibrary
+    from bfm.tables import composition_sweep, plot_sweep
+
+    if steps < 2:
+        raise SystemExit("--steps must be at least 2")
+    policy = BFMPolicy.load(checkpoint)
+    sweep = composition_sweep(policy, MotionLibrary.from_split("all"), clip, mode_a, mode_b,
+                              np.linspace(0.0, 1.0, steps), seconds)
+    output.mkdir(parents=True, exist_ok=True)
+    (output / "composition.json").write_text(json.dumps(sweep, indent=2))
+    png = plot_sweep(sweep, output / "composition.png")
+    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"]):
+        print(f"alpha {a:.2f}: MPKPE {e:7.1f} mm, tracked {s:.2f} of the clip")
+    print(f"wrote {png}")
+    return 0
+
+
+EVAL_COMMANDS["tables"] = eval_tables
+EVAL_COMMANDS["compose"] = eval_compose

@@ -1,0 +1,263 @@
+"""The paper's evaluation tables on our data (Tables III and IV), and the composition sweep (V.C).
+
+Table III: VR teleoperation and motion tracking (MPJPE, MPKPE, E_lin, E_ang); Table IV: locomotion
+(E_lin,xy, E_ang,z). Rows: the proxy, a specialist per task (distilled under that task's fixed mask),
+a HOVER-style policy (its two-stage mask), the BFM architecture trained by RL from scratch, the BFM, and
+for tracking the BFM with behaviour modulation at each lambda. Columns: the training split, the test split
+and a held-out set of clips no model saw (the retargeted human captures). Every cell is the evaluation
+runner of ``bfm.evaluation`` (each clip from its start to its end or to the 0.5 m failure), so every row
+is measured the same way. A model that is not given (not trained yet) gets a row that says so, never a
+number.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bfm.evaluation import EvalResult, evaluate, make_eval_env
+from bfm.metrics import METRIC_NAMES
+from bfm.motion.library import MotionLibrary
+
+
+@dataclasses.dataclass(frozen=True)
+class TableModels:
+    """Policy files per row; an empty path marks a model that is not trained yet."""
+
+    proxy: str = "checkpoints/proxy/proxy.pt"
+    bfm: str = "checkpoints/bfm/bfm.pt"
+    specialist_tracking: str = ""
+    specialist_vr: str = ""
+    specialist_locomotion: str = ""
+    hover: str = ""
+    scratch: str = ""  # the BFM architecture trained with PPO (bfm train bfm-scratch)
+
+
+@dataclasses.dataclass(frozen=True)
+class TablesConfig:
+    models: TableModels = TableModels()
+    lambdas: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0)
+    sets: tuple[str, ...] = ("train", "test", "heldout")
+    heldout_dir: str = ""  # default: the retargeted human clips in the asset cache
+    randomize: bool = False
+    max_seconds: float | None = None  # judge long clips on their first part only (quick tables)
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    section: str
+    method: str
+    model: str  # a TableModels field
+    mode: str
+    lam: float = 0.0
+
+
+TABLE3_METRICS = ("mpjpe", "mpkpe", "e_lin", "e_ang")
+TABLE4_METRICS = ("e_lin_xy", "e_ang_z")
+METRIC_TITLES = {"mpjpe": "MPJPE (rad)", "mpkpe": "MPKPE (mm)", "e_lin": "E_lin (m/s)", "e_ang": "E_ang (rad/s)",
+                 "e_lin_xy": "E_lin,xy (m/s)", "e_ang_z": "E_ang,z (rad/s)", "success": "success"}
+SET_TITLES = {"train": "train split", "test": "test split", "heldout": "held-out (human, unseen)"}
+
+
+def table3_rows(lambdas: tuple[float, ...]) -> list[Row]:
+    rows = [Row("", "Proxy agent", "proxy", "tracking")]
+    for section, mode in (("VR teleoperation", "vr"), ("Motion tracking", "tracking")):
+        rows += [Row(section, "Specialist", f"specialist_{mode}", mode), Row(section, "HOVER-style", "hover", mode),
+                 Row(section, "BFM (RL from scratch)", "scratch", mode), Row(section, "BFM", "bfm", mode)]
+    rows += [Row("Motion tracking", f"BFM, lambda = {lam:g}", "bfm", "tracking", lam) for lam in lambdas]
+    return rows
+
+
+def table4_rows() -> list[Row]:
+    return [Row("Locomotion", "Specialist", "specialist_locomotion", "locomotion"),
+            Row("Locomotion", "HOVER-style", "hover", "locomotion"),
+            Row("Locomotion", "BFM (RL from scratch)", "scratch", "locomotion"),
+            Row("Locomotion", "BFM", "bfm", "locomotion")]
+
+
+def load_row_policy(row: Row, path: str):
+    if row.model == "proxy":
+        from bfm.proxy.policy import ProxyPolicy
+
+        return ProxyPolicy.load(path)
+    from bfm.dagger import BFMPolicy
+
+    return BFMPolicy.load(path).with_mode(row.mode).with_modulation(row.lam)
+
+
+def set_library(name: str, heldout_dir: str) -> MotionLibrary:
+    if name in ("train", "test"):
+        return MotionLibrary.from_split(name)
+    if name == "heldout":
+        if heldout_dir:
+            return MotionLibrary.from_split("all", heldout_dir)
+        from bfm.retarget.human_set import human_clip_paths
+
+        return MotionLibrary.from_files(human_clip_paths())
+    raise ValueError(f"unknown evaluation set '{name}': use train, test or heldout")
+
+
+class TableBuilder:
+    """Evaluates each (model, mode, lambda, set) once and lays the results out as the paper's tables."""
+
+    def __init__(self, config: TablesConfig, libraries: dict[str, MotionLibrary] | None = None):
+        self.config = config
+        self.libraries = libraries if libraries is not None else {
+            s: set_library(s, config.heldout_dir) for s in config.sets}
+        self.results: dict[tuple, EvalResult | None] = {}
+        self._policies: dict[tuple, object] = {}
+
+    def path_of(self, row: Row) -> str:
+        return getattr(self.config.models, row.model)
+
+    def cell(self, row: Row, set_name: str) -> EvalResult | None:
+        key = (row.model, row.mode, row.lam, set_name)
+        if key not in self.results:
+            path = self.path_of(row)
+            if not path:
+                self.results[key] = None
+            else:
+                pkey = (row.model, row.mode, row.lam)
+                if pkey not in self._policies:
+                    if not Path(path).exists():
+                        raise FileNotFoundError(f"{row.method} ({row.model}): no policy file at {path}")
+                    self._policies[pkey] = load_row_policy(row, path)
+                policy = self._policies[pkey]
+                library = self.libraries[set_name]
+                env = make_eval_env(library, policy.config.env, randomize=self.config.randomize)
+                self.results[key] = evaluate(policy, env, max_seconds=self.config.max_seconds)
+                env.close()
+        return self.results[key]
+
+    def table(self, rows: list[Row], metrics: tuple[str, ...]) -> list[dict]:
+        out = []
+        for row in rows:
+            for set_name in self.config.sets:
+                result = self.cell(row, set_name)
+                entry = {"section": row.section, "method": row.method, "model": row.model, "mode": row.mode,
+                         "lambda": row.lam, "set": set_name, "trained": result is not None}
+                if result is not None:
+                    entry["success"] = result.success_rate
+                    entry.update({m: result.mean(m) for m in metrics})
+                out.append(entry)
+        return out
+
+
+def _fmt(metric: str, value: float) -> str:
+    return f"{value:.1f}" if metric == "mpkpe" else f"{value:.3f}" if metric != "success" else f"{value:.2f}"
+
+
+def to_markdown(entries: list[dict], metrics: tuple[str, ...], sets: tuple[str, ...], title: str) -> str:
+    cols = ("success",) + metrics
+    head = "| method | " + " | ".join(f"{SET_TITLES.get(s, s)}: {METRIC_TITLES[m]}" for s in sets for m in cols) + " |"
+    lines = [f"### {title}", "", head, "|" + "---|" * (1 + len(sets) * len(cols))]
+    section = None
+    by_row: dict[tuple, dict[str, dict]] = {}
+    for e in entries:
+        by_row.setdefault((e["section"], e["method"]), {})[e["set"]] = e
+    for (sec, method), cells in by_row.items():
+        if sec != section and sec:
+            lines.append(f"| **{sec}** |" + " |" * (len(sets) * len(cols)))
+        section = sec
+        values = []
+        for s in sets:
+            e = cells[s]
+            values += [_fmt(m, e[m]) if e["trained"] else "not trained" for m in cols]
+        lines.append(f"| {method} | " + " | ".join(values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list[Path]:
+    output.mkdir(parents=True, exist_ok=True)
+    cfg = builder.config
+    written = []
+    everything = {}
+    for name, rows, metrics, title in (
+        ("table3", table3_rows(cfg.lambdas), TABLE3_METRICS, "Table III: VR teleoperation and motion tracking"),
+        ("table4", table4_rows(), TABLE4_METRICS, "Table IV: locomotion (velocity tracking)"),
+    ):
+        entries = builder.table(rows, metrics)
+        everything[name] = entries
+        md = to_markdown(entries, metrics, cfg.sets, title)
+        note = (f"\nMade by `{command}`. " if command else "\n") + (
+            "Each clip from its start to its end or to the 0.5 m mean-link-distance failure; randomisation "
+            + ("on" if cfg.randomize else "off")
+            + (f"; clips judged on their first {cfg.max_seconds:g} s" if cfg.max_seconds else "") + ".\n")
+        (output / f"{name}.md").write_text(md + note)
+        with open(output / f"{name}.csv", "w", newline="") as f:
+            fields = ["section", "method", "model", "mode", "lambda", "set", "trained", "success", *metrics]
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            for e in entries:
+                writer.writerow({k: e.get(k, "") for k in fields})
+        written += [output / f"{name}.md", output / f"{name}.csv"]
+    (output / "tables.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), **everything}, indent=2))
+    written.append(output / "tables.json")
+    return written
+
+
+# --- composition sweep ------------------------------------------------------------------------------
+@torch.no_grad()
+def composition_sweep(policy, library: MotionLibrary, clip: str, mode_a: str, mode_b: str,
+                      alphas: np.ndarray, seconds: float | None = None) -> dict:
+    """Track one clip from its start with z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), one world per
+    alpha (all in one batch), and report each alpha's tracking error and survival."""
+    from bfm.latent import LatentRule
+    from bfm.modes import mode_mask
+    from bfm.rollout import run_rollout
+    from bfm.sim.env import TrackingEnv
+    from bfm.sim.randomization import RandomizationConfig
+
+    alphas = np.asarray(alphas, dtype=np.float32)
+    if alphas.ndim != 1 or len(alphas) == 0:
+        raise ValueError("alphas must be a non-empty list of numbers in [0, 1]")
+    c = library.clip_index(clip)
+    one = MotionLibrary([library.clips[c]])
+    cfg = dataclasses.replace(policy.config.env, num_envs=len(alphas), randomization=RandomizationConfig.off(),
+                              termination_distance=1.0e9,
+                              termination_curriculum=dataclasses.replace(policy.config.env.termination_curriculum,
+                                                                         enabled=False))
+    env = TrackingEnv(cfg, one)
+    n = len(alphas)
+    env.reset_to(torch.arange(n), torch.zeros(n, dtype=torch.long), torch.zeros(n))
+    duration = float(one.duration[0]) if seconds is None else min(seconds, float(one.duration[0]))
+    steps = int(duration / env.dt)
+    rule = LatentRule(torch.as_tensor(mode_mask(mode_a)), torch.as_tensor(mode_mask(mode_b)), torch.as_tensor(alphas))
+    record = run_rollout(policy.model, env, rule, steps)
+    env.close()
+    # failure as in the evaluation runner: the first frame past 0.5 m mean link distance ends a world's score
+    failed = record.errors["mpkpe"] > 500.0
+    alive = (torch.cumsum(failed.int(), 0) - failed.int()) == 0
+    weights = alive.float()
+    out = {"clip": clip, "mode_a": mode_a, "mode_b": mode_b, "seconds": duration, "alphas": alphas.tolist()}
+    for name in METRIC_NAMES:
+        out[name] = ((record.errors[name] * weights).sum(0) / weights.sum(0).clamp_min(1)).tolist()
+    out["survival"] = weights.mean(0).tolist()
+    return out
+
+
+def plot_sweep(sweep: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot(sweep["alphas"], sweep["mpkpe"], "o-")
+    ax[0].set_xlabel(f"alpha ({sweep['mode_a']} -> {sweep['mode_b']})")
+    ax[0].set_ylabel("MPKPE (mm)")
+    ax[1].plot(sweep["alphas"], sweep["survival"], "o-", color="tab:green")
+    ax[1].set_xlabel("alpha")
+    ax[1].set_ylabel("share of the clip tracked (< 0.5 m)")
+    ax[1].set_ylim(0, 1.05)
+    fig.suptitle(f"Composition sweep on {sweep['clip']} ({sweep['seconds']:.1f} s)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,92 @@
+"""The paper's tables and the composition sweep, on tiny policies and synthetic clips."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bfm.cvae import BFMCVAE, CVAEConfig
+from bfm.dagger import BFMPolicy, BFMTrainConfig
+from bfm.motion.library import MotionLibrary
+from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
+from bfm.proxy.trainer import ProxyTrainer
+from bfm.sim.env import EnvConfig
+from bfm.sim.randomization import RandomizationConfig
+from bfm.tables import TableBuilder, TableModels, TablesConfig, composition_sweep, plot_sweep, write_tables
+
+from conftest import synthetic_clip
+
+TINY = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
+ENV = EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2)
+
+
+@pytest.fixture(scope="module")
+def libraries(assets):
+    train = MotionLibrary([synthetic_clip("walk", seconds=1.0), synthetic_clip("stand", seconds=1.0, speed=0.0)])
+    test = MotionLibrary([synthetic_clip("walk_other", seconds=1.0, speed=0.3)])
+    return {"train": train, "test": test}
+
+
+@pytest.fixture(scope="module")
+def policy_files(libraries, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models")
+    cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, update_threads=1)
+    proxy = ProxyTrainer(cfg, out / "proxy_run", library=libraries["train"]).policy().save(out / "proxy.pt")
+    torch.manual_seed(0)
+    model = BFMCVAE(25 * 75, 1104, 23, TINY)
+    for p in model.parameters():  # a non-trivial latent, so modulation changes the action
+        torch.nn.init.normal_(p, std=0.05)
+    bfm = BFMPolicy(model, BFMTrainConfig(env=ENV, cvae=TINY)).save(out / "bfm.pt")
+    return proxy, bfm
+
+
+def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, policy_files, tmp_path):
+    proxy, bfm = policy_files
+    config = TablesConfig(models=TableModels(proxy=str(proxy), bfm=str(bfm), hover=str(bfm)),
+                          lambdas=(0.5, 2.0), sets=("train", "test"), max_seconds=0.4)
+    builder = TableBuilder(config, libraries)
+    written = write_tables(builder, tmp_path, "bfm eval tables (test)")
+    assert {p.name for p in written} == {"table3.md", "table3.csv", "table4.md", "table4.csv", "tables.json"}
+    rows = list(csv.DictReader(open(tmp_path / "table3.csv")))
+    methods = {r["method"] for r in rows}
+    assert {"Proxy agent", "Specialist", "HOVER-style", "BFM (RL from scratch)", "BFM",
+            "BFM, lambda = 0.5", "BFM, lambda = 2"} <= methods
+    assert len(rows) == (1 + 4 + 4 + 2) * 2  # rows x sets
+    for r in rows:
+        if r["model"] in ("proxy", "bfm", "hover"):
+            assert r["trained"] == "True" and np.isfinite(float(r["mpkpe"])) and 0 <= float(r["success"]) <= 1
+        else:
+            assert r["trained"] == "False" and r["mpkpe"] == ""
+    md = (tmp_path / "table3.md").read_text()
+    assert "not trained" in md and "bfm eval tables (test)" in md and "**VR teleoperation**" in md
+    # modulation is a different policy: lambda = 2 does not reproduce plain tracking
+    data = json.loads((tmp_path / "tables.json").read_text())["table3"]
+    plain = next(e for e in data if e["method"] == "BFM" and e["mode"] == "tracking" and e["set"] == "train")
+    lam2 = next(e for e in data if e["method"] == "BFM, lambda = 2" and e["set"] == "train")
+    assert plain["mpjpe"] != lam2["mpjpe"]
+    table4 = list(csv.DictReader(open(tmp_path / "table4.csv")))
+    assert {"e_lin_xy", "e_ang_z"} <= set(table4[0]) and len(table4) == 4 * 2
+
+
+def test_a_missing_policy_file_is_a_clear_error(libraries, policy_files, tmp_path):
+    proxy, _ = policy_files
+    config = TablesConfig(models=TableModels(proxy=str(proxy), bfm=str(tmp_path / "nope.pt")), sets=("train",),
+                          max_seconds=0.2)
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        write_tables(TableBuilder(config, libraries), tmp_path)
+
+
+def test_composition_sweep_one_point_per_alpha(libraries, policy_files, tmp_path):
+    _, bfm = policy_files
+    policy = BFMPolicy.load(bfm)
+    alphas = np.linspace(0, 1, 5)
+    sweep = composition_sweep(policy, libraries["train"], "walk", "root_only", "keypoints_only", alphas, seconds=0.4)
+    assert sweep["alphas"] == pytest.approx(alphas.tolist())
+    assert len(sweep["mpkpe"]) == 5 and all(0 <= s <= 1 for s in sweep["survival"])
+    assert sweep["mpkpe"][0] != sweep["mpkpe"][-1]  # the two modes differ
+    assert plot_sweep(sweep, tmp_path / "c.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="alpha"):
+        composition_sweep(policy, libraries["train"], "walk", "root_only", "keypoints_only", np.array([0.5, 1.5]))
