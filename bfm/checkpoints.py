@@ -30,6 +30,20 @@ def stored_config(log_dir: Path, config_type):
     return from_dict(config_type, state["config"]), state
 
 
+# Settings of how a run uses this machine, not of what it learns: on --resume they come from the command
+# line (e.g. one update thread while another run shares the cores), everything else from the checkpoint.
+RUNTIME_FIELDS = ("torch_threads", "update_threads")
+
+
+def resume_config(log_dir: Path, config_type, command_line):
+    """The stored config of a run, with the command line's runtime settings; and the checkpoint state."""
+    import dataclasses
+
+    stored, state = stored_config(log_dir, config_type)
+    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS if hasattr(command_line, f)}
+    return dataclasses.replace(stored, **runtime), state
+
+
 def load_checkpoint(path: str | Path, kinds: tuple[str, ...], what: str) -> dict:
     """A saved dict whose ``kind`` is one of ``kinds``, or a clear error naming what was expected."""
     path = Path(path)

@@ -9,7 +9,7 @@ from typing import Literal
 
 from tyro.conf import Positional
 
-from bfm.checkpoints import stored_config
+from bfm.checkpoints import resume_config
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
@@ -25,7 +25,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         config: The training configuration (env, PPO, mining).
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl, filtered_clips.json.
         iterations: PPO iterations to run in this call (each num_envs x num_steps_per_env samples).
-        resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there).
+        resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there; thread counts from this command line).
         init_from: Start a new run from a proxy policy file's actor (e.g. checkpoints/proxy/proxy.pt).
         progress: Show a progress bar.
     """
@@ -38,7 +38,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env)
 
     if resume:
-        config, _ = stored_config(log_dir, ProxyTrainConfig)
+        config, _ = resume_config(log_dir, ProxyTrainConfig, config)
     trainer = ProxyTrainer(config, log_dir)
     if resume:
         trainer.resume_latest()
@@ -126,7 +126,7 @@ def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrain
     from bfm.dagger import DAggerTrainer
 
     if resume:
-        config, state = stored_config(log_dir, BFMTrainConfig)
+        config, state = resume_config(log_dir, BFMTrainConfig, config)
         proxy = Path(state["proxy_checkpoint"])
     trainer = DAggerTrainer(config, proxy, log_dir)
     if resume:
@@ -198,7 +198,7 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
     from bfm.residual import ResidualTrainer
 
     if resume:
-        config, _ = stored_config(log_dir, ResidualTrainConfig)
+        config, _ = resume_config(log_dir, ResidualTrainConfig, config)
     trainer = ResidualTrainer(config, log_dir)
     if resume:
         trainer.resume_latest()
