@@ -13,6 +13,7 @@ from bfm.checkpoints import resume_config
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
+from bfm.scratch import ScratchTrainConfig
 from bfm.tables import TablesConfig
 
 
@@ -312,3 +313,36 @@ def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_on
 
 EVAL_COMMANDS["tables"] = eval_tables
 EVAL_COMMANDS["compose"] = eval_compose
+
+
+def train_bfm_scratch(config: ScratchTrainConfig = ScratchTrainConfig(), log_dir: Path = Path("runs/bfm_scratch"),
+                      iterations: int = 1000, resume: bool = False, progress: bool = True,
+                      output: Path | None = None) -> int:
+    """Baseline for the paper's tables: the BFM's CVAE trained by PPO from scratch (no proxy), same masks.
+
+    Args:
+        config: Training config (env, CVAE, PPO, masks, lambda_KL, mining).
+        log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl.
+        iterations: PPO iterations in this call.
+        resume: Continue from LOG_DIR/checkpoints/latest.pt (stored config; thread counts from this command line).
+        progress: Show a progress bar.
+        output: Also write the trained CVAE as a BFM policy file here (loads with `bfm eval bfm`).
+    """
+    from bfm.scratch import ScratchTrainer
+
+    if resume:
+        config, _ = resume_config(log_dir, ScratchTrainConfig, config)
+    trainer = ScratchTrainer(config, log_dir)
+    if resume:
+        trainer.resume_latest()
+        print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
+    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
+    trainer.train(iterations, progress=progress)
+    if output is not None:
+        trainer.policy().save(output)
+        print(f"wrote {output}")
+    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
+    return 0
+
+
+COMMANDS["bfm-scratch"] = train_bfm_scratch

@@ -83,6 +83,7 @@ class ProxyTrainer:
             "curriculum_scale": self.env.curriculum.scale, "termination_distance": self.env.termination.distance,
             "torch_rng": torch.get_rng_state(),
             "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
+            **self.extra_state(),
         }
         return save_rotating(state, self.checkpoint_dir, self.iteration)
 
@@ -105,6 +106,17 @@ class ProxyTrainer:
         torch.set_rng_state(state["torch_rng"])
         self.env.generator.set_state(state["env_rng"])
         self.env.randomizer.rng.bit_generator.state = state["randomizer_rng"]
+        self.load_extra_state(state)
+
+    # Subclasses with more training state (mask curricula) save and restore it through these.
+    def extra_state(self) -> dict:
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        return None
+
+    def on_iteration_end(self, episode_lengths: list) -> None:
+        return None
 
     def init_actor_from(self, path: str | Path) -> None:
         """Warm-start the actor (weights and observation normaliser) from a policy file; the critic and
@@ -184,6 +196,7 @@ class ProxyTrainer:
             t_learn = time.perf_counter() - start - t_collect
             self.iteration += 1
             self.env_steps += self.env.num_envs * cfg.ppo.num_steps_per_env
+            self.on_iteration_end(episode_lengths)
             if self.iteration % cfg.curriculum_interval == 0:
                 self.env.update_curriculum()
             elapsed = time.perf_counter() - start
