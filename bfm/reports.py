@@ -22,6 +22,56 @@ def read_jsonl(path: Path) -> list[dict]:
     return rows
 
 
+def _smooth(values, k=10):
+    out, acc = [], []
+    for v in values:
+        acc.append(v)
+        acc = acc[-k:]
+        finite = [a for a in acc if a == a]
+        out.append(sum(finite) / len(finite) if finite else float("nan"))
+    return out
+
+
+def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str = "") -> tuple[Path, dict]:
+    """Mean keypoint deviation (mean link distance over the tracked bodies) and mean episode length over
+    samples for several runs side by side: the paper's residual-learning-versus-scratch figure. Returns the
+    PNG and a summary (per run: samples, final and best values)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(runs)} runs but {len(labels)} labels")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
+    summary = {}
+    for run, label in zip(runs, labels):
+        rows = read_jsonl(run / "progress.jsonl")
+        if not rows:
+            raise FileNotFoundError(f"no progress.jsonl in {run}")
+        steps = [r["env_steps"] / 1e6 for r in rows]
+        dev = _smooth([r.get("mean_link_distance_mm", float("nan")) for r in rows])
+        length = _smooth([r["episode_length"] for r in rows])
+        axes[0].plot(steps, dev, label=label)
+        axes[1].plot(steps, length, label=label)
+        finite = [d for d in dev if d == d]
+        summary[label] = {"run": str(run), "env_steps": rows[-1]["env_steps"], "final_deviation_mm": finite[-1] if finite else None,
+                          "best_deviation_mm": min(finite) if finite else None,
+                          "final_episode_length": next((v for v in reversed(length) if v == v), None)}
+    axes[0].set_ylabel("mean keypoint deviation (mm)")
+    axes[1].set_ylabel("mean episode length (control steps)")
+    for ax in axes:
+        ax.set_xlabel("environment steps (millions)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output)
+    plt.close(fig)
+    return output, summary
+
+
 def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     """Episode length, return and mean link distance over environment steps, with the mining evals."""
     import matplotlib
@@ -35,15 +85,7 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     mining = read_jsonl(run / "mining.jsonl")
     steps = [r["env_steps"] / 1e6 for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
-
-    def smooth(values, k=10):
-        out, acc = [], []
-        for v in values:
-            acc.append(v)
-            acc = acc[-k:]
-            finite = [a for a in acc if a == a]
-            out.append(sum(finite) / len(finite) if finite else float("nan"))
-        return out
+    smooth = _smooth
 
     axes[0].plot(steps, smooth([r["episode_length"] for r in rows]))
     axes[0].set_ylabel("episode length (control steps)")

@@ -6,6 +6,10 @@ final action is a + delta_a. Its last layer starts at zero, so the residual poli
 The termination curriculum starts loose (ASAP) and tightens to a tolerance that grows with the clip's
 length, since drift accumulates over long clips (the paper adjusts it per sequence length without giving
 the rule; ours is base + per_second x duration, capped).
+
+``base="none"`` is the comparison of the paper's side-salto figure: PPO from scratch on the same clip with
+the same configuration, budget, critic and termination curriculum, but no BFM: the actor sees the real
+proprioception and the clip's full goal instead of z, and its action is the whole action.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ CHECKPOINT_KIND = "bfm.residual"
 class ResidualTrainConfig:
     bfm_checkpoint: str = "checkpoints/bfm/bfm.pt"
     clip: str = ""  # a fetched clip's name or a clip file
+    base: str = "bfm"  # "bfm": a residual on the frozen BFM; "none": PPO from scratch (the comparison)
     env: EnvConfig = EnvConfig(num_envs=64, termination_curriculum=TerminationCurriculumConfig(initial=1.0))
     ppo: PPOConfig = PPOConfig(init_noise_std=0.3, actor_hidden_dims=(256, 128), critic_hidden_dims=(512, 256, 128))
     mining: MiningConfig = MiningConfig(enabled=False)  # one clip: nothing to mine
@@ -57,18 +62,23 @@ class ResidualTrainConfig:
 class ResidualVecEnv(ProxyVecEnv):
     """Actor input [s^{p,real}, z]; critic input the privileged state; action delta_a on top of the BFM."""
 
-    def __init__(self, env: TrackingEnv, bfm: BFMPolicy):
+    def __init__(self, env: TrackingEnv, bfm: BFMPolicy | None):
         super().__init__(env)
-        self.bfm = bfm
+        self.bfm = bfm  # None: from scratch, the actor sees [s^{p,real}, goal] and acts alone
         self.mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
         self._base_action = None
 
     @torch.no_grad()
     def get_observations(self) -> TensorDict:
-        proprio = self.env.real_proprio()
-        mu, _ = self.bfm.model.encode_prior(proprio, self.env.control_goal(), self.mask)
-        self._base_action = self.bfm.model.decode(proprio, mu)
-        return TensorDict({"policy": torch.cat((proprio, mu), -1), "critic": self.env.privileged_observation()},
+        proprio, goal = self.env.real_proprio(), self.env.control_goal()
+        if self.bfm is None:
+            self._base_action = torch.zeros(self.num_envs, G1.num_joints)
+            actor_input = torch.cat((proprio, goal), -1)
+        else:
+            mu, _ = self.bfm.model.encode_prior(proprio, goal, self.mask)
+            self._base_action = self.bfm.model.decode(proprio, mu)
+            actor_input = torch.cat((proprio, mu), -1)
+        return TensorDict({"policy": actor_input, "critic": self.env.privileged_observation()},
                           batch_size=[self.num_envs])
 
     def step(self, actions: torch.Tensor):
@@ -78,10 +88,12 @@ class ResidualVecEnv(ProxyVecEnv):
         return self.get_observations(), result.reward, result.done, {"time_outs": result.truncated}
 
 
-def build_residual_actor(obs: TensorDict, ppo: PPOConfig) -> MLPModel:
+def build_residual_actor(obs: TensorDict, ppo: PPOConfig, zero_init: bool = True) -> MLPModel:
     actor = MLPModel(obs, {"actor": ["policy"]}, "actor", G1.num_joints, hidden_dims=ppo.actor_hidden_dims,
                      activation=ppo.activation, obs_normalization=ppo.obs_normalization,
                      distribution_cfg={"class_name": "GaussianDistribution", "init_std": ppo.init_noise_std})
+    if not zero_init:
+        return actor
     last = [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
     torch.nn.init.zeros_(last.weight)
     torch.nn.init.zeros_(last.bias)
@@ -101,14 +113,20 @@ class ResidualTrainer(ProxyTrainer):
 
     def __init__(self, config: ResidualTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None,
                  bfm: BFMPolicy | None = None):
-        self.bfm = bfm if bfm is not None else BFMPolicy.load(config.bfm_checkpoint)
-        for p in self.bfm.model.parameters():
-            p.requires_grad_(False)
+        if config.base not in ("bfm", "none"):
+            raise ValueError(f"base must be 'bfm' or 'none', got {config.base!r}")
         library = library if library is not None else resolve_clip_library(config.clip)
         final = config.termination_for(float(library.duration.max()))
-        bfm_env = self.bfm.config.env
-        env = dataclasses.replace(config.env, termination_distance=final, action_anchor=bfm_env.action_anchor,
-                                  action_scale=bfm_env.action_scale)
+        if config.base == "none":
+            self.bfm = None
+            env = dataclasses.replace(config.env, termination_distance=final)
+        else:
+            self.bfm = bfm if bfm is not None else BFMPolicy.load(config.bfm_checkpoint)
+            for p in self.bfm.model.parameters():
+                p.requires_grad_(False)
+            bfm_env = self.bfm.config.env
+            env = dataclasses.replace(config.env, termination_distance=final, action_anchor=bfm_env.action_anchor,
+                                      action_scale=bfm_env.action_scale)
         super().__init__(dataclasses.replace(config, env=env), log_dir, library=library)
 
     def build_vec_env(self):
@@ -117,11 +135,11 @@ class ResidualTrainer(ProxyTrainer):
     def build_models(self, obs):
         critic = MLPModel(obs, {"critic": ["critic"]}, "critic", 1, hidden_dims=self.config.ppo.critic_hidden_dims,
                           activation=self.config.ppo.activation, obs_normalization=self.config.ppo.obs_normalization)
-        return build_residual_actor(obs, self.config.ppo), critic
+        return build_residual_actor(obs, self.config.ppo, zero_init=self.bfm is not None), critic
 
     def policy(self) -> "ResidualPolicy":
         obs = self.vec.get_observations()
-        actor = build_residual_actor(obs, self.config.ppo)
+        actor = build_residual_actor(obs, self.config.ppo, zero_init=self.bfm is not None)
         actor.load_state_dict(self.alg.get_policy().state_dict())
         return ResidualPolicy(self.bfm, actor, self.config, obs["policy"].shape[-1])
 
@@ -132,7 +150,7 @@ class ResidualTrainer(ProxyTrainer):
 class ResidualPolicy:
     """The frozen BFM plus a trained residual: the evaluation runner's policy signature."""
 
-    def __init__(self, bfm: BFMPolicy, actor: MLPModel, config: ResidualTrainConfig, obs_dim: int):
+    def __init__(self, bfm: BFMPolicy | None, actor: MLPModel, config: ResidualTrainConfig, obs_dim: int):
         self.bfm = bfm
         self.actor = actor.eval()
         self.config = config
@@ -145,9 +163,11 @@ class ResidualPolicy:
 
     @torch.no_grad()
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
-        proprio = env.real_proprio()
+        proprio, goal = env.real_proprio(), env.control_goal()
+        if self.bfm is None:
+            return denormalize_actions(env, self.delta(proprio, goal))
         mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
-        mu, _ = self.bfm.model.encode_prior(proprio, env.control_goal(), mask)
+        mu, _ = self.bfm.model.encode_prior(proprio, goal, mask)
         action = self.bfm.model.decode(proprio, mu) + self.delta(proprio, mu)
         return denormalize_actions(env, action)
 
@@ -155,11 +175,12 @@ class ResidualPolicy:
         """Self-contained: the BFM's weights and config travel with the residual."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        bfm = None if self.bfm is None else {
+            "config": to_dict(self.bfm.config), "model": self.bfm.model.state_dict(),
+            "dims": {"proprio": self.bfm.model.proprio_dim, "privileged": self.bfm.model.privileged_dim,
+                     "action": self.bfm.model.action_dim}}
         torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
-                    "actor": self.actor.state_dict(), "card": card or {},
-                    "bfm": {"config": to_dict(self.bfm.config), "model": self.bfm.model.state_dict(),
-                            "dims": {"proprio": self.bfm.model.proprio_dim, "privileged": self.bfm.model.privileged_dim,
-                                     "action": self.bfm.model.action_dim}}}, path)
+                    "actor": self.actor.state_dict(), "card": card or {}, "bfm": bfm}, path)
         return path
 
     @classmethod
@@ -170,13 +191,15 @@ class ResidualPolicy:
         from bfm.checkpoints import load_checkpoint
 
         data = load_checkpoint(path, (CHECKPOINT_KIND,), "residual")
-        bfm_cfg = from_dict(BFMTrainConfig, data["bfm"]["config"])
-        dims = data["bfm"]["dims"]
-        model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], bfm_cfg.cvae)
-        model.load_state_dict(data["bfm"]["model"])
-        bfm = BFMPolicy(model, bfm_cfg)
+        bfm = None
+        if data["bfm"] is not None:
+            bfm_cfg = from_dict(BFMTrainConfig, data["bfm"]["config"])
+            dims = data["bfm"]["dims"]
+            model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], bfm_cfg.cvae)
+            model.load_state_dict(data["bfm"]["model"])
+            bfm = BFMPolicy(model, bfm_cfg)
         config = from_dict(ResidualTrainConfig, data["config"])
         obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
-        actor = build_residual_actor(obs, config.ppo)
+        actor = build_residual_actor(obs, config.ppo, zero_init=bfm is not None)
         actor.load_state_dict(data["actor"])
         return cls(bfm, actor, config, data["obs_dim"])

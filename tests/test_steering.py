@@ -140,3 +140,40 @@ def test_tsne_has_one_point_per_latent_with_its_label(model, tmp_path, assets):
     png, js = tsne.save(points, labels, tmp_path)
     data = json.loads(js.read_text())
     assert len(data["points"]) == len(data["labels"]) == len(labels) and png.stat().st_size > 1000
+
+
+def test_from_scratch_comparison_run_and_the_curves_figure(tmp_path, assets):
+    import json
+
+    from bfm.proxy.config import PPOConfig
+    from bfm.reports import compare_runs
+    from bfm.residual import ResidualPolicy, ResidualTrainConfig, ResidualTrainer
+
+    lib = MotionLibrary([synthetic_clip("salto", seconds=2.0)])
+    cfg = ResidualTrainConfig(
+        base="none", env=EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2),
+        ppo=PPOConfig(num_steps_per_env=4, num_mini_batches=2, num_learning_epochs=1, actor_hidden_dims=(16,),
+                      critic_hidden_dims=(16,)),
+        save_interval=1, normalizer_warmup_steps=2, update_threads=1,
+    )
+    trainer = ResidualTrainer(cfg, tmp_path / "scratch", library=lib)  # no BFM needed
+    assert trainer.bfm is None
+    obs = trainer.vec.get_observations()["policy"]
+    assert obs.shape[-1] == trainer.env.real_proprio_dim + trainer.env.interface.goal_dim  # proprio + goal, no z
+    trainer.train(2, progress=False)
+    policy = ResidualPolicy.load(trainer.policy().save(tmp_path / "scratch.pt"))
+    torch.testing.assert_close(policy(trainer.env), trainer.policy()(trainer.env))
+    with pytest.raises(ValueError, match="base"):
+        ResidualTrainer(ResidualTrainConfig(base="bogus"), tmp_path / "x", library=lib)
+    # the side-by-side figure reads both runs' logs
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "progress.jsonl").write_text("".join(
+        json.dumps({"iteration": i, "env_steps": 16 * i, "episode_length": 3.0 + i, "mean_link_distance_mm": 90.0 - i})
+        + "\n" for i in range(1, 4)))
+    png, summary = compare_runs([tmp_path / "scratch", other], ["scratch", "residual"], tmp_path / "cmp.png")
+    assert png.stat().st_size > 1000
+    assert summary["residual"]["best_deviation_mm"] == pytest.approx(88.0)  # of the 10-iteration running mean
+    assert summary["scratch"]["env_steps"] == 2 * 4 * 4
+    with pytest.raises(ValueError, match="labels"):
+        compare_runs([other], ["a", "b"], tmp_path / "x.png")

@@ -250,7 +250,29 @@ def curve(run: Positional[Path], output: Path = Path("reports/curve.png"), title
     return 0
 
 
-REPORT_COMMANDS = {"curve": curve}
+def compare(runs: list[Path], labels: list[str] | None = None, output: Path = Path("reports/compare.png"),
+            title: str = "") -> int:
+    """Curves of several runs side by side over samples: mean keypoint deviation and episode length
+    (residual learning on the BFM versus PPO from scratch on the same clip, paper V.D); PNG and JSON.
+
+    Args:
+        runs: Run folders with progress.jsonl.
+        labels: One label per run (default: the folder names).
+        output: The PNG to write (the summary goes beside it as .json).
+        title: Figure title.
+    """
+    from bfm.reports import compare_runs
+
+    png, summary = compare_runs(runs, labels or [r.name for r in runs], output, title)
+    png.with_suffix(".json").write_text(json.dumps(summary, indent=2))
+    for label, s in summary.items():
+        print(f"{label}: {s['env_steps']} steps, deviation final {s['final_deviation_mm']:.1f} mm, "
+              f"best {s['best_deviation_mm']:.1f} mm, episode length {s['final_episode_length']:.1f}")
+    print(f"wrote {png}")
+    return 0
+
+
+REPORT_COMMANDS = {"curve": curve, "compare": compare}
 
 
 def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
