@@ -4,12 +4,17 @@ The env runs first (zero actions on reference-anchored targets, so worlds fall a
 early in training); every physics call's start states and controls are recorded, then bare
 mujoco.rollout replays exactly those calls. Same model, N, steps and process; the ratio is env / raw.
 
-    python benchmarks/sim_throughput.py [--num-envs 64 256] [--steps 200]
+    python benchmarks/sim_throughput.py [--num-envs 64 256] [--steps 200] [--no-compile]
+
+Two envs per N: eager tensor ops, and with ``compile_tensor_ops`` (torch.compile of the full-batch
+observation, goal, reference and history functions; its compilation happens in warm-up steps that are
+not timed). Raw physics replays the eager env's calls.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -72,11 +77,13 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[64, 256])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--randomize", action="store_true", help="domain randomisation on in the env")
+    parser.add_argument("--no-compile", action="store_true", help="measure the eager env only")
     args = parser.parse_args()
     torch.set_num_threads(1)  # the physics threads own the cores; tensor ops are small
     lib = MotionLibrary.from_split("train")
     print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {args.steps} steps per run")
-    print(f"{'N':>5s} {'raw rollout steps/s':>20s} {'env steps/s':>12s} {'ratio':>6s}")
+    print(f"{'N':>5s} {'raw rollout steps/s':>20s} {'env steps/s':>12s} {'ratio':>6s} "
+          f"{'compiled env steps/s':>21s} {'ratio':>6s}")
     for n in args.num_envs:
         cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=args.randomize))
         env = TrackingEnv(cfg, lib)
@@ -84,8 +91,15 @@ def main() -> None:
         env.backend.step = recorder
         full = env_steps(env, args.steps)
         raw = raw_rollout(env, recorder.records)
-        print(f"{n:5d} {raw:20.0f} {full:12.0f} {full / raw:6.2f}")
         env.close()
+        line = f"{n:5d} {raw:20.0f} {full:12.0f} {full / raw:6.2f}"
+        if not args.no_compile:
+            compiled_env = TrackingEnv(dataclasses.replace(cfg, compile_tensor_ops=True), lib)
+            env_steps(compiled_env, 20)  # compilation (and its cache) happens here, untimed
+            compiled = env_steps(compiled_env, args.steps)
+            compiled_env.close()
+            line += f" {compiled:21.0f} {compiled / raw:6.2f}"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -216,3 +216,23 @@ def test_public_clock_library_and_reward_free_steps(small_lib):
     with pytest.raises(ValueError, match="keep the current clips"):
         env.set_library(MotionLibrary([synthetic_clip("other")]))
     env.close()
+
+
+def test_compiled_tensor_ops_match_the_eager_env(train_library):
+    """compile_tensor_ops changes speed only: observations, goals, history and rewards equal the eager env's."""
+    import dataclasses
+
+    cfg = EnvConfig(num_envs=3, randomization=RandomizationConfig.off(), nthread=2, seed=3)
+    eager = TrackingEnv(cfg, train_library)
+    compiled = TrackingEnv(dataclasses.replace(cfg, compile_tensor_ops=True), train_library)
+    action = torch.linspace(-0.3, 0.3, 23).expand(3, 23)
+    for _ in range(3):
+        a, b = eager.step(action), compiled.step(action)
+        torch.testing.assert_close(b.reward, a.reward, rtol=1e-5, atol=1e-5)
+        for name in a.reward_terms:
+            torch.testing.assert_close(b.reward_terms[name], a.reward_terms[name], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled.privileged_observation(), eager.privileged_observation(), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled.control_goal(), eager.control_goal(), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled.real_proprio(), eager.real_proprio(), rtol=1e-5, atol=1e-5)
+    eager.close()
+    compiled.close()

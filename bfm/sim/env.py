@@ -10,6 +10,7 @@ step. Everything is batched over worlds; Python loops over worlds happen only in
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal
 
 import numpy as np
@@ -50,6 +51,11 @@ class EnvConfig:
     history_length: int = 25  # steps of real proprioception (paper IV.B)
     rsi_end_margin_s: float = 0.5  # RSI never starts this close to a clip's end
     nthread: int | None = None
+    # torch.compile (inductor's C++ code) of the per-step tensor work on the full batch: observations,
+    # control goal, reference lookup and proprioception history. The privileged goal takes 1.4 ms instead
+    # of 4.4-6.0 ms at N=256 (measured); the first step of a process compiles (~45 s, then cached on
+    # disk), so it is for training runs and off by default (tests, the studio, short evaluations).
+    compile_tensor_ops: bool = False
     seed: int = 0
 
 
@@ -118,7 +124,30 @@ class TrackingEnv:
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
         self.finished_episode_steps: list[int] = []
         self.robot = self._read_robot()
+        self._compiled = self._build_compiled() if config.compile_tensor_ops else None
         self.reset()
+
+    def _build_compiled(self) -> dict:
+        """Full-batch tensor functions under torch.compile; subsets (resets) keep the eager path, so
+        shapes stay static and nothing recompiles."""
+        compile_ = functools.partial(torch.compile, dynamic=False)
+
+        def privileged(robot, last_target, default, ref):
+            return torch.cat((obs_terms.privileged_proprio(robot, last_target, default),
+                              obs_terms.privileged_goal(robot, ref)), dim=-1)
+
+        def history_push(history, robot, normalized, default):
+            frame = obs_terms.real_proprio_frame(robot, normalized, default)
+            return torch.cat((history[:, 1:], frame[:, None]), dim=1)
+
+        reward_config = self.cfg.reward
+
+        def reward(inputs, scale):  # the curriculum scale as a tensor, so its changes do not recompile
+            return compute_reward(inputs, reward_config, scale)
+
+        return {"privileged": compile_(privileged), "history": compile_(history_push), "reward": compile_(reward),
+                "goal": compile_(self.interface.goal_from_reference),
+                "state": compile_(lambda library, clip_ids, times: library.state(clip_ids, times))}
 
     # --- state ------------------------------------------------------------------------------------
     def _read_robot(self) -> RobotState:
@@ -141,6 +170,8 @@ class TrackingEnv:
         )
 
     def reference(self, offset_s: float = 0.0) -> ReferenceState:
+        if self._compiled is not None:
+            return self._compiled["state"](self.library, self.clip_ids, self.times + offset_s)
         return self.library.state(self.clip_ids, self.times + offset_s)
 
     def set_library(self, library: MotionLibrary) -> None:
@@ -260,7 +291,10 @@ class TrackingEnv:
                 robot=robot, ref=ref, action=self.action, last_action=self.last_action, terminated=terminated,
                 foot_contact=contact, first_contact=first_contact, air_time=air_time, **self._static,
             )
-            reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
+            if self._compiled is not None:
+                reward, terms = self._compiled["reward"](inputs, torch.tensor(self.curriculum.scale))
+            else:
+                reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
         else:
             reward, terms = torch.zeros(self.num_envs, device=self.device), {}
         reward = torch.where(unstable, torch.full_like(reward, self.cfg.reward.termination), reward)
@@ -268,8 +302,11 @@ class TrackingEnv:
 
         self.last_target_normalized = normalized
         self.robot = robot
-        frame = obs_terms.real_proprio_frame(robot, normalized, self.default_joint_pos)
-        self.history = torch.cat((self.history[:, 1:], frame[:, None]), dim=1)
+        if self._compiled is not None:
+            self.history = self._compiled["history"](self.history, robot, normalized, self.default_joint_pos)
+        else:
+            frame = obs_terms.real_proprio_frame(robot, normalized, self.default_joint_pos)
+            self.history = torch.cat((self.history[:, 1:], frame[:, None]), dim=1)
         result = StepResult(reward, terminated, truncated, terms, unstable, robot, ref)
         done = result.done
         if done.any():
@@ -302,6 +339,9 @@ class TrackingEnv:
     # --- observations -----------------------------------------------------------------------------
     def privileged_observation(self) -> torch.Tensor:
         """[s^{p,sim}, s^{g,sim}] for the proxy agent (and the BFM's encoder)."""
+        if self._compiled is not None:
+            return self._compiled["privileged"](self.robot, self.last_target_normalized, self.default_joint_pos,
+                                                self.ref_next)
         return torch.cat(
             (
                 obs_terms.privileged_proprio(self.robot, self.last_target_normalized, self.default_joint_pos),
@@ -316,6 +356,8 @@ class TrackingEnv:
 
     def control_goal(self) -> torch.Tensor:
         """The full control-interface goal (N, goal_dim) for the next reference frame."""
+        if self._compiled is not None:
+            return self._compiled["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
         return self.interface.goal_from_reference(self.ref_next, self.robot.root_pos, self.robot.root_quat)
 
     @property
