@@ -33,6 +33,7 @@ def stored_config(log_dir: Path, config_type):
 # Settings of how a run uses this machine, not of what it learns: on --resume they come from the command
 # line (e.g. one update thread while another run shares the cores), everything else from the checkpoint.
 RUNTIME_FIELDS = ("torch_threads", "update_threads")
+RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 
 
 def resume_config(log_dir: Path, config_type, command_line):
@@ -41,7 +42,20 @@ def resume_config(log_dir: Path, config_type, command_line):
 
     stored, state = stored_config(log_dir, config_type)
     runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS if hasattr(command_line, f)}
+    if hasattr(stored, "env") and hasattr(command_line, "env"):
+        env = {f: getattr(command_line.env, f) for f in RUNTIME_ENV_FIELDS}
+        runtime["env"] = dataclasses.replace(stored.env, **env)
     return dataclasses.replace(stored, **runtime), state
+
+
+def deployable(config):
+    """A config as a policy file stores it: the training machine's runtime choices (compiled tensor ops,
+    physics threads) reset to their defaults, so whoever loads the policy starts instantly."""
+    import dataclasses
+
+    if not hasattr(config, "env"):
+        return config
+    return dataclasses.replace(config, env=dataclasses.replace(config.env, compile_tensor_ops=False, nthread=None))
 
 
 def load_checkpoint(path: str | Path, kinds: tuple[str, ...], what: str) -> dict:

@@ -22,7 +22,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import load_checkpoint, save_rotating
+from bfm.checkpoints import deployable, load_checkpoint, save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
 from bfm.evaluation import evaluate, make_eval_env
@@ -151,7 +151,7 @@ class BFMPolicy:
         """The deployable file: the whole CVAE's weights (small) and the config that made it."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config),
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
                     "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
                              "action": self.model.action_dim},
                     "model": self.model.state_dict(), "card": card or {}}, path)

@@ -21,6 +21,7 @@ import torch
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
+from bfm.checkpoints import deployable
 from bfm.configs import from_dict, to_dict
 from bfm.dagger import BFMPolicy, denormalize_actions
 from bfm.modes import mode_mask
@@ -176,10 +177,10 @@ class ResidualPolicy:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         bfm = None if self.bfm is None else {
-            "config": to_dict(self.bfm.config), "model": self.bfm.model.state_dict(),
+            "config": to_dict(deployable(self.bfm.config)), "model": self.bfm.model.state_dict(),
             "dims": {"proprio": self.bfm.model.proprio_dim, "privileged": self.bfm.model.privileged_dim,
                      "action": self.bfm.model.action_dim}}
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)), "obs_dim": self.obs_dim,
                     "actor": self.actor.state_dict(), "card": card or {}, "bfm": bfm}, path)
         return path
 

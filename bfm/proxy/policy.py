@@ -8,6 +8,7 @@ import torch
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
+from bfm.checkpoints import deployable
 from bfm.configs import from_dict
 from bfm.proxy.config import PPOConfig, ProxyTrainConfig
 from bfm.robot import G1
@@ -56,7 +57,7 @@ class ProxyPolicy:
         path.parent.mkdir(parents=True, exist_ok=True)
         from bfm.configs import to_dict
 
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)), "obs_dim": self.obs_dim,
                     "actor": self.actor.state_dict(), "card": card or {}}, path)
         return path
 
