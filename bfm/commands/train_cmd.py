@@ -17,6 +17,28 @@ from bfm.scratch import ScratchTrainConfig
 from bfm.tables import TablesConfig
 
 
+def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: int, resume: bool, progress: bool,
+                  output: Path | None = None, after_resume=None) -> int:
+    """The shared body of the train commands: resume (stored config, runtime settings from the command
+    line), write config.json, train, optionally write the policy file, print where the run stands."""
+    state = None
+    if resume:
+        config, state = resume_config(log_dir, config_type, config)
+    trainer = make_trainer(config, state)
+    if resume:
+        trainer.resume_latest()
+        print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
+    elif after_resume is not None:
+        after_resume(trainer)
+    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
+    trainer.train(iterations, progress=progress)
+    if output is not None:
+        trainer.policy().save(output)
+        print(f"wrote {output}")
+    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
+    return 0
+
+
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
                 iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
                 progress: bool = True) -> int:
@@ -38,19 +60,13 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         saved = ProxyPolicy.load(init_from).config
         config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env)
 
-    if resume:
-        config, _ = resume_config(log_dir, ProxyTrainConfig, config)
-    trainer = ProxyTrainer(config, log_dir)
-    if resume:
-        trainer.resume_latest()
-        print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
-    elif init_from is not None:
-        trainer.init_actor_from(init_from)
-        print(f"actor initialised from {init_from}")
-    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
-    trainer.train(iterations, progress=progress)
-    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
-    return 0
+    def warm_start(trainer):
+        if init_from is not None:
+            trainer.init_actor_from(init_from)
+            print(f"actor initialised from {init_from}")
+
+    return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
+                         resume, progress, after_resume=warm_start)
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:
@@ -126,17 +142,10 @@ def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrain
     """
     from bfm.dagger import DAggerTrainer
 
-    if resume:
-        config, state = resume_config(log_dir, BFMTrainConfig, config)
-        proxy = Path(state["proxy_checkpoint"])
-    trainer = DAggerTrainer(config, proxy, log_dir)
-    if resume:
-        trainer.resume_latest()
-        print(f"resumed at iteration {trainer.iteration}")
-    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
-    trainer.train(iterations, progress=progress)
-    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
-    return 0
+    def make(cfg, state):  # a resumed run keeps the teacher it started with
+        return DAggerTrainer(cfg, Path(state["proxy_checkpoint"]) if state is not None else proxy, log_dir)
+
+    return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress)
 
 
 def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None) -> int:
@@ -198,18 +207,8 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
     """
     from bfm.residual import ResidualTrainer
 
-    if resume:
-        config, _ = resume_config(log_dir, ResidualTrainConfig, config)
-    trainer = ResidualTrainer(config, log_dir)
-    if resume:
-        trainer.resume_latest()
-    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
-    trainer.train(iterations, progress=progress)
-    if output is not None:
-        trainer.policy().save(output)
-        print(f"wrote {output}")
-    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps")
-    return 0
+    return _run_training(lambda cfg, _: ResidualTrainer(cfg, log_dir), ResidualTrainConfig, config, log_dir,
+                         iterations, resume, progress, output)
 
 
 def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path("reports/tsne"),
@@ -352,19 +351,8 @@ def train_bfm_scratch(config: ScratchTrainConfig = ScratchTrainConfig(), log_dir
     """
     from bfm.scratch import ScratchTrainer
 
-    if resume:
-        config, _ = resume_config(log_dir, ScratchTrainConfig, config)
-    trainer = ScratchTrainer(config, log_dir)
-    if resume:
-        trainer.resume_latest()
-        print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
-    (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
-    trainer.train(iterations, progress=progress)
-    if output is not None:
-        trainer.policy().save(output)
-        print(f"wrote {output}")
-    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
-    return 0
+    return _run_training(lambda cfg, _: ScratchTrainer(cfg, log_dir), ScratchTrainConfig, config, log_dir,
+                         iterations, resume, progress, output)
 
 
 COMMANDS["bfm-scratch"] = train_bfm_scratch
