@@ -60,6 +60,23 @@ class DAggerConfig:
     num_mini_batches: int = 4
     learning_rate: float = 3.0e-4
     kl_weight: float = 0.01  # lambda_KL
+    # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
+    # The deployed policy decodes the prior's mean, so what matters is how close rho gets to q: at
+    # lambda_KL = 0.01 the KL stayed at ~13 nats and the prior path tracked at 136 mm where the posterior
+    # path (and the teacher) tracked at 113 mm (measured at 3.3 M steps); a larger late lambda_KL pushes
+    # the encoder's residual towards zero so the prior carries the behaviour.
+    kl_weight_final: float | None = None
+    kl_ramp: tuple[int, int] = (0, 0)
+
+    def kl_weight_at(self, iteration: int) -> float:
+        if self.kl_weight_final is None:
+            return self.kl_weight
+        start, end = self.kl_ramp
+        if iteration <= start:
+            return self.kl_weight
+        if iteration >= end:
+            return self.kl_weight_final
+        return self.kl_weight + (self.kl_weight_final - self.kl_weight) * (iteration - start) / (end - start)
     max_grad_norm: float = 1.0
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"
@@ -229,7 +246,7 @@ class DAggerTrainer:
         action, mu_q, sigma_q, mu_p, sigma_p = (t.float() for t in (action, mu_q, sigma_q, mu_p, sigma_p))
         dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
-        loss = dagger + self.config.dagger.kl_weight * kl
+        loss = dagger + self.config.dagger.kl_weight_at(self.iteration) * kl
         return loss, {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -279,7 +296,8 @@ class DAggerTrainer:
             self.wall_time += elapsed
             stats = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
                      "episode_length": mean_len, "mask_p": self.masks_curriculum.p, "fps": batch["proprio"].shape[0] / elapsed,
-                     "time_collect_share": t_collect / elapsed, **{f"loss/{k}": v for k, v in losses.items()}}
+                     "time_collect_share": t_collect / elapsed, "kl_weight": cfg.dagger.kl_weight_at(self.iteration),
+                     **{f"loss/{k}": v for k, v in losses.items()}}
             for key, value in stats.items():
                 if key != "iteration" and np.isfinite(value):
                     self.writer.add_scalar(key if "/" in key else f"train/{key}", value, self.iteration)

@@ -163,3 +163,11 @@ def test_baseline_mask_strategies():
     for row in hover:
         assert row.any() and any(torch.equal(row & m, row) for m in modes)  # within one mode
     assert hover.float().mean() < 0.5  # sparser than a full mode
+
+
+def test_kl_weight_ramp():
+    constant = DAggerConfig(kl_weight=0.01)
+    assert constant.kl_weight_at(0) == constant.kl_weight_at(10_000) == 0.01
+    ramp = DAggerConfig(kl_weight=0.01, kl_weight_final=0.05, kl_ramp=(100, 200))
+    assert ramp.kl_weight_at(50) == 0.01 and ramp.kl_weight_at(150) == pytest.approx(0.03)
+    assert ramp.kl_weight_at(200) == ramp.kl_weight_at(5000) == 0.05
