@@ -67,6 +67,11 @@ class DAggerConfig:
     # the encoder's residual towards zero so the prior carries the behaviour.
     kl_weight_final: float | None = None
     kl_ramp: tuple[int, int] = (0, 0)
+    # Share of worlds that act as the deployed BFM does (decoder on the prior's mean) while collecting; the
+    # rest act on z ~ q as MaskedMimic does. With posterior-only rollouts the prior path is never on-policy:
+    # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
+    # DAgger's point is to label the states the deployed policy visits, so half the worlds visit them.
+    prior_rollout_fraction: float = 0.5
 
     def kl_weight_at(self, iteration: int) -> float:
         if self.kl_weight_final is None:
@@ -208,6 +213,10 @@ class DAggerTrainer:
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.seed + 1)
         self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
+        if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
+            raise ValueError("prior_rollout_fraction must be in [0, 1]")
+        n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
+        self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.library)
         self._eval_env: TrackingEnv | None = None
         self.iteration = 0
@@ -227,6 +236,7 @@ class DAggerTrainer:
             mu_p, _ = model.encode_prior(proprio, goal, self.masks)
             mu_q, sigma_q = model.encode_posterior(privileged, self.masks, mu_p)
             z = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
+            z = torch.where(self.prior_worlds[:, None], mu_p, z)
             action = model.decode(proprio, z)
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher)):
                 store[key].append(value)
