@@ -142,20 +142,29 @@ def denormalize_actions(env: TrackingEnv, actions: torch.Tensor) -> torch.Tensor
 class BFMPolicy:
     """A trained BFM driving an env in a control mode (the evaluation runner's policy signature)."""
 
-    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None, lam: float = 0.0):
+    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None, lam: float = 0.0,
+                 latent: Literal["prior", "posterior"] = "prior"):
         if lam < 0:
             raise ValueError(f"lambda must be >= 0, got {lam}")
+        if latent not in ("prior", "posterior"):
+            raise ValueError(f"latent must be 'prior' or 'posterior', got {latent!r}")
         self.model = model.eval()
         self.config = config
         self.mask = torch.as_tensor(mode_mask("tracking") if mask is None else mask)
         self.lam = float(lam)
+        self.latent = latent
 
     def with_mode(self, mode) -> "BFMPolicy":
-        return BFMPolicy(self.model, self.config, mode_mask(mode), self.lam)
+        return BFMPolicy(self.model, self.config, mode_mask(mode), self.lam, self.latent)
 
     def with_modulation(self, lam: float) -> "BFMPolicy":
         """Behaviour modulation: z = (1 + lam) mu(s, g) - lam mu(s, empty) in this policy's mode."""
-        return BFMPolicy(self.model, self.config, self.mask.numpy(), lam)
+        return BFMPolicy(self.model, self.config, self.mask.numpy(), lam, self.latent)
+
+    def with_latent(self, latent: Literal["prior", "posterior"]) -> "BFMPolicy":
+        """"posterior": act on the encoder's mean (privileged state), a diagnostic of the distillation gap;
+        the deployed BFM is "prior"."""
+        return BFMPolicy(self.model, self.config, self.mask.numpy(), self.lam, latent)
 
     @torch.no_grad()
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
@@ -163,6 +172,10 @@ class BFMPolicy:
 
         mask = self.mask.expand(env.num_envs, -1)
         proprio, goal = env.real_proprio(), env.control_goal()
+        if self.latent == "posterior":
+            mu_p, _ = self.model.encode_prior(proprio, goal, mask)
+            mu_q, _ = self.model.encode_posterior(env.privileged_observation(), mask, mu_p)
+            return denormalize_actions(env, self.model.decode(proprio, mu_q))
         if self.lam:
             action = self.model.decode(proprio, modulate(self.model, proprio, goal, mask, self.lam))
         else:

@@ -171,3 +171,14 @@ def test_kl_weight_ramp():
     ramp = DAggerConfig(kl_weight=0.01, kl_weight_final=0.05, kl_ramp=(100, 200))
     assert ramp.kl_weight_at(50) == 0.01 and ramp.kl_weight_at(150) == pytest.approx(0.03)
     assert ramp.kl_weight_at(200) == ramp.kl_weight_at(5000) == 0.05
+
+
+def test_posterior_latent_diagnostic(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    for p in trainer.model.encoder.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    policy = trainer.policy()
+    prior, posterior = policy(trainer.env), policy.with_latent("posterior")(trainer.env)
+    assert prior.shape == posterior.shape and not torch.allclose(prior, posterior)
+    with pytest.raises(ValueError, match="latent"):
+        policy.with_latent("bogus")

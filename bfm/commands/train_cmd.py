@@ -170,7 +170,7 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
 
 def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
              randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
-             motion_dir: Path | None = None) -> int:
+             motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior") -> int:
     """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
 
     Args:
@@ -181,11 +181,13 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
         repeats: Worlds per clip.
         output: Also write the results as JSON here.
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
+        latent: "prior" (the deployed BFM) or "posterior" (the encoder's mean on the privileged state: how
+            much of the gap to the teacher is the prior's).
     """
     from bfm.dagger import BFMPolicy
 
-    policy = BFMPolicy.load(checkpoint).with_mode(mode)
-    return _evaluate_and_report(policy, f"BFM ({mode})", split, motion_dir, randomize, repeats, output)
+    policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
+    return _evaluate_and_report(policy, f"BFM ({mode}, {latent})", split, motion_dir, randomize, repeats, output)
 
 
 COMMANDS["bfm"] = train_bfm
