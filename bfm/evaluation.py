@@ -59,6 +59,14 @@ class EvalResult:
 # A clip counts as tracked when the mean link distance never exceeds this (PHC's success criterion); the
 # evaluation env terminates there, with no termination curriculum.
 SUCCESS_DISTANCE = 0.5
+# A velocity command does not ask the robot to be where the clip's root is, so locomotion is not judged by
+# the distance to the reference: it fails when it falls, i.e. its root drops below this share of the
+# reference root's height.
+FALL_HEIGHT_FRACTION = 0.6
+
+
+def fallen(result) -> torch.Tensor:
+    return result.robot.root_pos[:, 2] < FALL_HEIGHT_FRACTION * result.ref.root_pos[:, 2]
 
 
 def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
@@ -76,8 +84,12 @@ def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool
 
 @torch.no_grad()
 def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: float | None = None,
-             on_step: Callable[[TrackingEnv, object], None] | None = None) -> EvalResult:
-    """Every clip from t=0 (``repeats`` worlds each) until its end or termination; no resets."""
+             on_step: Callable[[TrackingEnv, object], None] | None = None,
+             failure: Callable[[object], torch.Tensor] | None = None) -> EvalResult:
+    """Every clip from t=0 (``repeats`` worlds each) until its end or termination; no resets.
+
+    ``failure(result) -> (N,) bool`` replaces the env's termination as what ends a world (e.g. ``fallen``
+    for locomotion, with an env built with ``success_distance=inf``)."""
     lib = env.library
     n = lib.num_clips * repeats
     if env.num_envs != n:
@@ -100,8 +112,9 @@ def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: fl
         acc.add(frame_errors(result.robot, result.ref), alive)
         steps += alive.float()
         reached_end = env.times >= durations - 1e-6
-        success |= alive & reached_end & ~result.terminated
-        alive &= ~result.terminated & ~reached_end
+        failed = result.terminated if failure is None else failure(result) | result.unstable
+        success |= alive & reached_end & ~failed
+        alive &= ~failed & ~reached_end
         if not alive.any():
             break
     means = acc.means()

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bfm.evaluation import EvalResult, evaluate, make_eval_env
+from bfm.evaluation import EvalResult, evaluate, fallen, make_eval_env
 from bfm.metrics import METRIC_NAMES
 from bfm.motion.library import MotionLibrary
 
@@ -129,8 +129,12 @@ class TableBuilder:
                     self._policies[pkey] = load_row_policy(row, path)
                 policy = self._policies[pkey]
                 library = self.libraries[set_name]
-                env = make_eval_env(library, policy.config.env, randomize=self.config.randomize)
-                self.results[key] = evaluate(policy, env, max_seconds=self.config.max_seconds)
+                # locomotion follows a velocity, not the clip's positions: it fails by falling (Table IV)
+                locomotion = row.mode == "locomotion"
+                env = make_eval_env(library, policy.config.env, randomize=self.config.randomize,
+                                    **({"success_distance": float("inf")} if locomotion else {}))
+                self.results[key] = evaluate(policy, env, max_seconds=self.config.max_seconds,
+                                             failure=fallen if locomotion else None)
                 env.close()
         return self.results[key]
 
@@ -185,7 +189,9 @@ def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list
         everything[name] = entries
         md = to_markdown(entries, metrics, cfg.sets, title)
         note = (f"\nMade by `{command}`. " if command else "\n") + (
-            "Each clip from its start to its end or to the 0.5 m mean-link-distance failure; randomisation "
+            "Each clip from its start to its end or to the 0.5 m mean-link-distance failure (locomotion: until "
+            "the root falls below 0.6 of the reference root's height, since a velocity command does not ask for "
+            "the clip's positions); randomisation "
             + ("on" if cfg.randomize else "off")
             + (f"; clips judged on their first {cfg.max_seconds:g} s" if cfg.max_seconds else "") + ".\n")
         (output / f"{name}.md").write_text(md + note)

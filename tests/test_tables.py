@@ -69,6 +69,24 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
     assert plain["mpjpe"] != lam2["mpjpe"]
     table4 = list(csv.DictReader(open(tmp_path / "table4.csv")))
     assert {"e_lin_xy", "e_ang_z"} <= set(table4[0]) and len(table4) == 4 * 2
+    bfm_loco = next(r for r in table4 if r["model"] == "bfm")
+    assert np.isfinite(float(bfm_loco["e_lin_xy"])) and 0 <= float(bfm_loco["success"]) <= 1
+
+
+def test_locomotion_is_judged_by_falling_not_by_distance(libraries):
+    """A robot that stands still while the clip walks away fails the distance criterion, not the fall one."""
+    from bfm.evaluation import evaluate, fallen, make_eval_env
+
+    walk = MotionLibrary([synthetic_clip("walk_far", seconds=1.5, speed=1.2)])
+    cfg = EnvConfig(num_envs=1, randomization=RandomizationConfig.off(), nthread=2)
+
+    def hold_reference_start(env):  # PD on the clip's first pose: upright, left behind by the reference
+        return env.library.state(torch.zeros(env.num_envs, dtype=torch.long), torch.zeros(env.num_envs)).joint_pos
+
+    by_distance = evaluate(hold_reference_start, make_eval_env(walk, cfg, randomize=False, success_distance=0.05))
+    by_fall = evaluate(hold_reference_start, make_eval_env(walk, cfg, randomize=False, success_distance=float("inf")),
+                       failure=fallen)
+    assert by_fall.clips[0].steps > by_distance.clips[0].steps
 
 
 def test_a_missing_policy_file_is_a_clear_error(libraries, policy_files, tmp_path):

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Everything under reports/ that comes from a trained BFM, in one go (the command the reports name):
+#   the paper's Tables III and IV (reports/tables), the composition sweep (reports/composition), the t-SNE
+#   of latents (reports/tsne), and residual learning versus PPO from scratch on a held-out clip
+#   (reports/residual). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
+#   scripts/train_baselines.sh); rows without one say "not trained".
+#
+#   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/bfm/teacher_proxy.pt scripts/make_reports.sh [tables compose tsne residual]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BFM_FILE=${BFM:-checkpoints/bfm/bfm.pt}
+PROXY_FILE=${PROXY:-checkpoints/proxy/proxy.pt}
+COMPOSE_CLIP=${COMPOSE_CLIP:-jog_forward_loop_003__A021}
+RESIDUAL_CLIP=${RESIDUAL_CLIP:-jog_backward_loop_003__A023}  # test split: never seen in training
+RESIDUAL_ITERATIONS=${RESIDUAL_ITERATIONS:-300}
+RUNS=${RUNS:-runs}
+STEPS=("$@")
+[ ${#STEPS[@]} -eq 0 ] && STEPS=(tables compose tsne residual)
+B=.venv/bin/bfm
+for step in "${STEPS[@]}"; do
+  case "$step" in
+    tables)
+      models=(--config.models.proxy "$PROXY_FILE" --config.models.bfm "$BFM_FILE")
+      for name in specialist_tracking specialist_vr specialist_locomotion hover scratch; do
+        var="BASELINE_${name^^}"
+        [ -n "${!var:-}" ] && models+=(--config.models."${name//_/-}" "${!var}")
+      done
+      "$B" eval tables "${models[@]}" --output reports/tables ;;
+    compose)
+      "$B" eval compose "$BFM_FILE" --clip "$COMPOSE_CLIP" --output reports/composition ;;
+    tsne)
+      "$B" tsne --checkpoint "$BFM_FILE" --output reports/tsne ;;
+    residual)
+      common=(--config.clip "$RESIDUAL_CLIP" --iterations "$RESIDUAL_ITERATIONS" --no-progress
+              --config.max-iterations "$RESIDUAL_ITERATIONS" --config.update-threads 1)
+      for base in bfm none; do
+        dir="$RUNS/residual_$base"
+        resume=()
+        [ -f "$dir/checkpoints/latest.pt" ] && resume=(--resume)
+        "$B" train residual "${common[@]}" "${resume[@]}" --config.base "$base" \
+          --config.bfm-checkpoint "$BFM_FILE" --log-dir "$dir"
+      done
+      "$B" report compare "$RUNS/residual_bfm" "$RUNS/residual_none" \
+        --labels "residual on the frozen BFM" "PPO from scratch" \
+        --title "New clip $RESIDUAL_CLIP: residual learning vs scratch, same budget" \
+        --output reports/residual/residual_vs_scratch.png ;;
+    *) echo "unknown step '$step' (tables, compose, tsne, residual)" >&2; exit 2 ;;
+  esac
+done
