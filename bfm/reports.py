@@ -89,14 +89,20 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
 
     axes[0].plot(steps, smooth([r["episode_length"] for r in rows]))
     axes[0].set_ylabel("episode length (control steps)")
-    axes[1].plot(steps, smooth([r["episode_return"] for r in rows]))
-    axes[1].set_ylabel("episode return")
+    if any("episode_return" in r for r in rows):  # PPO runs
+        axes[1].plot(steps, smooth([r.get("episode_return", float("nan")) for r in rows]))
+        axes[1].set_ylabel("episode return")
+    else:  # DAgger runs: the distillation loss
+        axes[1].plot(steps, smooth([r.get("loss/dagger", float("nan")) for r in rows]))
+        axes[1].set_yscale("log")
+        axes[1].set_ylabel("DAgger loss ||a_hat - a||^2")
     if any("mean_link_distance_mm" in r for r in rows):
         axes[2].plot(steps, smooth([r.get("mean_link_distance_mm", float("nan")) for r in rows]), label="training")
     if mining:
         by_iter = {r["iteration"]: r["env_steps"] for r in rows}
         xs = [by_iter.get(m["iteration"], float("nan")) / 1e6 for m in mining]
-        axes[2].plot(xs, [m["mpkpe_mm"] for m in mining], "o-", label="eval (all clips, DR on)")
+        ys = [m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe", float("nan"))) for m in mining]
+        axes[2].plot(xs, ys, "o-", label="eval (all clips, DR on)")
     axes[2].set_ylabel("mean link distance / MPKPE (mm)")
     axes[2].legend(fontsize=8)
     for ax in axes:
