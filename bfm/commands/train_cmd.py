@@ -251,7 +251,7 @@ def curve(run: Positional[Path], output: Path = Path("reports/curve.png"), title
     return 0
 
 
-def compare(runs: list[Path], labels: list[str] | None = None, output: Path = Path("reports/compare.png"),
+def compare(runs: Positional[list[Path]], labels: list[str] | None = None, output: Path = Path("reports/compare.png"),
             title: str = "") -> int:
     """Curves of several runs side by side over samples: mean keypoint deviation and episode length
     (residual learning on the BFM versus PPO from scratch on the same clip, paper V.D); PNG and JSON.
