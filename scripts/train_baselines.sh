@@ -17,6 +17,9 @@ NAMES=("$@")
 PROXY=${PROXY:-checkpoints/proxy/proxy.pt}
 RUNS=${RUNS:-runs/baselines}
 THRESHOLD=${THRESHOLD:-65}  # mask-curriculum episode length, as the BFM was trained
+# Extra DAgger options, to match the recipe of the BFM snapshot compared against (e.g. the iteration-450
+# snapshot predates prior-path rollouts: DAGGER_ARGS="--config.dagger.prior-rollout-fraction 0").
+read -r -a DAGGER_ARGS <<< "${DAGGER_ARGS:-}"
 BFM=.venv/bin/bfm
 mkdir -p "$RUNS"
 common=(--iterations "$ITERATIONS" --no-progress --config.max-iterations "$ITERATIONS"
@@ -29,11 +32,11 @@ for name in "${NAMES[@]}"; do
   case "$name" in
     specialist_tracking|specialist_vr|specialist_locomotion)
       "$BFM" train bfm --proxy "$PROXY" --log-dir "$dir" "${common[@]}" "${resume[@]}" \
-        --config.masks.strategy fixed --config.masks.mode "${name#specialist_}"
+        --config.masks.strategy fixed --config.masks.mode "${name#specialist_}" "${DAGGER_ARGS[@]}"
       "$BFM" train export-bfm "$dir" --output "$RUNS/$name.pt" ;;
     hover)
       "$BFM" train bfm --proxy "$PROXY" --log-dir "$dir" "${common[@]}" "${resume[@]}" \
-        --config.masks.strategy hover --config.masks.episode-length-threshold "$THRESHOLD"
+        --config.masks.strategy hover --config.masks.episode-length-threshold "$THRESHOLD" "${DAGGER_ARGS[@]}"
       "$BFM" train export-bfm "$dir" --output "$RUNS/$name.pt" ;;
     scratch)
       "$BFM" train bfm-scratch --log-dir "$dir" "${common[@]}" "${resume[@]}" \
