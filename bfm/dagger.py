@@ -345,8 +345,10 @@ class DAggerTrainer:
         return self._eval_env
 
     def mine(self) -> None:
-        """Hard-negative mining as for the proxy, on the BFM in motion-tracking mode."""
-        result = evaluate(self.policy("tracking"), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
+        """Hard-negative mining as for the proxy, on the BFM in motion-tracking mode (a specialist: its mode)."""
+        masks = self.config.masks
+        mode = masks.mode if masks.strategy == "fixed" else "tracking"
+        result = evaluate(self.policy(mode), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
         self.model.train()
         self.miner.update(result, self.iteration)
         self.writer.add_scalar("mining/success_rate", self.miner.history[-1]["success_rate"], self.iteration)
