@@ -131,6 +131,13 @@ class MaskCurriculum:
         return masks
 
 
+def half_precision(model: torch.nn.Module) -> dict:
+    """The network weights as fp16 for the deployable file (7.9 -> 4 MB; the prior's input is 2045 wide);
+    they load back as fp32. Normaliser statistics (counts reach millions) and training checkpoints stay fp32."""
+    weights = {name for name, _ in model.named_parameters()}
+    return {k: v.half() if k in weights else v for k, v in model.state_dict().items()}
+
+
 def normalize_targets(env: TrackingEnv, targets: torch.Tensor) -> torch.Tensor:
     return (targets - env.default_joint_pos) / env.cfg.action_scale
 
@@ -182,14 +189,14 @@ class BFMPolicy:
             action = self.model.act(proprio, goal, mask)
         return denormalize_actions(env, action)
 
-    def save(self, path: str | Path, card: dict | None = None) -> Path:
+    def save(self, path: str | Path, card: dict | None = None, half: bool = False) -> Path:
         """The deployable file: the whole CVAE's weights (small) and the config that made it."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
                     "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
                              "action": self.model.action_dim},
-                    "model": self.model.state_dict(), "card": card or {}}, path)
+                    "model": half_precision(self.model) if half else self.model.state_dict(), "card": card or {}}, path)
         return path
 
     @classmethod
@@ -198,7 +205,7 @@ class BFMPolicy:
         config = from_dict(BFMTrainConfig, data["config"])
         dims = data["dims"]
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)
-        model.load_state_dict(data["model"])
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()})
         return cls(model, config)
 
 

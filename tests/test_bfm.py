@@ -182,3 +182,13 @@ def test_posterior_latent_diagnostic(tiny_lib, proxy_checkpoint, tmp_path):
     assert prior.shape == posterior.shape and not torch.allclose(prior, posterior)
     with pytest.raises(ValueError, match="latent"):
         policy.with_latent("bogus")
+
+
+def test_half_precision_policy_file(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    trainer.train(1, progress=False)
+    full, half = trainer.policy().save(tmp_path / "f.pt"), trainer.policy().save(tmp_path / "h.pt", half=True)
+    stored = torch.load(half, weights_only=False)["model"]
+    assert stored["decoder.0.weight"].dtype == torch.float16 and stored["proprio_norm.mean"].dtype == torch.float32
+    assert half.stat().st_size < 0.7 * full.stat().st_size
+    torch.testing.assert_close(BFMPolicy.load(half)(trainer.env), BFMPolicy.load(full)(trainer.env), atol=5e-3, rtol=1e-2)

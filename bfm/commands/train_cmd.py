@@ -18,7 +18,7 @@ from bfm.tables import TablesConfig
 
 
 def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: int, resume: bool, progress: bool,
-                  output: Path | None = None, after_resume=None) -> int:
+                  output: Path | None = None, on_fresh_start=None) -> int:
     """The shared body of the train commands: resume (stored config, runtime settings from the command
     line), write config.json, train, optionally write the policy file, print where the run stands."""
     state = None
@@ -28,8 +28,8 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
     if resume:
         trainer.resume_latest()
         print(f"resumed at iteration {trainer.iteration} ({trainer.env_steps} env steps)")
-    elif after_resume is not None:
-        after_resume(trainer)
+    elif on_fresh_start is not None:
+        on_fresh_start(trainer)
     (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
     trainer.train(iterations, progress=progress)
     if output is not None:
@@ -66,7 +66,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             print(f"actor initialised from {init_from}")
 
     return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
-                         resume, progress, after_resume=warm_start)
+                         resume, progress, on_fresh_start=warm_start)
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:
@@ -148,19 +148,21 @@ def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrain
     return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress)
 
 
-def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None) -> int:
+def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None,
+               half: bool = False) -> int:
     """Write the BFM policy file (and optionally its prior + decoder as ONNX) from a run's latest checkpoint.
 
     Args:
         run: The BFM training run folder.
         output: The policy file to write.
         onnx: Also export the deployable prior + decoder to this ONNX file.
+        half: Store the network weights as fp16 (half the size; they load as fp32, results move by ~0.1 mm).
     """
     from bfm.dagger import BFMPolicy
     from bfm.onnx_export import export_onnx
 
     policy = BFMPolicy.load(run / "checkpoints" / "latest.pt")
-    policy.save(output)
+    policy.save(output, half=half)
     print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB)")
     if onnx is not None:
         export_onnx(policy.model, onnx)
