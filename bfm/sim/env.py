@@ -10,7 +10,6 @@ step. Everything is batched over worlds; Python loops over worlds happen only in
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Literal
 
 import numpy as np
@@ -124,13 +123,13 @@ class TrackingEnv:
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
         self.finished_episode_steps: list[int] = []
         self.robot = self._read_robot()
-        self._compiled = self._build_compiled() if config.compile_tensor_ops else None
+        self._ops = self._build_tensor_ops(config.compile_tensor_ops)
         self.reset()
 
-    def _build_compiled(self) -> dict:
-        """Full-batch tensor functions under torch.compile; subsets (resets) keep the eager path, so
-        shapes stay static and nothing recompiles."""
-        compile_ = functools.partial(torch.compile, dynamic=False)
+    def _build_tensor_ops(self, compile_ops: bool) -> dict:
+        """The full-batch tensor functions of a step, eager or under torch.compile (static shapes; resets of
+        subsets call the library directly, so nothing recompiles). One definition serves both."""
+        reward_config = self.cfg.reward
 
         def privileged(robot, last_target, default, ref):
             return torch.cat((obs_terms.privileged_proprio(robot, last_target, default),
@@ -140,14 +139,17 @@ class TrackingEnv:
             frame = obs_terms.real_proprio_frame(robot, normalized, default)
             return torch.cat((history[:, 1:], frame[:, None]), dim=1)
 
-        reward_config = self.cfg.reward
-
-        def reward(inputs, scale):  # the curriculum scale as a tensor, so its changes do not recompile
+        def reward(inputs, scale):  # compiled, the curriculum scale comes as a tensor so it never recompiles
             return compute_reward(inputs, reward_config, scale)
 
-        return {"privileged": compile_(privileged), "history": compile_(history_push), "reward": compile_(reward),
-                "goal": compile_(self.interface.goal_from_reference),
-                "state": compile_(lambda library, clip_ids, times: library.state(clip_ids, times))}
+        def state(library, clip_ids, times):
+            return library.state(clip_ids, times)
+
+        ops = {"privileged": privileged, "history": history_push, "reward": reward, "state": state,
+               "goal": self.interface.goal_from_reference}
+        if compile_ops:
+            ops = {name: torch.compile(fn, dynamic=False) for name, fn in ops.items()}
+        return ops
 
     # --- state ------------------------------------------------------------------------------------
     def _read_robot(self) -> RobotState:
@@ -170,9 +172,7 @@ class TrackingEnv:
         )
 
     def reference(self, offset_s: float = 0.0) -> ReferenceState:
-        if self._compiled is not None:
-            return self._compiled["state"](self.library, self.clip_ids, self.times + offset_s)
-        return self.library.state(self.clip_ids, self.times + offset_s)
+        return self._ops["state"](self.library, self.clip_ids, self.times + offset_s)
 
     def set_library(self, library: MotionLibrary) -> None:
         """Swap in a library that extends the current one (e.g. after a clip upload); worlds keep their clips."""
@@ -291,10 +291,8 @@ class TrackingEnv:
                 robot=robot, ref=ref, action=self.action, last_action=self.last_action, terminated=terminated,
                 foot_contact=contact, first_contact=first_contact, air_time=air_time, **self._static,
             )
-            if self._compiled is not None:
-                reward, terms = self._compiled["reward"](inputs, torch.tensor(self.curriculum.scale))
-            else:
-                reward, terms = compute_reward(inputs, self.cfg.reward, self.curriculum.scale)
+            scale = torch.tensor(self.curriculum.scale) if self.cfg.compile_tensor_ops else self.curriculum.scale
+            reward, terms = self._ops["reward"](inputs, scale)
         else:
             reward, terms = torch.zeros(self.num_envs, device=self.device), {}
         reward = torch.where(unstable, torch.full_like(reward, self.cfg.reward.termination), reward)
@@ -302,11 +300,7 @@ class TrackingEnv:
 
         self.last_target_normalized = normalized
         self.robot = robot
-        if self._compiled is not None:
-            self.history = self._compiled["history"](self.history, robot, normalized, self.default_joint_pos)
-        else:
-            frame = obs_terms.real_proprio_frame(robot, normalized, self.default_joint_pos)
-            self.history = torch.cat((self.history[:, 1:], frame[:, None]), dim=1)
+        self.history = self._ops["history"](self.history, robot, normalized, self.default_joint_pos)
         result = StepResult(reward, terminated, truncated, terms, unstable, robot, ref)
         done = result.done
         if done.any():
@@ -339,16 +333,7 @@ class TrackingEnv:
     # --- observations -----------------------------------------------------------------------------
     def privileged_observation(self) -> torch.Tensor:
         """[s^{p,sim}, s^{g,sim}] for the proxy agent (and the BFM's encoder)."""
-        if self._compiled is not None:
-            return self._compiled["privileged"](self.robot, self.last_target_normalized, self.default_joint_pos,
-                                                self.ref_next)
-        return torch.cat(
-            (
-                obs_terms.privileged_proprio(self.robot, self.last_target_normalized, self.default_joint_pos),
-                obs_terms.privileged_goal(self.robot, self.ref_next),
-            ),
-            dim=-1,
-        )
+        return self._ops["privileged"](self.robot, self.last_target_normalized, self.default_joint_pos, self.ref_next)
 
     def real_proprio(self) -> torch.Tensor:
         """s^{p,real}: the last ``history_length`` frames, flattened (N, H * frame_dim)."""
@@ -356,9 +341,7 @@ class TrackingEnv:
 
     def control_goal(self) -> torch.Tensor:
         """The full control-interface goal (N, goal_dim) for the next reference frame."""
-        if self._compiled is not None:
-            return self._compiled["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
-        return self.interface.goal_from_reference(self.ref_next, self.robot.root_pos, self.robot.root_quat)
+        return self._ops["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
 
     @property
     def privileged_dim(self) -> int:
