@@ -36,12 +36,16 @@ RUNTIME_FIELDS = ("torch_threads", "update_threads")
 RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 
 
-def resume_config(log_dir: Path, config_type, command_line):
-    """The stored config of a run, with the command line's runtime settings; and the checkpoint state."""
+def resume_config(log_dir: Path, config_type, command_line, retake: tuple[str, ...] = ()):
+    """The stored config of a run, with the command line's runtime settings; and the checkpoint state.
+
+    ``retake`` names further top-level sections (e.g. ``("mining",)``) to take from the command line: a
+    deliberate change of schedule mid-run, asked for explicitly so a plain --resume never alters the recipe.
+    """
     import dataclasses
 
     stored, state = stored_config(log_dir, config_type)
-    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS if hasattr(command_line, f)}
+    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS + tuple(retake) if hasattr(command_line, f)}
     if hasattr(stored, "env") and hasattr(command_line, "env"):
         env = {f: getattr(command_line.env, f) for f in RUNTIME_ENV_FIELDS}
         runtime["env"] = dataclasses.replace(stored.env, **env)

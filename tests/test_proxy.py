@@ -7,7 +7,7 @@ import torch
 from bfm.evaluation import ClipResult, EvalResult, evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
-from bfm.proxy.mining import HardNegativeMiner
+from bfm.proxy.mining import FilteredClip, HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
@@ -132,3 +132,27 @@ def test_a_new_run_can_start_from_a_policy_file(tiny_lib, tmp_path):
     obs = trainer.env.privileged_observation()
     torch.testing.assert_close(fresh.policy().act(obs), trainer.policy().act(obs))
     fresh.train(1, progress=False)
+
+
+def test_resumed_mining_with_new_bounds_clamps_weights_and_keeps_filtered_clips_out(tiny_lib):
+    lib = MotionLibrary(tiny_lib.clips + [synthetic_clip("jog", seconds=2.0, speed=2.0)])
+    miner = HardNegativeMiner(MiningConfig(up=4.0, down=0.25, min_weight=0.01, max_weight=100.0), lib)
+    for it in range(3):
+        miner.update(_result(lib.names, [0.0, 1.0, 0.0]), iteration=it)
+    miner.filtered.append(FilteredClip("jog", 3, 3, 1.0))
+    state = miner.state_dict()
+    resumed_lib = MotionLibrary(lib.clips)
+    resumed = HardNegativeMiner(MiningConfig(min_weight=1.0, max_weight=10.0), resumed_lib)
+    resumed.load_state_dict(state)
+    assert resumed_lib.weights.tolist() == [10.0, 1.0, 0.0]
+
+
+def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(tiny_lib, tmp_path):
+    from bfm.checkpoints import resume_config
+
+    ProxyTrainer(TINY, tmp_path, library=tiny_lib).train(2, progress=False)
+    changed = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, max_weight=7.0), update_threads=2)
+    plain, _ = resume_config(tmp_path, ProxyTrainConfig, changed)
+    assert plain.mining == TINY.mining and plain.update_threads == 2
+    retaken, _ = resume_config(tmp_path, ProxyTrainConfig, changed, retake=("mining",))
+    assert retaken.mining.max_weight == 7.0 and retaken.ppo == TINY.ppo

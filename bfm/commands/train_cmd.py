@@ -18,12 +18,12 @@ from bfm.tables import TablesConfig
 
 
 def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: int, resume: bool, progress: bool,
-                  output: Path | None = None, on_fresh_start=None) -> int:
+                  output: Path | None = None, on_fresh_start=None, retake: tuple[str, ...] = ()) -> int:
     """The shared body of the train commands: resume (stored config, runtime settings from the command
     line), write config.json, train, optionally write the policy file, print where the run stands."""
     state = None
     if resume:
-        config, state = resume_config(log_dir, config_type, config)
+        config, state = resume_config(log_dir, config_type, config, retake)
     trainer = make_trainer(config, state)
     if resume:
         trainer.resume_latest()
@@ -41,7 +41,7 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
                 iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
-                progress: bool = True) -> int:
+                progress: bool = True, resume_mining: bool = False) -> int:
     """Train the proxy agent with PPO (resumable; TensorBoard logs under LOG_DIR/tb).
 
     Args:
@@ -51,6 +51,9 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there; thread counts from this command line).
         init_from: Start a new run from a proxy policy file's actor (e.g. checkpoints/proxy/proxy.pt).
         progress: Show a progress bar.
+        resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
+            filtering) from this command line instead of the checkpoint; current weights are clamped to the
+            new bounds.
     """
     from bfm.proxy.trainer import ProxyTrainer
 
@@ -66,7 +69,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             print(f"actor initialised from {init_from}")
 
     return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
-                         resume, progress, on_fresh_start=warm_start)
+                         resume, progress, on_fresh_start=warm_start, retake=("mining",) if resume_mining else ())
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:

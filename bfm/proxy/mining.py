@@ -83,9 +83,11 @@ class HardNegativeMiner:
     def load_state_dict(self, state: dict) -> None:
         if list(state["clip_names"]) != list(self.library.names):
             raise ValueError("the checkpoint's clips differ from the library's; resume with the same split")
-        self.library.weights = state["weights"].clone()
+        # clamped: a resumed run may have been given new bounds
+        self.library.weights = state["weights"].clone().clamp(self.config.min_weight, self.config.max_weight)
         self.consecutive_failures = state["consecutive_failures"].clone()
         self.history = list(state["history"])
         self.best_success = state["best_success"]
         self.evals_since_best = state["evals_since_best"]
         self.filtered = [FilteredClip(**f) for f in state["filtered"]]
+        self.library.set_enabled(self.enabled_clips)
