@@ -72,3 +72,18 @@ def load_checkpoint(path: str | Path, kinds: tuple[str, ...], what: str) -> dict
         found = data.get("kind") if isinstance(data, dict) else type(data).__name__
         raise ValueError(f"{path} is not a {what} checkpoint (found kind {found!r})")
     return data
+
+
+def weights_fingerprint(state_dict: dict) -> str:
+    """A short content hash of a network's weights: names a teacher across re-exports of the same weights
+    (file bytes would differ), so a run can tell if the file behind a path has changed since it started."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        value = state_dict[name]
+        digest.update(name.encode())
+        if isinstance(value, torch.Tensor):
+            digest.update(value.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
+

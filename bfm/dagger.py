@@ -217,6 +217,7 @@ class DAggerTrainer:
         self.config = config
         self.proxy_checkpoint = str(proxy_checkpoint)
         self.proxy = ProxyPolicy.load(proxy_checkpoint)
+        self.teacher = {"path": self.proxy_checkpoint, "fingerprint": self.proxy.fingerprint}
         # The teacher's actions only make sense with the action parameterisation it was trained with.
         penv = self.proxy.config.env
         env_cfg = dataclasses.replace(config.env, action_anchor=penv.action_anchor, action_scale=penv.action_scale)
@@ -378,6 +379,7 @@ class DAggerTrainer:
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "mask_p": self.masks_curriculum.p, "masks": self.masks, "miner": self.miner.state_dict(),
             "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
+            "teacher": self.teacher,
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
         }
         return save_rotating(state, self.checkpoint_dir, self.iteration)
@@ -386,6 +388,11 @@ class DAggerTrainer:
         state = torch.load(path, map_location="cpu", weights_only=False)
         if state.get("kind") != CHECKPOINT_KIND + ".train":
             raise ValueError(f"{path} is not a BFM training checkpoint")
+        stored = state.get("teacher")
+        if stored is not None and stored["fingerprint"] != self.teacher["fingerprint"]:
+            raise ValueError(f"{path} was distilled from other teacher weights ({stored['path']}, fingerprint "
+                             f"{stored['fingerprint']}) than {self.teacher['path']} has now "
+                             f"({self.teacher['fingerprint']}); resume with the original teacher file")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]

@@ -152,6 +152,43 @@ class TableBuilder:
         return out
 
 
+def provenance(config: TablesConfig) -> dict[str, dict]:
+    """Per model file: what its card says (iterations, samples, the teacher it was distilled from), plus
+    the proxy's own weights fingerprint, so a table shows whether its rows share a teacher and a budget."""
+    from bfm.checkpoints import load_checkpoint
+    from bfm.dagger import CHECKPOINT_KIND
+    from bfm.proxy.policy import ProxyPolicy
+
+    out = {}
+    for field in dataclasses.fields(config.models):
+        path = getattr(config.models, field.name)
+        if not path or not Path(path).exists():
+            continue
+        if field.name == "proxy":
+            out[field.name] = {"path": path, "fingerprint": ProxyPolicy.load(path).fingerprint}
+        else:
+            card = load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM").get("card", {})
+            out[field.name] = {"path": path, **{k: card[k] for k in ("iteration", "env_steps", "teacher") if k in card}}
+    return out
+
+
+def provenance_note(models: dict[str, dict]) -> str:
+    """One markdown line per model, and a warning when distilled rows name different teachers."""
+    lines = []
+    for name, info in models.items():
+        teacher = info.get("teacher")
+        teacher_text = (f"teacher {teacher['path']} ({teacher['fingerprint']})" if isinstance(teacher, dict)
+                        else f"teacher {teacher}" if teacher else "")
+        parts = [info["path"]] + ([f"weights {info['fingerprint']}"] if "fingerprint" in info else []) + (
+            [f"{info['env_steps'] / 1e6:.2f} M samples"] if "env_steps" in info else []) + (
+            [teacher_text] if teacher_text else [])
+        lines.append(f"- {name}: " + ", ".join(parts))
+    teachers = {info["teacher"]["fingerprint"] for info in models.values() if isinstance(info.get("teacher"), dict)}
+    if len(teachers) > 1:
+        lines.append(f"- **warning**: the distilled rows come from {len(teachers)} different teachers")
+    return "\nModels:\n" + "\n".join(lines) + "\n" if lines else ""
+
+
 def _fmt(metric: str, value: float) -> str:
     return f"{value:.1f}" if metric == "mpkpe" else f"{value:.3f}" if metric != "success" else f"{value:.2f}"
 
@@ -180,7 +217,8 @@ def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list
     output.mkdir(parents=True, exist_ok=True)
     cfg = builder.config
     written = []
-    everything = {}
+    models = provenance(cfg)
+    everything = {"models": models}
     for name, rows, metrics, title in (
         ("table3", table3_rows(cfg.lambdas), TABLE3_METRICS, "Table III: VR teleoperation and motion tracking"),
         ("table4", table4_rows(), TABLE4_METRICS, "Table IV: locomotion (velocity tracking)"),
@@ -194,7 +232,7 @@ def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list
             "the clip's positions); randomisation "
             + ("on" if cfg.randomize else "off")
             + (f"; clips judged on their first {cfg.max_seconds:g} s" if cfg.max_seconds else "") + ".\n")
-        (output / f"{name}.md").write_text(md + note)
+        (output / f"{name}.md").write_text(md + note + provenance_note(models))
         with open(output / f"{name}.csv", "w", newline="") as f:
             fields = ["section", "method", "model", "mode", "lambda", "set", "trained", "success", *metrics]
             writer = csv.DictWriter(f, fieldnames=fields)

@@ -12,6 +12,7 @@ from bfm.modes import MODES, mode_mask
 from bfm.motion.library import MotionLibrary
 from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
+from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
@@ -127,6 +128,19 @@ def test_checkpoint_round_trip_and_resume(tiny_lib, proxy_checkpoint, tmp_path):
         BFMPolicy.load(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="not a BFM checkpoint"):
         BFMPolicy.load(proxy_checkpoint)
+
+
+def test_resuming_with_other_teacher_weights_is_refused(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "run", library=tiny_lib)
+    trainer.train(1, progress=False)
+    assert trainer.teacher["fingerprint"] == ProxyPolicy.load(proxy_checkpoint).fingerprint
+    changed = ProxyPolicy.load(proxy_checkpoint)
+    with torch.no_grad():
+        next(changed.actor.parameters()).add_(0.01)
+    other_teacher = changed.save(tmp_path / "other_proxy.pt")
+    other = DAggerTrainer(tiny_config(), other_teacher, tmp_path / "run", library=MotionLibrary(tiny_lib.clips))
+    with pytest.raises(ValueError, match="other teacher weights"):
+        other.resume_latest()
 
 
 def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tmp_path):

@@ -61,6 +61,7 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
         else:
             assert r["trained"] == "False" and r["mpkpe"] == ""
     md = (tmp_path / "table3.md").read_text()
+    assert f"- proxy: {proxy}, weights " in md and f"- bfm: {bfm}" in md and "warning" not in md
     assert "not trained" in md and "bfm eval tables (test)" in md and "**VR teleoperation**" in md
     # modulation is a different policy: lambda = 2 does not reproduce plain tracking
     data = json.loads((tmp_path / "tables.json").read_text())["table3"]
@@ -71,6 +72,19 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
     assert {"e_lin_xy", "e_ang_z"} <= set(table4[0]) and len(table4) == 4 * 2
     bfm_loco = next(r for r in table4 if r["model"] == "bfm")
     assert np.isfinite(float(bfm_loco["e_lin_xy"])) and 0 <= float(bfm_loco["success"]) <= 1
+
+
+def test_provenance_warns_when_distilled_rows_have_different_teachers(policy_files, tmp_path):
+    from bfm.tables import provenance, provenance_note
+
+    _, bfm = policy_files
+    policy = BFMPolicy.load(bfm)
+    a = policy.save(tmp_path / "a.pt", card={"env_steps": 2e6, "teacher": {"path": "p1.pt", "fingerprint": "aaaa"}})
+    b = policy.save(tmp_path / "b.pt", card={"env_steps": 2e6, "teacher": {"path": "p2.pt", "fingerprint": "bbbb"}})
+    models = provenance(TablesConfig(models=TableModels(bfm=str(a), hover=str(b))))
+    assert models["bfm"]["teacher"]["fingerprint"] == "aaaa" and models["hover"]["env_steps"] == 2e6
+    note = provenance_note(models)
+    assert "2.00 M samples" in note and "teacher p1.pt (aaaa)" in note and "2 different teachers" in note
 
 
 def test_locomotion_is_judged_by_falling_not_by_distance(libraries):

@@ -164,8 +164,15 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
     from bfm.dagger import BFMPolicy
     from bfm.onnx_export import export_onnx
 
-    policy = BFMPolicy.load(run / "checkpoints" / "latest.pt")
-    policy.save(output, half=half)
+    import torch
+
+    latest = run / "checkpoints" / "latest.pt"
+    policy = BFMPolicy.load(latest)
+    state = torch.load(latest, map_location="cpu", weights_only=False)
+    card = {"iteration": state["iteration"], "env_steps": state["env_steps"]}
+    if state.get("teacher"):
+        card["teacher"] = state["teacher"]
+    policy.save(output, card=card, half=half)
     print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB)")
     if onnx is not None:
         export_onnx(policy.model, onnx)

@@ -51,6 +51,13 @@ class ProxyPolicy:
         """Joint targets for the env's current state (the evaluation runner's policy signature)."""
         return env.action_to_target(self.act(env.privileged_observation()))
 
+    @property
+    def fingerprint(self) -> str:
+        """Content hash of the actor's weights (normaliser included)."""
+        from bfm.checkpoints import weights_fingerprint
+
+        return weights_fingerprint(self.actor.state_dict())
+
     def save(self, path: str | Path, card: dict | None = None) -> Path:
         """A small deployable file: actor weights (with its normaliser) and the config that made it."""
         path = Path(path)
