@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,8 @@ class Row:
 TABLE3_METRICS = ("mpjpe", "mpkpe", "e_lin", "e_ang")
 TABLE4_METRICS = ("e_lin_xy", "e_ang_z")
 METRIC_TITLES = {"mpjpe": "MPJPE (rad)", "mpkpe": "MPKPE (mm)", "e_lin": "E_lin (m/s)", "e_ang": "E_ang (rad/s)",
-                 "e_lin_xy": "E_lin,xy (m/s)", "e_ang_z": "E_ang,z (rad/s)", "success": "success"}
+                 "e_lin_xy": "E_lin,xy (m/s)", "e_ang_z": "E_ang,z (rad/s)", "success": "success",
+                 "tracked": "tracked"}
 SET_TITLES = {"train": "train split", "test": "test split", "heldout": "held-out (human, unseen)"}
 
 
@@ -110,6 +112,7 @@ class TableBuilder:
         self.libraries = libraries if libraries is not None else {
             s: set_library(s, config.heldout_dir) for s in config.sets}
         self.results: dict[tuple, EvalResult | None] = {}
+        self.tracked: dict[tuple, float] = {}  # share of the clips' steps followed, per cell
         self._policies: dict[tuple, object] = {}
 
     def path_of(self, row: Row) -> str:
@@ -135,8 +138,18 @@ class TableBuilder:
                                     **({"success_distance": float("inf")} if locomotion else {}))
                 self.results[key] = evaluate(policy, env, max_seconds=self.config.max_seconds,
                                              failure=fallen if locomotion else None)
+                self.tracked[key] = self.tracked_share(self.results[key], library, env.dt, self.config.max_seconds)
                 env.close()
         return self.results[key]
+
+    @staticmethod
+    def tracked_share(result: EvalResult, library: MotionLibrary, dt: float, max_seconds: float | None) -> float:
+        """Mean share of each clip's control steps followed before failing: tells policies apart while none
+        tracks whole clips (MPKPE alone favours one that fails early, before its error grows)."""
+        duration = library.duration.clamp(max=max_seconds) if max_seconds else library.duration
+        # the step at which the evaluation counts a clip as reached its end
+        steps = {name: max(math.ceil((float(d) - 1e-6) / dt), 1) for name, d in zip(library.names, duration.tolist())}
+        return sum(min(c.steps / steps[c.clip], 1.0) for c in result.clips) / max(len(result.clips), 1)
 
     def table(self, rows: list[Row], metrics: tuple[str, ...]) -> list[dict]:
         out = []
@@ -147,6 +160,7 @@ class TableBuilder:
                          "lambda": row.lam, "set": set_name, "trained": result is not None}
                 if result is not None:
                     entry["success"] = result.success_rate
+                    entry["tracked"] = self.tracked[(row.model, row.mode, row.lam, set_name)]
                     entry.update({m: result.mean(m) for m in metrics})
                 out.append(entry)
         return out
@@ -190,11 +204,11 @@ def provenance_note(models: dict[str, dict]) -> str:
 
 
 def _fmt(metric: str, value: float) -> str:
-    return f"{value:.1f}" if metric == "mpkpe" else f"{value:.3f}" if metric != "success" else f"{value:.2f}"
+    return f"{value:.1f}" if metric == "mpkpe" else f"{value:.2f}" if metric in ("success", "tracked") else f"{value:.3f}"
 
 
 def to_markdown(entries: list[dict], metrics: tuple[str, ...], sets: tuple[str, ...], title: str) -> str:
-    cols = ("success",) + metrics
+    cols = ("success", "tracked") + metrics
     head = "| method | " + " | ".join(f"{SET_TITLES.get(s, s)}: {METRIC_TITLES[m]}" for s in sets for m in cols) + " |"
     lines = [f"### {title}", "", head, "|" + "---|" * (1 + len(sets) * len(cols))]
     section = None
@@ -234,7 +248,7 @@ def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list
             + (f"; clips judged on their first {cfg.max_seconds:g} s" if cfg.max_seconds else "") + ".\n")
         (output / f"{name}.md").write_text(md + note + provenance_note(models))
         with open(output / f"{name}.csv", "w", newline="") as f:
-            fields = ["section", "method", "model", "mode", "lambda", "set", "trained", "success", *metrics]
+            fields = ["section", "method", "model", "mode", "lambda", "set", "trained", "success", "tracked", *metrics]
             writer = csv.DictWriter(f, fieldnames=fields)
             writer.writeheader()
             for e in entries:

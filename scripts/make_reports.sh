@@ -3,7 +3,8 @@
 #   the paper's Tables III and IV (reports/tables), the composition sweep (reports/composition), the t-SNE
 #   of latents (reports/tsne), and residual learning versus PPO from scratch on a held-out clip
 #   (reports/residual). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
-#   scripts/train_baselines.sh); rows without one say "not trained".
+#   scripts/train_baselines.sh), or every <name>.pt found in BASELINES=<dir>; rows without one say "not
+#   trained". TABLES_OUT picks the tables' folder (default reports/tables).
 #
 #   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/bfm/teacher_proxy.pt scripts/make_reports.sh [tables compose tsne residual]
 set -euo pipefail
@@ -14,6 +15,7 @@ COMPOSE_CLIP=${COMPOSE_CLIP:-jog_forward_loop_003__A021}
 RESIDUAL_CLIP=${RESIDUAL_CLIP:-jog_backward_loop_003__A023}  # test split: never seen in training
 RESIDUAL_ITERATIONS=${RESIDUAL_ITERATIONS:-300}
 RUNS=${RUNS:-runs}
+TABLES_OUT=${TABLES_OUT:-reports/tables}
 STEPS=("$@")
 [ ${#STEPS[@]} -eq 0 ] && STEPS=(tables compose tsne residual)
 B=.venv/bin/bfm
@@ -23,9 +25,11 @@ for step in "${STEPS[@]}"; do
       models=(--config.models.proxy "$PROXY_FILE" --config.models.bfm "$BFM_FILE")
       for name in specialist_tracking specialist_vr specialist_locomotion hover scratch; do
         var="BASELINE_${name^^}"
-        [ -n "${!var:-}" ] && models+=(--config.models."${name//_/-}" "${!var}")
+        file=${!var:-}
+        [ -z "$file" ] && [ -n "${BASELINES:-}" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"
+        [ -n "$file" ] && models+=(--config.models."${name//_/-}" "$file")
       done
-      "$B" eval tables "${models[@]}" --output reports/tables ;;
+      "$B" eval tables "${models[@]}" --output "$TABLES_OUT" ;;
     compose)
       "$B" eval compose "$BFM_FILE" --clip "$COMPOSE_CLIP" --output reports/composition ;;
     tsne)

@@ -58,6 +58,7 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
     for r in rows:
         if r["model"] in ("proxy", "bfm", "hover"):
             assert r["trained"] == "True" and np.isfinite(float(r["mpkpe"])) and 0 <= float(r["success"]) <= 1
+            assert float(r["success"]) <= float(r["tracked"]) <= 1  # a clip tracked to its end counts 1
         else:
             assert r["trained"] == "False" and r["mpkpe"] == ""
     md = (tmp_path / "table3.md").read_text()
