@@ -31,8 +31,9 @@ def stored_config(log_dir: Path, config_type):
 
 
 # Settings of how a run uses this machine, not of what it learns: on --resume they come from the command
-# line (e.g. one update thread while another run shares the cores), everything else from the checkpoint.
-RUNTIME_FIELDS = ("torch_threads", "update_threads")
+# line (e.g. one update thread while another run shares the cores; how far to train), everything else
+# from the checkpoint.
+RUNTIME_FIELDS = ("torch_threads", "update_threads", "max_iterations")
 RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 
 

@@ -151,8 +151,9 @@ def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(
     from bfm.checkpoints import resume_config
 
     ProxyTrainer(TINY, tmp_path, library=tiny_lib).train(2, progress=False)
-    changed = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, max_weight=7.0), update_threads=2)
+    changed = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, max_weight=7.0), update_threads=2,
+                                  max_iterations=9)
     plain, _ = resume_config(tmp_path, ProxyTrainConfig, changed)
-    assert plain.mining == TINY.mining and plain.update_threads == 2
+    assert plain.mining == TINY.mining and plain.update_threads == 2 and plain.max_iterations == 9
     retaken, _ = resume_config(tmp_path, ProxyTrainConfig, changed, retake=("mining",))
     assert retaken.mining.max_weight == 7.0 and retaken.ppo == TINY.ppo

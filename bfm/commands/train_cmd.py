@@ -33,7 +33,7 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
     (log_dir / "config.json").write_text(json.dumps(dataclasses.asdict(trainer.config), indent=2))
     trainer.train(iterations, progress=progress)
     if output is not None:
-        trainer.policy().save(output)
+        trainer.policy().save(output, card={"iteration": trainer.iteration, "env_steps": trainer.env_steps})
         print(f"wrote {output}")
     print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
     return 0
