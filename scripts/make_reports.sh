@@ -4,7 +4,8 @@
 #   of latents (reports/tsne), and residual learning versus PPO from scratch on a held-out clip
 #   (reports/residual). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
 #   scripts/train_baselines.sh), or every <name>.pt found in BASELINES=<dir>; rows without one say "not
-#   trained". TABLES_OUT picks the tables' folder (default reports/tables).
+#   trained". TABLES_OUT picks the tables' folder (default reports/tables); TABLES_ARGS adds options to
+#   `bfm eval tables` (e.g. "--config.randomize" for randomisation on).
 #
 #   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/bfm/teacher_proxy.pt scripts/make_reports.sh [tables compose tsne residual]
 set -euo pipefail
@@ -16,6 +17,7 @@ RESIDUAL_CLIP=${RESIDUAL_CLIP:-jog_backward_loop_003__A023}  # test split: never
 RESIDUAL_ITERATIONS=${RESIDUAL_ITERATIONS:-300}
 RUNS=${RUNS:-runs}
 TABLES_OUT=${TABLES_OUT:-reports/tables}
+read -r -a TABLES_ARGS <<< "${TABLES_ARGS:-}"
 STEPS=("$@")
 [ ${#STEPS[@]} -eq 0 ] && STEPS=(tables compose tsne residual)
 B=.venv/bin/bfm
@@ -29,7 +31,7 @@ for step in "${STEPS[@]}"; do
         [ -z "$file" ] && [ -n "${BASELINES:-}" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"
         [ -n "$file" ] && models+=(--config.models."${name//_/-}" "$file")
       done
-      "$B" eval tables "${models[@]}" --output "$TABLES_OUT" ;;
+      "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --output "$TABLES_OUT" ;;
     compose)
       "$B" eval compose "$BFM_FILE" --clip "$COMPOSE_CLIP" --output reports/composition ;;
     tsne)
