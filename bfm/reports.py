@@ -50,7 +50,10 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
         if not rows:
             raise FileNotFoundError(f"no progress.jsonl in {run}")
         steps = [r["env_steps"] / 1e6 for r in rows]
-        dev = _smooth([r.get("mean_link_distance_mm", float("nan")) for r in rows])
+        # iterations without a finished episode are a (re)start's transient: every world fresh from the
+        # reference, so their deviation is near zero; they are left out of the curve and the best value
+        dev = _smooth([r.get("mean_link_distance_mm", float("nan")) if r["episode_length"] == r["episode_length"]
+                       else float("nan") for r in rows])
         length = _smooth([r["episode_length"] for r in rows])
         axes[0].plot(steps, dev, label=label)
         axes[1].plot(steps, length, label=label)

@@ -168,12 +168,13 @@ def test_from_scratch_comparison_run_and_the_curves_figure(tmp_path, assets):
     # the side-by-side figure reads both runs' logs
     other = tmp_path / "other"
     other.mkdir()
+    # iteration 1 has no finished episode (fresh worlds, near-zero deviation): not part of the curve
     (other / "progress.jsonl").write_text("".join(
-        json.dumps({"iteration": i, "env_steps": 16 * i, "episode_length": 3.0 + i, "mean_link_distance_mm": 90.0 - i})
-        + "\n" for i in range(1, 4)))
+        json.dumps({"iteration": i, "env_steps": 16 * i, "episode_length": 3.0 + i if i > 1 else float("nan"),
+                    "mean_link_distance_mm": 90.0 - i if i > 1 else 5.0}) + "\n" for i in range(1, 5)))
     png, summary = compare_runs([tmp_path / "scratch", other], ["scratch", "residual"], tmp_path / "cmp.png")
     assert png.stat().st_size > 1000
-    assert summary["residual"]["best_deviation_mm"] == pytest.approx(88.0)  # of the 10-iteration running mean
+    assert summary["residual"]["best_deviation_mm"] == pytest.approx(87.0)  # of the 10-iteration running mean
     assert summary["scratch"]["env_steps"] == 2 * 4 * 4
     with pytest.raises(ValueError, match="labels"):
         compare_runs([other], ["a", "b"], tmp_path / "x.png")
