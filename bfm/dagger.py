@@ -201,7 +201,11 @@ class BFMPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> "BFMPolicy":
-        data = load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM")
+        return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM"))
+
+    @classmethod
+    def from_data(cls, data: dict) -> "BFMPolicy":
+        """From a loaded policy file or training checkpoint (see ``load``)."""
         config = from_dict(BFMTrainConfig, data["config"])
         dims = data["dims"]
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)

@@ -25,6 +25,7 @@ class ClipResult:
     success: float  # share of repeats tracked to the clip's end without termination
     steps: float  # mean control steps survived
     metrics: dict[str, float]
+    tracked: float = 0.0  # mean share of the clip's steps followed before failing (1 when tracked to its end)
 
 
 @dataclasses.dataclass
@@ -37,6 +38,12 @@ class EvalResult:
 
     def mean(self, metric: str) -> float:
         return sum(c.metrics[metric] for c in self.clips) / max(len(self.clips), 1)
+
+    @property
+    def tracked_share(self) -> float:
+        """Mean over clips of the share of steps followed: tells policies apart while none tracks whole clips
+        (MPKPE alone favours one that fails early, before its error grows)."""
+        return sum(c.tracked for c in self.clips) / max(len(self.clips), 1)
 
     def subset(self, names: set[str]) -> "EvalResult":
         return EvalResult([c for c in self.clips if c.clip in names])
@@ -118,11 +125,14 @@ def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: fl
         if not alive.any():
             break
     means = acc.means()
+    # the step at which a clip counts as reached its end (the reached_end test above)
+    needed = torch.ceil((durations - 1e-6) / env.dt).clamp_min(1)
+    tracked = (steps / needed).clamp(max=1.0)
     clips = []
     for c, name in enumerate(lib.names):
         idx = clip_ids == c
         clips.append(ClipResult(
             clip=name, success=float(success[idx].float().mean()), steps=float(steps[idx].mean()),
-            metrics={m: float(means[m][idx].mean()) for m in METRIC_NAMES},
+            metrics={m: float(means[m][idx].mean()) for m in METRIC_NAMES}, tracked=float(tracked[idx].mean()),
         ))
     return EvalResult(clips)

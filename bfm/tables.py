@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -112,7 +111,6 @@ class TableBuilder:
         self.libraries = libraries if libraries is not None else {
             s: set_library(s, config.heldout_dir) for s in config.sets}
         self.results: dict[tuple, EvalResult | None] = {}
-        self.tracked: dict[tuple, float] = {}  # share of the clips' steps followed, per cell
         self._policies: dict[tuple, object] = {}
 
     def path_of(self, row: Row) -> str:
@@ -138,18 +136,8 @@ class TableBuilder:
                                     **({"success_distance": float("inf")} if locomotion else {}))
                 self.results[key] = evaluate(policy, env, max_seconds=self.config.max_seconds,
                                              failure=fallen if locomotion else None)
-                self.tracked[key] = self.tracked_share(self.results[key], library, env.dt, self.config.max_seconds)
                 env.close()
         return self.results[key]
-
-    @staticmethod
-    def tracked_share(result: EvalResult, library: MotionLibrary, dt: float, max_seconds: float | None) -> float:
-        """Mean share of each clip's control steps followed before failing: tells policies apart while none
-        tracks whole clips (MPKPE alone favours one that fails early, before its error grows)."""
-        duration = library.duration.clamp(max=max_seconds) if max_seconds else library.duration
-        # the step at which the evaluation counts a clip as reached its end
-        steps = {name: max(math.ceil((float(d) - 1e-6) / dt), 1) for name, d in zip(library.names, duration.tolist())}
-        return sum(min(c.steps / steps[c.clip], 1.0) for c in result.clips) / max(len(result.clips), 1)
 
     def table(self, rows: list[Row], metrics: tuple[str, ...]) -> list[dict]:
         out = []
@@ -160,7 +148,7 @@ class TableBuilder:
                          "lambda": row.lam, "set": set_name, "trained": result is not None}
                 if result is not None:
                     entry["success"] = result.success_rate
-                    entry["tracked"] = self.tracked[(row.model, row.mode, row.lam, set_name)]
+                    entry["tracked"] = result.tracked_share
                     entry.update({m: result.mean(m) for m in metrics})
                 out.append(entry)
         return out

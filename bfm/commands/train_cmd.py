@@ -161,14 +161,12 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
         onnx: Also export the deployable prior + decoder to this ONNX file.
         half: Store the network weights as fp16 (half the size; they load as fp32, results move by ~0.1 mm).
     """
-    from bfm.dagger import BFMPolicy
+    from bfm.checkpoints import load_checkpoint
+    from bfm.dagger import CHECKPOINT_KIND, BFMPolicy
     from bfm.onnx_export import export_onnx
 
-    import torch
-
-    latest = run / "checkpoints" / "latest.pt"
-    policy = BFMPolicy.load(latest)
-    state = torch.load(latest, map_location="cpu", weights_only=False)
+    state = load_checkpoint(run / "checkpoints" / "latest.pt", (CHECKPOINT_KIND + ".train",), "BFM training")
+    policy = BFMPolicy.from_data(state)
     card = {"iteration": state["iteration"], "env_steps": state["env_steps"]}
     if state.get("teacher"):
         card["teacher"] = state["teacher"]
