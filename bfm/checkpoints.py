@@ -40,17 +40,40 @@ RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 def resume_config(log_dir: Path, config_type, command_line, retake: tuple[str, ...] = ()):
     """The stored config of a run, with the command line's runtime settings; and the checkpoint state.
 
-    ``retake`` names further top-level sections (e.g. ``("mining",)``) to take from the command line: a
-    deliberate change of schedule mid-run, asked for explicitly so a plain --resume never alters the recipe.
+    ``retake`` names further sections, top-level (``"mining"``) or nested (``"env.reward"``), to take from
+    the command line: a deliberate change of recipe mid-run, asked for explicitly so a plain --resume never
+    alters it.
     """
     import dataclasses
 
     stored, state = stored_config(log_dir, config_type)
-    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS + tuple(retake) if hasattr(command_line, f)}
+    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS if hasattr(command_line, f)}
+    config = dataclasses.replace(stored, **runtime)
     if hasattr(stored, "env") and hasattr(command_line, "env"):
         env = {f: getattr(command_line.env, f) for f in RUNTIME_ENV_FIELDS}
-        runtime["env"] = dataclasses.replace(stored.env, **env)
-    return dataclasses.replace(stored, **runtime), state
+        config = dataclasses.replace(config, env=dataclasses.replace(config.env, **env))
+    for path in retake:
+        config = _replace_at(config, path.split("."), _get_at(command_line, path))
+    return config, state
+
+
+def _get_at(config, path: str):
+    value = config
+    for name in path.split("."):
+        if not hasattr(value, name):
+            raise ValueError(f"cannot retake {path!r}: the config has no {name!r}")
+        value = getattr(value, name)
+    return value
+
+
+def _replace_at(config, names: list[str], value):
+    import dataclasses
+
+    if not hasattr(config, names[0]):
+        raise ValueError(f"cannot retake {'.'.join(names)!r}: the config has no {names[0]!r}")
+    if len(names) == 1:
+        return dataclasses.replace(config, **{names[0]: value})
+    return dataclasses.replace(config, **{names[0]: _replace_at(getattr(config, names[0]), names[1:], value)})
 
 
 def deployable(config):

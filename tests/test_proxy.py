@@ -157,3 +157,21 @@ def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(
     assert plain.mining == TINY.mining and plain.update_threads == 2 and plain.max_iterations == 9
     retaken, _ = resume_config(tmp_path, ProxyTrainConfig, changed, retake=("mining",))
     assert retaken.mining.max_weight == 7.0 and retaken.ppo == TINY.ppo
+
+
+def test_resume_takes_the_reward_from_the_command_line_only_when_asked(tiny_lib, tmp_path):
+    from bfm.checkpoints import resume_config
+
+    ProxyTrainer(TINY, tmp_path, library=tiny_lib).train(1, progress=False)
+    wider = dataclasses.replace(TINY.env.reward, sigma_body_pos=0.04)
+    changed = dataclasses.replace(TINY, env=dataclasses.replace(TINY.env, reward=wider, num_envs=TINY.env.num_envs + 1))
+    plain, _ = resume_config(tmp_path, ProxyTrainConfig, changed)
+    assert plain.env.reward == TINY.env.reward
+    retaken, _ = resume_config(tmp_path, ProxyTrainConfig, changed, retake=("env.reward",))
+    # only the reward section moves; the rest of the env (here num_envs) stays as stored
+    assert retaken.env.reward.sigma_body_pos == 0.04 and retaken.env.num_envs == TINY.env.num_envs
+    with pytest.raises(ValueError, match="no 'rewards'"):
+        resume_config(tmp_path, ProxyTrainConfig, changed, retake=("env.rewards",))
+    trainer = ProxyTrainer(retaken, tmp_path, library=tiny_lib)
+    trainer.resume_latest()
+    assert trainer.env.cfg.reward.sigma_body_pos == 0.04 and trainer.iteration == 1

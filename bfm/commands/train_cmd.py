@@ -41,7 +41,7 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
                 iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
-                progress: bool = True, resume_mining: bool = False) -> int:
+                progress: bool = True, resume_mining: bool = False, resume_reward: bool = False) -> int:
     """Train the proxy agent with PPO (resumable; TensorBoard logs under LOG_DIR/tb).
 
     Args:
@@ -54,6 +54,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
             filtering) from this command line instead of the checkpoint; current weights are clamped to the
             new bounds.
+        resume_reward: With --resume, take the reward (weights and kernel widths, ``--config.env.reward.*``)
+            from this command line instead of the checkpoint; the critic adapts to the new returns.
     """
     from bfm.proxy.trainer import ProxyTrainer
 
@@ -69,7 +71,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             print(f"actor initialised from {init_from}")
 
     return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
-                         resume, progress, on_fresh_start=warm_start, retake=("mining",) if resume_mining else ())
+                         resume, progress, on_fresh_start=warm_start,
+                         retake=("mining",) * resume_mining + ("env.reward",) * resume_reward)
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:
