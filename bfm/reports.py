@@ -75,6 +75,28 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
     return output, summary
 
 
+def mining_summary(run: Path, since: int = 0, until: int | None = None) -> dict:
+    """The hard-negative-mining evaluations of a run (every training clip, randomisation on) between two
+    iterations, averaged: how many, mean success rate and MPKPE, and each clip's share of evaluations
+    tracked to the end. Comparing two runs over the same iterations averages out the swing between
+    neighbouring evaluations."""
+    rows = [m for m in read_jsonl(run / "mining.jsonl")
+            if m["iteration"] > since and (until is None or m["iteration"] <= until)]
+    if not rows:
+        raise ValueError(f"{run}: no mining evaluations after iteration {since}")
+    clips: dict[str, list[float]] = {}
+    for m in rows:
+        for c in m["eval"]["clips"]:
+            clips.setdefault(c["clip"], []).append(float(c["success"]))
+    mpkpe = [m["eval"]["mean"]["mpkpe"] for m in rows]
+    return {
+        "run": str(run), "evaluations": len(rows), "iterations": [rows[0]["iteration"], rows[-1]["iteration"]],
+        "success_rate": sum(m["success_rate"] for m in rows) / len(rows),
+        "mpkpe_mm": sum(mpkpe) / len(mpkpe),
+        "clip_success": {name: sum(v) / len(v) for name, v in sorted(clips.items())},
+    }
+
+
 def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     """Episode length, return and mean link distance over environment steps, with the mining evals."""
     import matplotlib

@@ -175,3 +175,21 @@ def test_resume_takes_the_reward_from_the_command_line_only_when_asked(tiny_lib,
     trainer = ProxyTrainer(retaken, tmp_path, library=tiny_lib)
     trainer.resume_latest()
     assert trainer.env.cfg.reward.sigma_body_pos == 0.04 and trainer.iteration == 1
+
+
+def test_mining_summary_averages_the_evaluations_of_a_window(tiny_lib, tmp_path, capsys):
+    from bfm.commands.train_cmd import mining
+    from bfm.reports import mining_summary
+
+    cfg = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, interval=1))
+    ProxyTrainer(cfg, tmp_path, library=tiny_lib).train(3, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "mining.jsonl").read_text().splitlines()]
+    window = mining_summary(tmp_path, since=1)
+    assert window["evaluations"] == 2 and window["iterations"] == [2, 3]
+    assert window["success_rate"] == pytest.approx((rows[1]["success_rate"] + rows[2]["success_rate"]) / 2)
+    assert set(window["clip_success"]) == set(tiny_lib.names)
+    assert all(0.0 <= v <= 1.0 for v in window["clip_success"].values())
+    with pytest.raises(ValueError, match="no mining evaluations"):
+        mining_summary(tmp_path, since=3)
+    assert mining([tmp_path, tmp_path], since=0) == 0
+    assert "success rate" in capsys.readouterr().out

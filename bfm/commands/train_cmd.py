@@ -286,7 +286,32 @@ def compare(runs: Positional[list[Path]], labels: list[str] | None = None, outpu
     return 0
 
 
-REPORT_COMMANDS = {"curve": curve, "compare": compare}
+def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = None) -> int:
+    """Mining evaluations of proxy runs (all training clips, randomisation on) averaged over an iteration
+    window, side by side: success rate, MPKPE, and each clip's share of evaluations tracked to the end.
+
+    Args:
+        runs: Proxy run folders with mining.jsonl.
+        since: Only evaluations after this iteration (e.g. where two runs forked).
+        until: Only evaluations up to this iteration (default: all).
+    """
+    from bfm.reports import mining_summary
+
+    summaries = [mining_summary(run, since, until) for run in runs]
+    names = sorted({c for s in summaries for c in s["clip_success"]})
+    width = max(len(n) for n in names)
+    print(f"{'':{width}}  " + "  ".join(f"{r.name[:14]:>14}" for r in runs))
+    print(f"{'evaluations (iterations)':{width}}  " + "  ".join(
+        f"{s['evaluations']:>3} ({s['iterations'][0]}-{s['iterations'][1]})".rjust(14) for s in summaries))
+    print(f"{'success rate':{width}}  " + "  ".join(f"{s['success_rate']:>14.3f}" for s in summaries))
+    print(f"{'MPKPE mm':{width}}  " + "  ".join(f"{s['mpkpe_mm']:>14.1f}" for s in summaries))
+    for name in names:
+        cells = [s["clip_success"].get(name) for s in summaries]
+        print(f"{name:{width}}  " + "  ".join(f"{c:>14.2f}" if c is not None else f"{'-':>14}" for c in cells))
+    return 0
+
+
+REPORT_COMMANDS = {"curve": curve, "compare": compare, "mining": mining}
 
 
 def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
