@@ -82,7 +82,11 @@ class ProxyTrainConfig:
     max_iterations: int = 100_000
     save_interval: int = 25
     curriculum_interval: int = 1  # iterations between penalty-curriculum updates
-    torch_threads: int = 1  # while collecting: the physics threads own the cores
+    # While collecting. The physics threads and torch never run at once (the env step is synchronous), so
+    # torch may have both cores between physics calls: 2 instead of 1 took policy inference and the
+    # per-step bookkeeping from 0.24 to 0.16 s per iteration, 3.9k -> 4.2k steps/s alone on this machine
+    # (measured). Two runs sharing the cores want 1 each.
+    torch_threads: int = 2
     update_threads: int = 2  # during the PPO update nothing else runs, so the matmuls get every core
     normalizer_warmup_steps: int = 48  # zero-action steps that seed the observation normaliser
     seed: int = 0
