@@ -288,7 +288,8 @@ def compare(runs: Positional[list[Path]], labels: list[str] | None = None, outpu
 
 def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = None) -> int:
     """Mining evaluations of proxy runs (all training clips, randomisation on) averaged over an iteration
-    window, side by side: success rate, MPKPE, and each clip's share of evaluations tracked to the end.
+    window, side by side: success rate (of the clips not filtered then), MPKPE, and each clip's share of
+    evaluations tracked to the end (filtered clips are still evaluated).
 
     Args:
         runs: Proxy run folders with mining.jsonl.
