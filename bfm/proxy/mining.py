@@ -89,5 +89,8 @@ class HardNegativeMiner:
         self.history = list(state["history"])
         self.best_success = state["best_success"]
         self.evals_since_best = state["evals_since_best"]
-        self.filtered = [FilteredClip(**f) for f in state["filtered"]]
+        # A filter is a judgement under the schedule it was made with: after a resume with a stricter one
+        # (more consecutive failures needed), clips filtered on fewer come back into the training set.
+        self.filtered = [FilteredClip(**f) for f in state["filtered"]
+                         if f["consecutive_failures"] >= self.config.filter_after_failures]
         self.library.set_enabled(self.enabled_clips)
