@@ -139,7 +139,7 @@ def test_resumed_mining_with_new_bounds_clamps_weights_and_keeps_filtered_clips_
     miner = HardNegativeMiner(MiningConfig(up=4.0, down=0.25, min_weight=0.01, max_weight=100.0), lib)
     for it in range(3):
         miner.update(_result(lib.names, [0.0, 1.0, 0.0]), iteration=it)
-    miner.filtered.append(FilteredClip("jog", 3, 5, 1.0))
+    miner.filtered.append(FilteredClip("jog", 3, 20, 1.0))
     state = miner.state_dict()
     resumed_lib = MotionLibrary(lib.clips)
     resumed = HardNegativeMiner(MiningConfig(min_weight=1.0, max_weight=10.0), resumed_lib)
@@ -147,7 +147,7 @@ def test_resumed_mining_with_new_bounds_clamps_weights_and_keeps_filtered_clips_
     assert resumed_lib.weights.tolist() == [10.0, 1.0, 0.0]
     # a stricter schedule (more consecutive failures to filter) brings back clips filtered on fewer
     stricter_lib = MotionLibrary(lib.clips)
-    stricter = HardNegativeMiner(MiningConfig(min_weight=1.0, max_weight=10.0, filter_after_failures=20), stricter_lib)
+    stricter = HardNegativeMiner(MiningConfig(min_weight=1.0, max_weight=10.0, filter_after_failures=40), stricter_lib)
     stricter.load_state_dict(state)
     assert stricter.filtered == [] and stricter_lib.weights.tolist() == [10.0, 1.0, 10.0]
     assert bool(stricter.enabled_clips.all())

@@ -68,7 +68,11 @@ class MiningConfig:
     max_eval_seconds: float = 30.0  # long clips are judged on their first part
     plateau_patience: int = 5  # evaluations without a better success rate before filtering
     plateau_tolerance: float = 0.01
-    filter_after_failures: int = 5  # consecutive failed evaluations that mark a clip implausible
+    # Consecutive failed evaluations that mark a clip implausible: 20 x 50 iterations. With 5 the main run
+    # filtered walk_sideway_right at iteration 8250 while it was tracked in 36-50% of evaluations and
+    # still improving (119 -> 504 steps survived); the clips that never learn fail far longer streaks
+    # (61-140 evaluations there).
+    filter_after_failures: int = 20
     # Filtering judges clips "beyond the capabilities of the current proxy"; that only means something once
     # the proxy tracks most of the set. Without these guards a policy still learning plateaued at 7%
     # success and 13 of 14 clips were filtered (seen).
