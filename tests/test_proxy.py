@@ -199,3 +199,17 @@ def test_mining_summary_averages_the_evaluations_of_a_window(tiny_lib, tmp_path,
         mining_summary(tmp_path, since=3)
     assert mining([tmp_path, tmp_path], since=0) == 0
     assert "success rate" in capsys.readouterr().out
+
+
+def test_export_proxy_writes_a_policy_file_with_its_card(tiny_lib, tmp_path):
+    from bfm.commands.train_cmd import export_proxy
+
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=tiny_lib)
+    trainer.train(1, progress=False)
+    for source in (tmp_path / "run", tmp_path / "run" / "checkpoints" / "latest.pt"):
+        assert export_proxy(source, tmp_path / "proxy.pt") == 0
+        data = torch.load(tmp_path / "proxy.pt", weights_only=False)
+        assert data["card"]["iteration"] == 1 and data["card"]["filtered_clips"] == []
+        assert ProxyPolicy.load(tmp_path / "proxy.pt").fingerprint == trainer.policy().fingerprint
+    with pytest.raises(ValueError, match="not a proxy training checkpoint"):
+        export_proxy(tmp_path / "proxy.pt", tmp_path / "again.pt")  # a policy file is no training checkpoint

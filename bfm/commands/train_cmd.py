@@ -77,17 +77,24 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:
-    """Write the deployable proxy actor (weights, normaliser, config) from a run's latest checkpoint.
+    """Write the deployable proxy actor (weights, normaliser, config) from a run's latest checkpoint, or
+    from one training checkpoint file; its card records iteration, samples and the clips mining filtered.
 
     Args:
-        run: The training run folder (with checkpoints/latest.pt).
+        run: The training run folder (with checkpoints/latest.pt), or a training checkpoint file.
         output: Where to write the small policy file.
     """
-    from bfm.proxy.policy import ProxyPolicy
+    from bfm.checkpoints import load_checkpoint
+    from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy
 
-    policy = ProxyPolicy.load(run / "checkpoints" / "latest.pt")
-    policy.save(output)
-    print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB)")
+    path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
+    data = load_checkpoint(path, (CHECKPOINT_KIND + ".train",), "proxy training")
+    policy = ProxyPolicy.from_data(data)
+    filtered = [f["clip"] for f in data.get("miner", {}).get("filtered", [])]
+    policy.save(output, card={"iteration": data["iteration"], "env_steps": data["env_steps"],
+                              "filtered_clips": filtered, "source": str(path)})
+    print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB): iteration {data['iteration']}, "
+          f"{data['env_steps']} env steps, fingerprint {policy.fingerprint}")
     return 0
 
 

@@ -72,7 +72,11 @@ class ProxyPolicy:
     def load(cls, path: str | Path) -> "ProxyPolicy":
         from bfm.checkpoints import load_checkpoint
 
-        data = load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "proxy")
+        return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "proxy"))
+
+    @classmethod
+    def from_data(cls, data: dict) -> "ProxyPolicy":
+        """From a loaded policy file or training checkpoint (one read when the caller needs more of it)."""
         config = from_dict(ProxyTrainConfig, data["config"])
         actor = build_actor(data["obs_dim"], config.ppo)
         state = data["actor"] if "actor" in data else data["alg"]["actor_state_dict"]
