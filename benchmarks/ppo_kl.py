@@ -54,9 +54,7 @@ def main() -> None:
         kls = []
         for _ in range(args.repeats):
             restore()
-            trainer.alg.learning_rate = lr
-            for group in trainer.alg.optimizer.param_groups:
-                group["lr"] = lr
+            trainer.set_learning_rate(lr)
             obs, _ = trainer._collect(obs)
             storage = trainer.alg.storage
             observations = storage.observations.flatten(0, 1)
@@ -68,8 +66,9 @@ def main() -> None:
         results[lr] = sum(kls) / len(kls)
         print(f"{lr:8.0e}  " + "  ".join(f"{k:.4f}" for k in kls))
     base = args.lr[0]
-    print("ratios to lr " + f"{base:.0e}: " + ", ".join(f"{lr:.0e}: {results[lr] / results[base]:.1f}x"
-                                                       for lr in args.lr[1:]))
+    if len(args.lr) > 1:
+            print("ratios to lr " + f"{base:.0e}: " + ", ".join(f"{lr:.0e}: {results[lr] / results[base]:.1f}x"
+                                                           for lr in args.lr[1:]))
 
 
 if __name__ == "__main__":

@@ -67,10 +67,9 @@ def _get_at(config, path: str):
 
 
 def _replace_at(config, names: list[str], value):
+    """``config`` with the field at ``names`` replaced (the path was checked by ``_get_at`` on the same type)."""
     import dataclasses
 
-    if not hasattr(config, names[0]):
-        raise ValueError(f"cannot retake {'.'.join(names)!r}: the config has no {names[0]!r}")
     if len(names) == 1:
         return dataclasses.replace(config, **{names[0]: value})
     return dataclasses.replace(config, **{names[0]: _replace_at(getattr(config, names[0]), names[1:], value)})

@@ -78,8 +78,8 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
 def mining_summary(run: Path, since: int = 0, until: int | None = None) -> dict:
     """The hard-negative-mining evaluations of a run (every training clip, randomisation on) between two
     iterations, averaged: how many, mean success rate (over the clips not filtered at the time, as the miner
-    counts it) and MPKPE (all clips), and each clip's share of evaluations tracked to the end. Comparing two runs over the same iterations averages out the swing between
-    neighbouring evaluations."""
+    counts it) and MPKPE (all clips), and each clip's share of evaluations tracked to the end. Comparing two
+    runs over the same iterations averages out the swing between neighbouring evaluations."""
     rows = [m for m in read_jsonl(run / "mining.jsonl")
             if m["iteration"] > since and (until is None or m["iteration"] <= until)]
     if not rows:

@@ -40,12 +40,7 @@ def main() -> None:
     if not paths:
         raise SystemExit(f"no {config.split} clip matches {args.clips}")
     trainer = ProxyTrainer(config, args.out_dir, library=MotionLibrary.from_files(paths))
-    trainer.alg.load(state["alg"], None, strict=True)
-    trainer.alg.learning_rate = state["learning_rate"]
-    for group in trainer.alg.optimizer.param_groups:
-        group["lr"] = trainer.alg.learning_rate
-    trainer.env.curriculum.scale = state["curriculum_scale"]
-    trainer.env.termination.distance = state["termination_distance"]
+    trainer.restore_learner(state)
     print(f"probe from {args.checkpoint} (iteration {state['iteration']}) on {trainer.library.names}", flush=True)
     trainer.train(args.iterations, progress=False)
 

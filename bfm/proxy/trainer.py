@@ -95,18 +95,26 @@ class ProxyTrainer:
         if (any(getattr(saved.ppo, f) != getattr(self.config.ppo, f) for f in NETWORK_FIELDS)
                 or state["obs_dim"] != self.obs_dim):
             raise ValueError("the checkpoint's network config differs from this run's; resume with its config")
-        self.alg.load(state["alg"], None, strict=True)
-        self.alg.learning_rate = state["learning_rate"]
-        for group in self.alg.optimizer.param_groups:
-            group["lr"] = self.alg.learning_rate
+        self.restore_learner(state)
         self.miner.load_state_dict(state["miner"])
-        self.env.curriculum.scale = state["curriculum_scale"]
-        self.env.termination.distance = state.get("termination_distance", self.env.termination.distance)
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
         torch.set_rng_state(state["torch_rng"])
         self.env.generator.set_state(state["env_rng"])
         self.env.randomizer.rng.bit_generator.state = state["randomizer_rng"]
         self.load_extra_state(state)
+
+    def restore_learner(self, state: dict) -> None:
+        """What a checkpoint holds of the learner itself (networks, Adam, learning rate, penalty curriculum,
+        termination distance), without the clip-specific mining state: also for continuing on other clips."""
+        self.alg.load(state["alg"], None, strict=True)
+        self.set_learning_rate(state["learning_rate"])
+        self.env.curriculum.scale = state["curriculum_scale"]
+        self.env.termination.distance = state.get("termination_distance", self.env.termination.distance)
+
+    def set_learning_rate(self, lr: float) -> None:
+        self.alg.learning_rate = lr
+        for group in self.alg.optimizer.param_groups:
+            group["lr"] = lr
 
     # Subclasses with more training state (mask curricula) save and restore it through these.
     def extra_state(self) -> dict:
