@@ -67,7 +67,7 @@ def main() -> None:
         print(f"{lr:8.0e}  " + "  ".join(f"{k:.4f}" for k in kls))
     base = args.lr[0]
     if len(args.lr) > 1:
-            print("ratios to lr " + f"{base:.0e}: " + ", ".join(f"{lr:.0e}: {results[lr] / results[base]:.1f}x"
+        print("ratios to lr " + f"{base:.0e}: " + ", ".join(f"{lr:.0e}: {results[lr] / results[base]:.1f}x"
                                                            for lr in args.lr[1:]))
 
 
