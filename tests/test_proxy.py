@@ -24,6 +24,13 @@ TINY = ProxyTrainConfig(
 )
 
 
+def parameters_of(module) -> str:
+    """Fingerprint of a network's learnt parameters (not its normaliser's running statistics)."""
+    from bfm.checkpoints import weights_fingerprint
+
+    return weights_fingerprint(dict(module.named_parameters()))
+
+
 @pytest.fixture(scope="module")
 def tiny_lib(assets):
     return MotionLibrary([synthetic_clip("walk", seconds=3.0), synthetic_clip("stand", seconds=2.0, speed=0.0)])
@@ -128,10 +135,29 @@ def test_a_new_run_can_start_from_a_policy_file(tiny_lib, tmp_path):
     trainer.train(1, progress=False)
     path = trainer.policy().save(tmp_path / "proxy.pt")
     fresh = ProxyTrainer(TINY, tmp_path / "b", library=MotionLibrary(tiny_lib.clips))
-    fresh.init_actor_from(path)
+    assert "critic starts untrained" in fresh.init_actor_from(path)
     obs = trainer.env.privileged_observation()
     torch.testing.assert_close(fresh.policy().act(obs), trainer.policy().act(obs))
     fresh.train(1, progress=False)
+
+
+def test_without_a_learner_file_the_critic_warms_up_with_the_actor_frozen(tiny_lib, tmp_path):
+    trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
+    trainer.train(1, progress=False)
+    path = trainer.policy().save(tmp_path / "proxy.pt")
+    config = dataclasses.replace(TINY, critic_warmup_iterations=2, critic_warmup_learning_rate=1e-2)
+    fresh = ProxyTrainer(config, tmp_path / "b", library=MotionLibrary(tiny_lib.clips))
+    fresh.init_actor_from(path)
+    actor_before = parameters_of(fresh.alg.get_policy())
+    critic_before = parameters_of(fresh.alg.critic)
+    rate = fresh.alg.learning_rate
+    fresh.train(2, progress=False)
+    assert parameters_of(fresh.alg.get_policy()) == actor_before  # frozen (its normaliser still counts)
+    assert parameters_of(fresh.alg.critic) != critic_before
+    assert fresh.alg.learning_rate == rate and fresh.alg.schedule == "adaptive"
+    assert all(p.requires_grad for p in fresh.alg.get_policy().parameters())
+    fresh.train(1, progress=False)  # warm-up over: the actor learns again
+    assert parameters_of(fresh.alg.get_policy()) != actor_before
 
 
 def test_resumed_mining_with_new_bounds_clamps_weights_and_keeps_filtered_clips_out(tiny_lib):
@@ -213,3 +239,29 @@ def test_export_proxy_writes_a_policy_file_with_its_card(tiny_lib, tmp_path):
         assert ProxyPolicy.load(tmp_path / "proxy.pt").fingerprint == trainer.policy().fingerprint
     with pytest.raises(ValueError, match="not a proxy training checkpoint"):
         export_proxy(tmp_path / "proxy.pt", tmp_path / "again.pt")  # a policy file is no training checkpoint
+
+
+def test_init_from_an_exported_policy_continues_with_its_critic_curricula_and_counters(tiny_lib, tmp_path):
+    from bfm.commands.train_cmd import export_proxy
+
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=tiny_lib)
+    trainer.train(2, progress=False)
+    trainer.env.curriculum.scale, trainer.env.termination.distance = 0.7, 0.35
+    trainer.save()
+    export_proxy(tmp_path / "run", tmp_path / "proxy.pt")
+    assert (tmp_path / "proxy_learner.pt").exists()
+    fresh = ProxyTrainer(TINY, tmp_path / "next", library=MotionLibrary(tiny_lib.clips))
+    assert "proxy_learner.pt" in fresh.init_actor_from(tmp_path / "proxy.pt")
+    assert (fresh.iteration, fresh.env_steps) == (trainer.iteration, trainer.env_steps)
+    assert fresh.wall_time == pytest.approx(trainer.wall_time)
+    assert (fresh.env.curriculum.scale, fresh.env.termination.distance) == (0.7, 0.35)
+    assert fresh.critic_warmup_left == 0 and fresh.alg.learning_rate == trainer.alg.learning_rate
+    obs = trainer.vec.get_observations()
+    torch.testing.assert_close(fresh.alg.critic(obs), trainer.alg.critic(obs), atol=2e-2, rtol=2e-2)  # float16
+    fresh.train(1, progress=False)
+    assert fresh.iteration == trainer.iteration + 1
+    # A learner file written for other actor weights is refused rather than paired silently.
+    other = ProxyTrainer(TINY, tmp_path / "other", library=MotionLibrary(tiny_lib.clips))
+    other.policy().save(tmp_path / "proxy.pt")
+    with pytest.raises(ValueError, match="another actor"):
+        ProxyTrainer(TINY, tmp_path / "again", library=MotionLibrary(tiny_lib.clips)).init_actor_from(tmp_path / "proxy.pt")

@@ -49,7 +49,10 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl, filtered_clips.json.
         iterations: PPO iterations to run in this call (each num_envs x num_steps_per_env samples).
         resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there; thread counts from this command line).
-        init_from: Start a new run from a proxy policy file's actor (e.g. checkpoints/proxy/proxy.pt).
+        init_from: Start a new run from a proxy policy file (e.g. checkpoints/proxy/proxy.pt): its actor, and
+            the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
+            (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
+            come from the policy's config; mining weights start fresh (filtered clips come back).
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
             filtering) from this command line instead of the checkpoint; current weights are clamped to the
@@ -64,37 +67,52 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         from bfm.proxy.policy import ProxyPolicy
 
         saved = ProxyPolicy.load(init_from).config
-        config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env)
+        # The policy file stores deployable env settings; this machine's runtime ones come from the command line.
+        env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread)
+        config = dataclasses.replace(config, ppo=saved.ppo, env=env, mining=saved.mining)
 
     def warm_start(trainer):
         if init_from is not None:
-            trainer.init_actor_from(init_from)
-            print(f"actor initialised from {init_from}")
+            restored = trainer.init_actor_from(init_from)
+            print(f"starting at iteration {trainer.iteration} ({trainer.env_steps} env steps): {restored}")
 
     return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
                          resume, progress, on_fresh_start=warm_start,
                          retake=("mining",) * resume_mining + ("env.reward",) * resume_reward)
 
 
-def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt")) -> int:
+def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt"), learner: bool = True) -> int:
     """Write the deployable proxy actor (weights, normaliser, config) from a run's latest checkpoint, or
-    from one training checkpoint file; its card records iteration, samples and the clips mining filtered.
+    from one training checkpoint file; its card records iteration, samples, wall time, curricula and the clips
+    mining filtered. Beside it, the learner file (critic, learning rate, curricula, counters) with which
+    ``bfm train proxy --init-from OUTPUT`` continues the run when its folder is gone.
 
     Args:
         run: The training run folder (with checkpoints/latest.pt), or a training checkpoint file.
         output: Where to write the small policy file.
+        learner: Also write OUTPUT's ``*_learner.pt``.
     """
     from bfm.checkpoints import load_checkpoint
-    from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy
+    from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, learner_file_for, learner_state_from
+
+    import torch
 
     path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
     data = load_checkpoint(path, (CHECKPOINT_KIND + ".train",), "proxy training")
     policy = ProxyPolicy.from_data(data)
     filtered = [f["clip"] for f in data.get("miner", {}).get("filtered", [])]
-    policy.save(output, card={"iteration": data["iteration"], "env_steps": data["env_steps"],
-                              "filtered_clips": filtered, "source": str(path)})
+    counters = {"iteration": data["iteration"], "env_steps": data["env_steps"], "wall_time": data["wall_time"],
+                "curriculum_scale": data["curriculum_scale"], "termination_distance": data["termination_distance"]}
+    policy.save(output, card={**counters, "filtered_clips": filtered, "source": str(path)})
     print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB): iteration {data['iteration']}, "
           f"{data['env_steps']} env steps, fingerprint {policy.fingerprint}")
+    if learner:
+        state = learner_state_from(data["alg"]["critic_state_dict"], data["learning_rate"],
+                                   data["curriculum_scale"], data["termination_distance"], data["iteration"],
+                                   data["env_steps"], data["wall_time"], policy.fingerprint)
+        learner_path = learner_file_for(output)
+        torch.save(state, learner_path)
+        print(f"wrote {learner_path} ({learner_path.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 

@@ -96,4 +96,9 @@ class ProxyTrainConfig:
     torch_threads: int = 2
     update_threads: int = 2  # during the PPO update nothing else runs, so the matmuls get every core
     normalizer_warmup_steps: int = 48  # zero-action steps that seed the observation normaliser
+    # With --init-from and no saved critic: PPO iterations in which the actor is frozen and only the fresh
+    # critic learns (at critic_warmup_learning_rate), so the warm actor is not moved by the advantages of an
+    # untrained value function. The adaptive schedule would otherwise see KL 0 and leave the rate alone.
+    critic_warmup_iterations: int = 50
+    critic_warmup_learning_rate: float = 1.0e-3  # rsl-rl's default rate, for the critic alone
     seed: int = 0

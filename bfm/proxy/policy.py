@@ -15,6 +15,26 @@ from bfm.robot import G1
 from bfm.sim.env import TrackingEnv
 
 CHECKPOINT_KIND = "bfm.proxy"
+LEARNER_KIND = "bfm.proxy.learner"
+
+
+def learner_file_for(policy_path: str | Path) -> Path:
+    """Where the learner state of a policy file lives: beside it, ``proxy.pt`` -> ``proxy_learner.pt``."""
+    policy_path = Path(policy_path)
+    return policy_path.with_name(policy_path.stem + "_learner.pt")
+
+
+def learner_state_from(critic_state: dict, learning_rate: float, curriculum_scale: float, termination_distance: float,
+                       iteration: int, env_steps: int, wall_time: float, actor_fingerprint: str) -> dict:
+    """The small file that lets ``--init-from`` continue training as if resumed: the critic (in float16,
+    1.5 MB; its normaliser statistics stay float32), learning rate, curricula and counters. Adam's moments
+    and the mining state are left out (3x the size; mining re-learns its weights in a few evaluations)."""
+    critic = {k: (v.to(torch.float16) if v.is_floating_point() and "normalizer" not in k else v.clone())
+              for k, v in critic_state.items()}
+    return {"kind": LEARNER_KIND, "format": 1, "critic": critic, "learning_rate": float(learning_rate),
+            "curriculum_scale": float(curriculum_scale), "termination_distance": float(termination_distance),
+            "iteration": int(iteration), "env_steps": int(env_steps), "wall_time": float(wall_time),
+            "actor_fingerprint": actor_fingerprint}
 
 
 def build_actor(obs_dim: int, ppo: PPOConfig) -> MLPModel:

@@ -14,13 +14,13 @@ from rsl_rl.storage import RolloutStorage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import save_rotating
+from bfm.checkpoints import load_checkpoint, save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import NETWORK_FIELDS, ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
-from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, build_actor, build_critic
+from bfm.proxy.policy import CHECKPOINT_KIND, LEARNER_KIND, ProxyPolicy, build_actor, build_critic, learner_file_for
 from bfm.proxy.vecenv import ProxyVecEnv
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv, mean_link_distance
@@ -59,6 +59,7 @@ class ProxyTrainer:
         self.iteration = 0
         self.env_steps = 0
         self.wall_time = 0.0
+        self.critic_warmup_left = 0  # set by init_actor_from when the critic starts untrained
         self.writer = SummaryWriter(str(self.log_dir / "tb"))
         self._episode_return = torch.zeros(self.env.num_envs)
         self._finished_returns: list[float] = []
@@ -81,7 +82,7 @@ class ProxyTrainer:
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "alg": self.alg.save(), "learning_rate": self.alg.learning_rate, "miner": self.miner.state_dict(),
             "curriculum_scale": self.env.curriculum.scale, "termination_distance": self.env.termination.distance,
-            "torch_rng": torch.get_rng_state(),
+            "critic_warmup_left": self.critic_warmup_left, "torch_rng": torch.get_rng_state(),
             "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
             **self.extra_state(),
         }
@@ -98,6 +99,7 @@ class ProxyTrainer:
         self.restore_learner(state)
         self.miner.load_state_dict(state["miner"])
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
+        self.critic_warmup_left = state.get("critic_warmup_left", 0)
         torch.set_rng_state(state["torch_rng"])
         self.env.generator.set_state(state["env_rng"])
         self.env.randomizer.rng.bit_generator.state = state["randomizer_rng"]
@@ -126,17 +128,42 @@ class ProxyTrainer:
     def on_iteration_end(self, episode_lengths: list) -> None:
         return None
 
-    def init_actor_from(self, path: str | Path) -> None:
-        """Warm-start the actor (weights and observation normaliser) from a policy file; the critic and
-        optimiser start fresh. For continuing training when only the small committed policy survived."""
-        policy = ProxyPolicy.load(path)
+    def init_actor_from(self, path: str | Path) -> str:
+        """Warm-start from a policy file, for continuing training when only the small committed files
+        survived: the actor (weights and observation normaliser) always; the critic, learning rate, curricula
+        and the iteration / sample / wall-time counters from its learner file (``learner_file_for``) when
+        that exists. Without one the critic starts untrained and the actor is frozen for
+        ``critic_warmup_iterations`` while it learns. Adam and the mining state always start fresh (every
+        clip is evaluated again, filtered ones included). Returns what was restored, for the log."""
+        data = load_checkpoint(path, (CHECKPOINT_KIND,), "proxy policy")
+        policy = ProxyPolicy.from_data(data)
         if policy.obs_dim != self.obs_dim or policy.config.ppo.actor_hidden_dims != self.config.ppo.actor_hidden_dims:
             raise ValueError(f"{path}: its actor shape differs from this run's")
         self.alg.get_policy().load_state_dict(policy.actor.state_dict())
-        critic_norm = getattr(self.alg.critic, "obs_normalizer", None)
-        if critic_norm is not None and hasattr(critic_norm, "_mean"):
-            critic_norm.load_state_dict(policy.actor.obs_normalizer.state_dict())
         self.config_init_from = str(path)
+        card = data.get("card", {})
+        learner_path = learner_file_for(path)
+        if learner_path.exists():
+            learner = load_checkpoint(learner_path, (LEARNER_KIND,), "proxy learner")
+            if learner.get("actor_fingerprint") != policy.fingerprint:
+                raise ValueError(f"{learner_path} was written with another actor than {path}")
+            self.alg.critic.load_state_dict({k: v.float() for k, v in learner["critic"].items()})
+            self.set_learning_rate(learner["learning_rate"])
+            card = {**card, **learner}
+            restored = f"actor and critic from {path} and {learner_path.name}"
+        else:
+            critic_norm = getattr(self.alg.critic, "obs_normalizer", None)
+            if critic_norm is not None and hasattr(critic_norm, "_mean"):
+                critic_norm.load_state_dict(policy.actor.obs_normalizer.state_dict())
+            self.critic_warmup_left = self.config.critic_warmup_iterations
+            restored = (f"actor from {path}; no {learner_path.name}, so the critic starts untrained "
+                        f"({self.critic_warmup_left} warm-up iterations with the actor frozen)")
+        self.env.curriculum.scale = card.get("curriculum_scale", self.env.curriculum.scale)
+        self.env.termination.distance = card.get("termination_distance", self.env.termination.distance)
+        self.iteration = int(card.get("iteration", 0))
+        self.env_steps = int(card.get("env_steps", 0))
+        self.wall_time = float(card.get("wall_time", 0.0))
+        return restored
 
     def resume_latest(self) -> bool:
         latest = self.checkpoint_dir / "latest.pt"
@@ -199,7 +226,7 @@ class ProxyTrainer:
             episode_lengths = list(self.env.finished_episode_steps[lengths_before:])
             t_collect = time.perf_counter() - start
             torch.set_num_threads(cfg.update_threads)
-            losses, _ = self.alg.update()
+            losses = self._update()
             torch.set_num_threads(cfg.torch_threads)
             t_learn = time.perf_counter() - start - t_collect
             self.iteration += 1
@@ -218,6 +245,27 @@ class ProxyTrainer:
             if self.iteration % cfg.save_interval == 0 or self.iteration == target:
                 self.save()
         bar.close()
+
+    def _update(self) -> dict:
+        if self.critic_warmup_left <= 0:
+            return self.alg.update()[0]
+        # Critic warm-up: the actor's parameters get no gradient (Adam skips them), the rate is the
+        # warm-up's and fixed; the actor's rate and schedule come back afterwards.
+        actor_params = list(self.alg.get_policy().parameters())
+        rate, schedule = self.alg.learning_rate, self.alg.schedule
+        for param in actor_params:
+            param.requires_grad_(False)
+        self.set_learning_rate(self.config.critic_warmup_learning_rate)
+        self.alg.schedule = "fixed"
+        try:
+            losses = self.alg.update()[0]
+        finally:
+            for param in actor_params:
+                param.requires_grad_(True)
+            self.alg.schedule = schedule
+            self.set_learning_rate(rate)
+        self.critic_warmup_left -= 1
+        return losses
 
     def _log(self, losses, episode_lengths, t_env, t_collect, t_learn, elapsed) -> dict:
         returns = self._finished_returns or [float("nan")]
