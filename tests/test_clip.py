@@ -92,3 +92,53 @@ def test_too_short():
     c = synthetic_clip()
     with pytest.raises(ClipError, match="at least 2 frames"):
         MotionClip(name="x", fps=50, root_pos=c.root_pos[:1], root_quat=c.root_quat[:1], joint_pos=c.joint_pos[:1])
+
+
+def _random_clip(seed: int = 0, frames: int = 6) -> MotionClip:
+    """Random joint angles inside the G1's limits and a random tilted, turning root."""
+    from bfm.robot import G1  # noqa: F401  (limits come from the model file below)
+    from bfm.kinematics import G1Kinematics
+
+    rng = np.random.default_rng(seed)
+    model = G1Kinematics.from_assets(freeze_wrists=False).model
+    names = list(model.names)
+    idx = [names.index(j) for j in JOINT_NAMES_29]
+    lower = np.array([model.lowerPositionLimit[model.idx_qs[i]] for i in idx])
+    upper = np.array([model.upperPositionLimit[model.idx_qs[i]] for i in idx])
+    joints = lower + (upper - lower) * rng.uniform(0.1, 0.9, size=(frames, len(JOINT_NAMES_29)))
+    quat = rng.normal(size=(frames, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return MotionClip(name="random", fps=50.0, root_pos=rng.normal(size=(frames, 3)), root_quat=quat,
+                      joint_pos=joints, source="test")
+
+
+def test_a_mirrored_clip_moves_the_reflected_body(assets):
+    from bfm.kinematics import G1Kinematics
+    from bfm.motion.mirror import mirror_clip
+    from bfm.robot import BODY_NAMES
+
+    clip = _random_clip()
+    mirrored = mirror_clip(clip)
+    assert mirrored.name == "random__mirror"
+    fk = G1Kinematics.from_assets(freeze_wrists=False)
+    pos, quat = fk.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
+    pos_m, quat_m = fk.body_poses(mirrored.root_pos, mirrored.root_quat, mirrored.joint_pos)
+    twin = [BODY_NAMES.index(b.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
+            for b in BODY_NAMES]
+    # The MJCF is symmetric to ~10 µm (its link offsets differ in the fifth decimal).
+    np.testing.assert_allclose(pos_m, pos[:, twin] * [1, -1, 1], atol=1e-4)
+    # Orientations: R -> M R M, i.e. (w, x, y, z) -> (w, -x, y, -z), up to the quaternion's sign.
+    expected = quat[:, twin] * [1, -1, 1, -1]
+    dots = np.abs((quat_m * expected).sum(-1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-5)
+
+
+def test_mirroring_twice_gives_the_clip_back(assets, clip):
+    from bfm.motion.mirror import mirror_clip
+
+    back = mirror_clip(mirror_clip(clip))
+    assert back.name == clip.name
+    for key in ("root_pos", "root_quat", "joint_pos", "joint_vel", "root_lin_vel", "root_ang_vel"):
+        np.testing.assert_allclose(getattr(back, key), getattr(clip, key))
+    mirrored = mirror_clip(clip)  # the clip turns left; its mirror turns right at the same rate
+    np.testing.assert_allclose(mirrored.root_ang_vel[:, 2], -clip.root_ang_vel[:, 2])

@@ -71,3 +71,17 @@ def test_fetched_library_velocities_agree_with_stored(train_library):
     ref = train_library.state(torch.tensor([clip_id]), torch.tensor([2.0]))
     speed = ref.root_lin_vel[0, :2].norm().item()
     assert 0.3 < speed < 1.2
+
+
+def test_a_library_with_mirrors_adds_the_reflected_clips(lib):
+    mirrored = lib.with_mirrors(["a"])
+    name = "a"
+    assert mirrored.names == lib.names + ["a__mirror"]
+    i, j = mirrored.clip_index(name), mirrored.clip_index(name + "__mirror")
+    t = torch.tensor([0.5, 1.0])
+    a, b = mirrored.state(torch.full((2,), i), t), mirrored.state(torch.full((2,), j), t)
+    torch.testing.assert_close(b.root_pos, a.root_pos * torch.tensor([1.0, -1.0, 1.0]))
+    torch.testing.assert_close(b.root_ang_vel[:, 2], -a.root_ang_vel[:, 2])
+    assert lib.with_mirrors(["all"]).num_clips == 2 * lib.num_clips
+    with pytest.raises(KeyError, match="cannot mirror unknown clips"):
+        lib.with_mirrors(["nope"])

@@ -109,6 +109,17 @@ class MotionLibrary:
         paths = split_paths(split, motion_dir)
         return cls.from_files(paths, **kwargs)
 
+    def with_mirrors(self, names: tuple[str, ...] | list[str]) -> "MotionLibrary":
+        """This library plus the left-right mirror of each named clip (``("all",)``: of every clip)."""
+        from bfm.motion.mirror import mirror_clip
+
+        chosen = list(self.names) if tuple(names) == ("all",) else list(names)
+        unknown = [n for n in chosen if n not in self.names]
+        if unknown:
+            raise KeyError(f"cannot mirror unknown clips {unknown}; the library has {self.names}")
+        return MotionLibrary(self.clips + [mirror_clip(self.clips[self.names.index(n)]) for n in chosen],
+                             device=self.device)
+
     @property
     def num_clips(self) -> int:
         return len(self.clips)

@@ -86,6 +86,11 @@ class ProxyTrainConfig:
     ppo: PPOConfig = PPOConfig()
     mining: MiningConfig = MiningConfig()
     split: str = "train"
+    # Training clips that are also trained left-right mirrored (bfm/motion/mirror.py), ("all",) for every
+    # one. The mirror of a clip tracked in one direction is a second clip of the other (sideways right ->
+    # left, a clockwise arc -> anticlockwise); the iteration-8950 policy tracked 0.29 of the mirrored train
+    # clips against 0.64 of the originals (DR off), so it has not learnt the symmetry by itself.
+    mirror_clips: tuple[str, ...] = ()
     max_iterations: int = 100_000
     save_interval: int = 25
     curriculum_interval: int = 1  # iterations between penalty-curriculum updates

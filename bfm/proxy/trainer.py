@@ -39,6 +39,8 @@ class ProxyTrainer:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.library = library if library is not None else MotionLibrary.from_split(config.split)
+        if config.mirror_clips:
+            self.library = self.library.with_mirrors(config.mirror_clips)
         self.vec = self.build_vec_env()
         self.env = self.vec.env
         obs = self.vec.get_observations()
