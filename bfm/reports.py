@@ -97,6 +97,38 @@ def mining_summary(run: Path, since: int = 0, until: int | None = None) -> dict:
     }
 
 
+ARCHIVED_PROGRESS_KEYS = ("iteration", "env_steps", "wall_time", "episode_length", "episode_return", "reward",
+                          "mean_link_distance_mm", "termination_distance", "learning_rate", "curriculum_scale",
+                          "action_std", "fps", "loss/dagger")
+
+
+def archive_run(run: Path, archive: Path, every: int = 10) -> dict:
+    """Keep a run's logs where a fresh checkout finds them: every ``every``-th progress row (the curve's
+    keys only) and every mining evaluation, merged after what ``archive`` already holds from earlier
+    sessions (archived rows from the run's first iteration on are replaced), so one folder carries a
+    run's whole history even when each session's run folder is lost. ``archive`` is then a run folder
+    for ``learning_curve`` and ``mining_summary``. Returns row counts."""
+    rows = read_jsonl(run / "progress.jsonl")
+    if not rows:
+        raise FileNotFoundError(f"no progress.jsonl in {run}")
+    if every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    first = rows[0]["iteration"]
+    thinned = [{k: r[k] for k in ARCHIVED_PROGRESS_KEYS if k in r} for i, r in enumerate(rows)
+               if i % every == 0 or i == len(rows) - 1]
+    archive.mkdir(parents=True, exist_ok=True)
+    counts = {}
+    for name, new in (("progress.jsonl", thinned), ("mining.jsonl", read_jsonl(run / "mining.jsonl"))):
+        kept = [r for r in read_jsonl(archive / name) if r["iteration"] < first]
+        merged = kept + new
+        (archive / name).write_text("".join(json.dumps(r) + "\n" for r in merged))
+        counts[name] = len(merged)
+    filtered = run / "filtered_clips.json"
+    if filtered.exists():
+        (archive / "filtered_clips.json").write_text(filtered.read_text())
+    return counts
+
+
 def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     """Episode length, return and mean link distance over environment steps, with the mining evals."""
     import matplotlib

@@ -338,7 +338,24 @@ def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = Non
     return 0
 
 
-REPORT_COMMANDS = {"curve": curve, "compare": compare, "mining": mining}
+def archive(run: Positional[Path], output: Path = Path("reports/proxy_run"), every: int = 10) -> int:
+    """Copy a run's logs, thinned, into a committed folder that keeps its history across sessions
+    (progress every EVERY-th iteration, every mining evaluation, filtered clips); rows the archive holds
+    from the run's first iteration on are replaced. `bfm report curve OUTPUT` draws the whole history.
+
+    Args:
+        run: The run folder (progress.jsonl, mining.jsonl).
+        output: The archive folder.
+        every: Keep every EVERY-th progress row.
+    """
+    from bfm.reports import archive_run
+
+    counts = archive_run(run, output, every)
+    print(f"archived {run} into {output}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
+    return 0
+
+
+REPORT_COMMANDS = {"curve": curve, "compare": compare, "mining": mining, "archive": archive}
 
 
 def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
