@@ -287,3 +287,16 @@ def test_init_from_an_exported_policy_continues_with_its_critic_curricula_and_co
     other.policy().save(tmp_path / "proxy.pt")
     with pytest.raises(ValueError, match="another actor"):
         ProxyTrainer(TINY, tmp_path / "again", library=MotionLibrary(tiny_lib.clips)).init_actor_from(tmp_path / "proxy.pt")
+
+
+def test_eval_reports_the_acceptance_set_of_locomotion_and_turning_clips():
+    from bfm.commands.train_cmd import _by_category, _category_line
+
+    names = ["walk_forward_loop_002__A022", "walk_backward_loop_001__A022", "idle_turn_270_001__A048",
+             "fallAndGetUp1_subject1"]
+    result = _result(names, [1.0, 0.5, 1.0, 0.0])  # 0.5: tracked in one of two randomised worlds
+    groups = _by_category(result)
+    assert [c.clip for c in groups["locomotion+turning"].clips] == names[:3]
+    assert groups["locomotion+turning"].success_rate == pytest.approx(2.5 / 3)
+    assert "locomotion+turning 0.83 (2.5 of 3)" in _category_line(result)
+    assert _category_line(_result(["synthetic"], [1.0])) == ""  # clips outside the split file: no line

@@ -147,12 +147,34 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
         result = evaluate(policy, env, repeats=repeats)
         env.close()
         print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}"))
-        print()
         results[setting] = result.to_dict()
+        bar = _category_line(result)
+        if bar:
+            print(bar)
+            results[setting]["categories"] = {name: {"clips": len(sub.clips), "success_rate": sub.success_rate}
+                                              for name, sub in _by_category(result).items()}
+        print()
     if output is not None:
         output.parent.mkdir(parents=True, exist_ok=True)
         output.write_text(json.dumps(results, indent=2))
     return 0
+
+
+def _by_category(result) -> dict:
+    """The evaluated clips of each category of motions/splits.json, and of locomotion + turning together
+    (the proxy issue's acceptance set)."""
+    from bfm.motion.library import load_splits
+
+    categories = load_splits()["categories"]
+    groups = {**categories, "locomotion+turning": categories["locomotion"] + categories["turning"]}
+    subsets = {name: result.subset(set(clips)) for name, clips in groups.items()}
+    return {name: sub for name, sub in subsets.items() if sub.clips}
+
+
+def _category_line(result) -> str:
+    parts = [f"{name} {sub.success_rate:.2f} ({sub.success_rate * len(sub.clips):.1f} of {len(sub.clips)})"
+             for name, sub in _by_category(result).items()]
+    return ("success by category: " + ", ".join(parts)) if parts else ""
 
 
 COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy}
