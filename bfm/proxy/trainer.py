@@ -39,8 +39,9 @@ class ProxyTrainer:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.library = library if library is not None else MotionLibrary.from_split(config.split)
-        if config.mirror_clips:
-            self.library = self.library.with_mirrors(config.mirror_clips)
+        mirrors = getattr(config, "mirror_clips", ())  # the subclasses' configs (scratch, residual) have none
+        if mirrors:
+            self.library = self.library.with_mirrors(mirrors)
         self.vec = self.build_vec_env()
         self.env = self.vec.env
         obs = self.vec.get_observations()
