@@ -300,3 +300,20 @@ def test_eval_reports_the_acceptance_set_of_locomotion_and_turning_clips():
     assert groups["locomotion+turning"].success_rate == pytest.approx(2.5 / 3)
     assert "locomotion+turning 0.83 (2.5 of 3)" in _category_line(result)
     assert _category_line(_result(["synthetic"], [1.0])) == ""  # clips outside the split file: no line
+
+
+def test_carried_filters_keep_an_earlier_runs_filtered_clip_out_from_the_start(tiny_lib):
+    from bfm.proxy.mining import CARRIED_ITERATION
+
+    lib = MotionLibrary(tiny_lib.clips)
+    config = MiningConfig(carried_filters=("stand",))
+    miner = HardNegativeMiner(config, lib)
+    assert [(f.clip, f.iteration) for f in miner.filtered] == [("stand", CARRIED_ITERATION)]
+    assert lib.weights[lib.clip_index("stand")] == 0.0
+    miner.update(_result(lib.names, [0.0, 0.0]), iteration=1)  # still evaluated; the rate counts 'walk' only
+    assert miner.history[-1]["success_rate"] == 0.0 and miner.history[-1]["failed"] == ["walk", "stand"]
+    resumed = HardNegativeMiner(config, MotionLibrary(tiny_lib.clips))
+    resumed.load_state_dict(miner.state_dict())  # a carried filter survives any filter-after-failures
+    assert [f.clip for f in resumed.filtered] == ["stand"]
+    with pytest.raises(KeyError, match="unknown clips"):
+        HardNegativeMiner(MiningConfig(carried_filters=("nope",)), MotionLibrary(tiny_lib.clips))

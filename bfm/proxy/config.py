@@ -78,6 +78,10 @@ class MiningConfig:
     # success and 13 of 14 clips were filtered (seen).
     filter_min_success: float = 0.6
     max_filter_fraction: float = 0.25  # of the enabled clips, per filtering event
+    # Clips an earlier run filtered (its record: the policy file's card), kept out of training from the start
+    # of this one; still evaluated, recorded in filtered_clips.json with iteration -1. A new run from a
+    # policy file otherwise re-admits every clip.
+    carried_filters: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)

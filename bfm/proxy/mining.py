@@ -17,6 +17,9 @@ from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig
 
 
+CARRIED_ITERATION = -1  # a FilteredClip's iteration when it was carried over from an earlier run
+
+
 @dataclasses.dataclass
 class FilteredClip:
     clip: str
@@ -34,6 +37,16 @@ class HardNegativeMiner:
         self.best_success = -1.0
         self.evals_since_best = 0
         self.filtered: list[FilteredClip] = []
+        unknown = [n for n in config.carried_filters if n not in library.names]
+        if unknown:
+            raise KeyError(f"carried filters name unknown clips {unknown}; the library has {library.names}")
+        self._carry_filters()
+        self.library.set_enabled(self.enabled_clips)
+
+    def _carry_filters(self) -> None:
+        present = {f.clip for f in self.filtered}
+        self.filtered.extend(FilteredClip(name, CARRIED_ITERATION, 0, float("nan"))
+                             for name in self.config.carried_filters if name not in present)
 
     @property
     def enabled_clips(self) -> torch.Tensor:
@@ -92,5 +105,7 @@ class HardNegativeMiner:
         # A filter is a judgement under the schedule it was made with: after a resume with a stricter one
         # (more consecutive failures needed), clips filtered on fewer come back into the training set.
         self.filtered = [FilteredClip(**f) for f in state["filtered"]
-                         if f["consecutive_failures"] >= self.config.filter_after_failures]
+                         if f["consecutive_failures"] >= self.config.filter_after_failures
+                         or f["clip"] in self.config.carried_filters]
+        self._carry_filters()
         self.library.set_enabled(self.enabled_clips)
