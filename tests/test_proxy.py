@@ -121,6 +121,19 @@ def test_persistent_failures_are_filtered_and_reported_on_a_plateau(tiny_lib):
     assert [f.clip for f in again.filtered] == ["walk"]
 
 
+def test_a_failing_clip_that_follows_more_of_itself_each_time_is_not_filtered(tiny_lib):
+    config = MiningConfig(plateau_patience=2, filter_after_failures=4, filter_min_success=0.5,
+                          max_filter_fraction=0.5)
+    for margin, rising, filtered in ((0.05, True, []), (0.05, False, ["walk"]), (None, True, ["walk"])):
+        lib = MotionLibrary(tiny_lib.clips)
+        miner = HardNegativeMiner(dataclasses.replace(config, filter_progress_margin=margin), lib)
+        for it in range(8):
+            result = _result(lib.names, [0.0, 1.0])
+            result.clips[0].tracked = 0.2 + 0.1 * it if rising else 0.3  # 'walk' fails every time
+            miner.update(result, iteration=it)
+        assert [f.clip for f in miner.filtered] == filtered, (margin, rising)
+
+
 def test_evaluation_reports_every_clip(tiny_lib):
     env = make_eval_env(tiny_lib, TINY.env, randomize=False)
     result = evaluate(lambda e: e.action_to_target(torch.zeros(e.num_envs, 23)), env, max_seconds=0.4)

@@ -73,6 +73,11 @@ class MiningConfig:
     # still improving (119 -> 504 steps survived); the clips that never learn fail far longer streaks
     # (61-140 evaluations there).
     filter_after_failures: int = 20
+    # ...unless it is still being learnt: a clip whose mean tracked share (steps followed before failing,
+    # over its length) rose by more than this from the first to the second half of those evaluations is
+    # kept. In session 5 walk_backward failed 20 evaluations in a row while surviving 160-390 of 520 steps
+    # and rising (mean 0.47 -> 0.62); "consistently fails" (paper III.C) should not cover that. None: off.
+    filter_progress_margin: float | None = 0.05
     # Filtering judges clips "beyond the capabilities of the current proxy"; that only means something once
     # the proxy tracks most of the set. Without these guards a policy still learning plateaued at 7%
     # success and 13 of 14 clips were filtered (seen).

@@ -2,8 +2,9 @@
 
 Periodically every training clip is tracked from its start; a clip the policy fails gets its sampling
 weight multiplied up, a tracked one down. Once the success rate over the whole set stops improving, clips
-that have failed ``filter_after_failures`` evaluations in a row are filtered: their weight goes to zero and
-they are recorded (name, iteration, last metrics) - never dropped silently.
+that have failed ``filter_after_failures`` evaluations in a row, without following more of the clip over
+those evaluations, are filtered: their weight goes to zero and they are recorded (name, iteration, last
+metrics) - never dropped silently.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ class HardNegativeMiner:
         new: list[FilteredClip] = []
         if self.evals_since_best >= c.plateau_patience and self.best_success >= c.filter_min_success:
             for i, name in enumerate(self.library.names):
-                if enabled[i] and self.consecutive_failures[i] >= c.filter_after_failures:
+                if (enabled[i] and self.consecutive_failures[i] >= c.filter_after_failures
+                        and not self._still_learning(name, by_name[name].tracked)):
                     new.append(FilteredClip(name, iteration, int(self.consecutive_failures[i]),
                                             by_name[name].metrics["mpkpe"]))
             # the worst first, and never more than a share of the set at once
@@ -83,8 +85,26 @@ class HardNegativeMiner:
             "failed": [n for n, f in zip(self.library.names, failed.tolist()) if f],
             "weights": dict(zip(self.library.names, self.library.weights.tolist())),
             "mpkpe_mm": result.mean("mpkpe"),
+            "tracked": {n: by_name[n].tracked for n in self.library.names},
         })
         return new
+
+    def _still_learning(self, name: str, tracked_now: float) -> bool:
+        """Whether a failing clip's tracked share rose over its last ``filter_after_failures`` evaluations
+        (this one included) by more than the margin, first half against second. Evaluations from before
+        the tracked share was recorded give no evidence either way, so the clip is kept until there are
+        enough."""
+        c = self.config
+        if c.filter_progress_margin is None:
+            return False
+        window = c.filter_after_failures
+        past = [h.get("tracked", {}).get(name) for h in self.history[-(window - 1):]] if window > 1 else []
+        values = past + [tracked_now]
+        if len(values) < max(window, 2) or any(v is None for v in values):
+            return True
+        half = len(values) // 2
+        early, late = values[:half], values[half:]
+        return sum(late) / len(late) - sum(early) / len(early) > c.filter_progress_margin
 
     def state_dict(self) -> dict:
         return {
