@@ -118,7 +118,7 @@ def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/p
 
 def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
                randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
-               output: Path | None = None, motion_dir: Path | None = None) -> int:
+               output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234) -> int:
     """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
 
     Args:
@@ -128,14 +128,17 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
         repeats: Worlds per clip (with randomisation, each draws other dynamics).
         output: Also write the results as JSON here.
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
+        seed: Seed of the randomised worlds (the reported tables use the default; choose snapshots with
+            another, so the choice does not pick the luck of the reported worlds).
     """
     from bfm.proxy.policy import ProxyPolicy
 
-    return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output)
+    return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output,
+                                seed)
 
 
 def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
-                         output: Path | None) -> int:
+                         output: Path | None, seed: int = 1234) -> int:
     """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
     from bfm.evaluation import evaluate, make_eval_env
     from bfm.motion.library import MotionLibrary
@@ -143,7 +146,7 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
     library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
-        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats)
+        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
         print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}"))
