@@ -156,8 +156,11 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     if any("mean_link_distance_mm" in r for r in rows):
         axes[2].plot(steps, smooth([r.get("mean_link_distance_mm", float("nan")) for r in rows]), label="training")
     if mining:
-        by_iter = {r["iteration"]: r["env_steps"] for r in rows}
-        xs = [by_iter.get(m["iteration"], float("nan")) / 1e6 for m in mining]
+        import numpy as np
+
+        # interpolated: an archived log keeps only every n-th progress row
+        xs = list(np.interp([m["iteration"] for m in mining], [r["iteration"] for r in rows],
+                            [r["env_steps"] for r in rows], left=np.nan, right=np.nan) / 1e6)
         ys = [m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe", float("nan"))) for m in mining]
         axes[2].plot(xs, ys, "o-", label="eval (all clips, DR on)")
     axes[2].set_ylabel("mean link distance / MPKPE (mm)")
