@@ -330,3 +330,16 @@ def test_carried_filters_keep_an_earlier_runs_filtered_clip_out_from_the_start(t
     assert [f.clip for f in resumed.filtered] == ["stand"]
     with pytest.raises(KeyError, match="unknown clips"):
         HardNegativeMiner(MiningConfig(carried_filters=("nope",)), MotionLibrary(tiny_lib.clips))
+
+
+def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tmp_path):
+    from bfm.commands.train_cmd import train_proxy
+
+    saved = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, carried_filters=("idle_turn_270_001__A048",)))
+    trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
+    path = ProxyPolicy(trainer.policy().actor, saved, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022", "idle_turn_270_001__A048")))
+    assert train_proxy(cli, log_dir=tmp_path / "b", iterations=1, init_from=path, progress=False) == 0
+    stored = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert stored["mining"]["carried_filters"] == ["idle_turn_270_001__A048", "walk_forward_loop_002__A022"]
+    assert stored["env"]["num_envs"] == TINY.env.num_envs  # the rest from the policy's config

@@ -52,7 +52,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         init_from: Start a new run from a proxy policy file (e.g. checkpoints/proxy/proxy.pt): its actor, and
             the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
             (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
-            come from the policy's config; mining weights start fresh (filtered clips come back).
+            come from the policy's config, ``--config.mining.carried-filters`` adding to its carried
+            filters; mining weights start fresh (clips filtered in its run come back unless carried).
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
             filtering) from this command line instead of the checkpoint; current weights are clamped to the
@@ -69,7 +70,10 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         saved = ProxyPolicy.load(init_from).config
         # The policy file stores deployable env settings; this machine's runtime ones come from the command line.
         env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread)
-        config = dataclasses.replace(config, ppo=saved.ppo, env=env, mining=saved.mining)
+        # Carried filters from the command line add to the policy's (e.g. keep out clips its card records).
+        carried = tuple(dict.fromkeys(saved.mining.carried_filters + config.mining.carried_filters))
+        config = dataclasses.replace(config, ppo=saved.ppo, env=env,
+                                     mining=dataclasses.replace(saved.mining, carried_filters=carried))
 
     def warm_start(trainer):
         if init_from is not None:
