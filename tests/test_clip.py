@@ -114,7 +114,7 @@ def _random_clip(seed: int = 0, frames: int = 6) -> MotionClip:
 
 def test_a_mirrored_clip_moves_the_reflected_body(assets):
     from bfm.kinematics import G1Kinematics
-    from bfm.motion.mirror import mirror_clip
+    from bfm.motion.mirror import mirror_clip, mirror_side
     from bfm.robot import BODY_NAMES
 
     clip = _random_clip()
@@ -123,8 +123,7 @@ def test_a_mirrored_clip_moves_the_reflected_body(assets):
     fk = G1Kinematics.from_assets(freeze_wrists=False)
     pos, quat = fk.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
     pos_m, quat_m = fk.body_poses(mirrored.root_pos, mirrored.root_quat, mirrored.joint_pos)
-    twin = [BODY_NAMES.index(b.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
-            for b in BODY_NAMES]
+    twin = [BODY_NAMES.index(mirror_side(b)) for b in BODY_NAMES]
     # The MJCF is symmetric to ~10 µm (its link offsets differ in the fifth decimal).
     np.testing.assert_allclose(pos_m, pos[:, twin] * [1, -1, 1], atol=1e-4)
     # Orientations: R -> M R M, i.e. (w, x, y, z) -> (w, -x, y, -z), up to the quaternion's sign.

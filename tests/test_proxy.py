@@ -311,8 +311,8 @@ def test_eval_reports_the_acceptance_set_of_locomotion_and_turning_clips():
     groups = _by_category(result)
     assert [c.clip for c in groups["locomotion+turning"].clips] == names[:3]
     assert groups["locomotion+turning"].success_rate == pytest.approx(2.5 / 3)
-    assert "locomotion+turning 0.83 (2.5 of 3)" in _category_line(result)
-    assert _category_line(_result(["synthetic"], [1.0])) == ""  # clips outside the split file: no line
+    assert "locomotion+turning 0.83 (2.5 of 3)" in _category_line(groups)
+    assert _category_line(_by_category(_result(["synthetic"], [1.0]))) == ""  # clips outside the split file: no line
 
 
 def test_carried_filters_keep_an_earlier_runs_filtered_clip_out_from_the_start(tiny_lib):

@@ -155,11 +155,11 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
         env.close()
         print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}"))
         results[setting] = result.to_dict()
-        bar = _category_line(result)
-        if bar:
-            print(bar)
+        groups = _by_category(result)
+        if groups:
+            print(_category_line(groups))
             results[setting]["categories"] = {name: {"clips": len(sub.clips), "success_rate": sub.success_rate}
-                                              for name, sub in _by_category(result).items()}
+                                              for name, sub in groups.items()}
         print()
     if output is not None:
         output.parent.mkdir(parents=True, exist_ok=True)
@@ -178,9 +178,9 @@ def _by_category(result) -> dict:
     return {name: sub for name, sub in subsets.items() if sub.clips}
 
 
-def _category_line(result) -> str:
+def _category_line(groups: dict) -> str:
     parts = [f"{name} {sub.success_rate:.2f} ({sub.success_rate * len(sub.clips):.1f} of {len(sub.clips)})"
-             for name, sub in _by_category(result).items()]
+             for name, sub in groups.items()]
     return ("success by category: " + ", ".join(parts)) if parts else ""
 
 

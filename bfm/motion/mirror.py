@@ -4,7 +4,7 @@ The G1 is built symmetric: left and right joints share their axes, so a reflecti
 joint with its right twin, negates the roll and yaw joints (axes x and z flip under y -> -y; pitch,
 knee and elbow axes are y and keep their sign), negates y of positions and linear velocities, and
 maps a rotation R to M R M with M = diag(1, -1, 1), i.e. quaternion (w, x, y, z) -> (w, -x, y, -z);
-angular velocities, being axial vectors, become (-wx, wy, -wz). ``tests/test_motion.py`` checks this
+angular velocities, being axial vectors, become (-wx, wy, -wz). ``tests/test_clip.py`` checks this
 against forward kinematics: the mirrored clip's bodies are the reflected bodies of the original.
 
 Used to augment a training set (``MotionLibrary.with_mirrors``): a clip the policy tracks in one
@@ -21,12 +21,16 @@ from bfm.robot import JOINT_NAMES_29
 MIRROR_SUFFIX = "__mirror"
 
 
+def mirror_side(name: str) -> str:
+    """A joint's or body's twin on the other side: ``left_knee_joint`` <-> ``right_knee_joint``."""
+    return name.replace("left_", "@").replace("right_", "left_").replace("@", "right_")
+
+
 def _joint_mirror() -> tuple[np.ndarray, np.ndarray]:
     """Index of each joint's twin and the sign its value takes under the reflection (29-joint order)."""
     index, sign = [], []
     for name in JOINT_NAMES_29:
-        twin = name.replace("left_", "@").replace("right_", "left_").replace("@", "right_")
-        index.append(JOINT_NAMES_29.index(twin))
+        index.append(JOINT_NAMES_29.index(mirror_side(name)))
         sign.append(-1.0 if ("_roll_" in name or "_yaw_" in name) else 1.0)
     return np.array(index), np.array(sign)
 

@@ -16,6 +16,8 @@ from bfm.sim.env import TrackingEnv
 
 CHECKPOINT_KIND = "bfm.proxy"
 LEARNER_KIND = "bfm.proxy.learner"
+# What a learner file (or a policy card) carries of the run's progress, restored by --init-from.
+LEARNER_COUNTERS = ("curriculum_scale", "termination_distance", "iteration", "env_steps", "wall_time")
 
 
 def learner_file_for(policy_path: str | Path) -> Path:

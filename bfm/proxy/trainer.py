@@ -20,7 +20,8 @@ from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import NETWORK_FIELDS, ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
-from bfm.proxy.policy import CHECKPOINT_KIND, LEARNER_KIND, ProxyPolicy, build_actor, build_critic, learner_file_for
+from bfm.proxy.policy import (CHECKPOINT_KIND, LEARNER_COUNTERS, LEARNER_KIND, ProxyPolicy, build_actor,
+                              build_critic, learner_file_for)
 from bfm.proxy.vecenv import ProxyVecEnv
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv, mean_link_distance
@@ -152,7 +153,7 @@ class ProxyTrainer:
                 raise ValueError(f"{learner_path} was written with another actor than {path}")
             self.alg.critic.load_state_dict({k: v.float() for k, v in learner["critic"].items()})
             self.set_learning_rate(learner["learning_rate"])
-            card = {**card, **learner}
+            card = {**card, **{k: learner[k] for k in LEARNER_COUNTERS}}
             restored = f"actor and critic from {path} and {learner_path.name}"
         else:
             critic_norm = getattr(self.alg.critic, "obs_normalizer", None)
