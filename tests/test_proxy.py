@@ -328,6 +328,14 @@ def test_carried_filters_keep_an_earlier_runs_filtered_clip_out_from_the_start(t
     resumed = HardNegativeMiner(config, MotionLibrary(tiny_lib.clips))
     resumed.load_state_dict(miner.state_dict())  # a carried filter survives any filter-after-failures
     assert [f.clip for f in resumed.filtered] == ["stand"]
+    # The record is strict JSON (null, not NaN: this run never measured the clip), and a state written
+    # when carried filters stored NaN loads the same.
+    record = json.dumps([dataclasses.asdict(f) for f in resumed.filtered], allow_nan=False)
+    assert json.loads(record)[0]["last_mpkpe_mm"] is None
+    old_state = miner.state_dict()
+    old_state["filtered"] = [{**f, "last_mpkpe_mm": float("nan")} for f in old_state["filtered"]]
+    resumed.load_state_dict(old_state)
+    assert resumed.filtered[0].last_mpkpe_mm is None
     with pytest.raises(KeyError, match="unknown clips"):
         HardNegativeMiner(MiningConfig(carried_filters=("nope",)), MotionLibrary(tiny_lib.clips))
 

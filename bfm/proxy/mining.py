@@ -21,12 +21,17 @@ from bfm.proxy.config import MiningConfig
 CARRIED_ITERATION = -1  # a FilteredClip's iteration when it was carried over from an earlier run
 
 
+def _finite_or_none(value: float | None) -> float | None:
+    # Checkpoints written before carried filters recorded None stored NaN there.
+    return None if value is None or value != value else value
+
+
 @dataclasses.dataclass
 class FilteredClip:
     clip: str
     iteration: int
     consecutive_failures: int
-    last_mpkpe_mm: float
+    last_mpkpe_mm: float | None  # None for a carried filter: this run never saw it fail (JSON null, not NaN)
 
 
 class HardNegativeMiner:
@@ -46,7 +51,7 @@ class HardNegativeMiner:
 
     def _carry_filters(self) -> None:
         present = {f.clip for f in self.filtered}
-        self.filtered.extend(FilteredClip(name, CARRIED_ITERATION, 0, float("nan"))
+        self.filtered.extend(FilteredClip(name, CARRIED_ITERATION, 0, None)
                              for name in self.config.carried_filters if name not in present)
 
     @property
@@ -124,7 +129,8 @@ class HardNegativeMiner:
         self.evals_since_best = state["evals_since_best"]
         # A filter is a judgement under the schedule it was made with: after a resume with a stricter one
         # (more consecutive failures needed), clips filtered on fewer come back into the training set.
-        self.filtered = [FilteredClip(**f) for f in state["filtered"]
+        self.filtered = [FilteredClip(**{**f, "last_mpkpe_mm": _finite_or_none(f["last_mpkpe_mm"])})
+                         for f in state["filtered"]
                          if f["consecutive_failures"] >= self.config.filter_after_failures
                          or f["clip"] in self.config.carried_filters]
         self._carry_filters()
