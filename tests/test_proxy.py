@@ -351,3 +351,7 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     stored = json.loads((tmp_path / "b" / "config.json").read_text())
     assert stored["mining"]["carried_filters"] == ["idle_turn_270_001__A048", "walk_forward_loop_002__A022"]
     assert stored["env"]["num_envs"] == TINY.env.num_envs  # the rest from the policy's config
+    mirrored = dataclasses.replace(saved, mirror_clips=("walk_forward_loop_002__A022",))
+    path = ProxyPolicy(trainer.policy().actor, mirrored, trainer.obs_dim).save(tmp_path / "mirrored.pt")
+    assert train_proxy(ProxyTrainConfig(), log_dir=tmp_path / "c", iterations=1, init_from=path, progress=False) == 0
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["mirror_clips"] == ["walk_forward_loop_002__A022"]

@@ -53,7 +53,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
             (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
             come from the policy's config, ``--config.mining.carried-filters`` adding to its carried
-            filters; mining weights start fresh (clips filtered in its run come back unless carried).
+            filters, and so do its mirrored clips unless ``--config.mirror-clips`` names others; mining
+            weights start fresh (clips filtered in its run come back unless carried).
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
             filtering) from this command line instead of the checkpoint; current weights are clamped to the
@@ -72,7 +73,9 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread)
         # Carried filters from the command line add to the policy's (e.g. keep out clips its card records).
         carried = tuple(dict.fromkeys(saved.mining.carried_filters + config.mining.carried_filters))
-        config = dataclasses.replace(config, ppo=saved.ppo, env=env,
+        # The mirrored clips are part of the data the policy learnt: kept unless the command line names others.
+        mirrors = config.mirror_clips or saved.mirror_clips
+        config = dataclasses.replace(config, ppo=saved.ppo, env=env, mirror_clips=mirrors,
                                      mining=dataclasses.replace(saved.mining, carried_filters=carried))
 
     def warm_start(trainer):
