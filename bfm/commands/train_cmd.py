@@ -53,7 +53,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
             (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
             come from the policy's config, ``--config.mining.carried-filters`` adding to its carried
-            filters, and so do its mirrored clips unless ``--config.mirror-clips`` names others; mining
+            filters; its mirrored clips too, unless ``--config.mirror-clips`` names others. Mining
             weights start fresh (clips filtered in its run come back unless carried).
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
