@@ -1,0 +1,66 @@
+"""Which term of the Table II randomisation costs a proxy which clips: the same clips and seeds evaluated
+with randomisation off, with each group of terms alone (dynamics: CoM offset, link masses, friction, PD
+gains; torque injection; pushes) and with all of it, side by side.
+
+    python scripts/probe_randomization.py checkpoints/proxy/proxy.pt sideway walk_forward --repeats 4
+
+Clips are the training-split clips whose names contain any of the given substrings (all of them when
+none is given). Each cell: the share of worlds that tracked the clip to its end, and the mean steps
+survived. Session 6 ran it on the two sidesteps (the proxy model card).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from bfm.evaluation import evaluate, make_eval_env
+from bfm.motion.library import MotionLibrary, split_paths
+from bfm.proxy.policy import ProxyPolicy
+from bfm.sim.randomization import RandomizationConfig
+
+ALL_ON = RandomizationConfig()
+SETTINGS = {
+    "off": None,
+    "dynamics": dataclasses.replace(ALL_ON, randomize_torque=False, randomize_pushes=False),
+    "torque": dataclasses.replace(ALL_ON, randomize_dynamics=False, randomize_pushes=False),
+    "pushes": dataclasses.replace(ALL_ON, randomize_dynamics=False, randomize_torque=False),
+    "all": ALL_ON,
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("clips", nargs="*", help="substrings of clip names (default: every training clip)")
+    parser.add_argument("--repeats", type=int, default=4, help="worlds per clip and setting")
+    parser.add_argument("--seed", type=int, default=1234)
+    args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
+
+    policy = ProxyPolicy.load(args.checkpoint)
+    paths = [p for p in split_paths("train") if not args.clips or any(k in p.name for k in args.clips)]
+    if not paths:
+        raise SystemExit(f"no training clip matches {args.clips}")
+    library = MotionLibrary.from_files(paths)
+    columns = {}
+    for name, randomization in SETTINGS.items():
+        env_config = policy.config.env if randomization is None else dataclasses.replace(
+            policy.config.env, randomization=randomization)
+        repeats = 1 if randomization is None else args.repeats  # off is deterministic
+        env = make_eval_env(library, env_config, randomize=randomization is not None, repeats=repeats, seed=args.seed)
+        result = evaluate(policy, env, repeats=repeats)
+        env.close()
+        columns[name] = {c.clip: (c.success, c.steps) for c in result.clips}
+        print(f"evaluated: {name}", flush=True)
+    width = max(len(n) for n in library.names)
+    print(f"\n{'clip':{width}s}  " + "  ".join(f"{n:>14s}" for n in SETTINGS))
+    for clip in library.names:
+        cells = [f"{columns[n][clip][0]:4.2f} {columns[n][clip][1]:6.0f} st" for n in SETTINGS]
+        print(f"{clip:{width}s}  " + "  ".join(f"{c:>14s}" for c in cells))
+
+
+if __name__ == "__main__":
+    main()
