@@ -4,8 +4,8 @@ gains; torque injection; pushes) and with all of it, side by side.
 
     python scripts/probe_randomization.py checkpoints/proxy/proxy.pt sideway walk_forward --repeats 4
 
-Clips are the training-split clips whose names contain any of the given substrings (all of them when
-none is given). Each cell: the share of worlds that tracked the clip to its end, and the mean steps
+Clips are the training-split clips (or those of --motion-dir) whose names contain any of the given
+substrings (all of them when none is given). Each cell: the share of worlds that tracked the clip to its end, and the mean steps
 survived. Session 6 ran it on the two sidesteps (the proxy model card).
 """
 
@@ -30,18 +30,19 @@ SETTINGS = {
 }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("clips", nargs="*", help="substrings of clip names (default: every training clip)")
     parser.add_argument("--repeats", type=int, default=4, help="worlds per clip and setting")
     parser.add_argument("--seed", type=int, default=1234)
-    args = parser.parse_args()
+    parser.add_argument("--motion-dir", type=Path, default=None, help="clips from this folder instead of the training split")
+    args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
 
     policy = ProxyPolicy.load(args.checkpoint)
-    paths = [p for p in split_paths("train") if not args.clips or any(k in p.name for k in args.clips)]
+    paths = [p for p in split_paths("train", args.motion_dir) if not args.clips or any(k in p.name for k in args.clips)]
     if not paths:
         raise SystemExit(f"no training clip matches {args.clips}")
     library = MotionLibrary.from_files(paths)
@@ -60,6 +61,7 @@ def main() -> None:
     for clip in library.names:
         cells = [f"{columns[n][clip][0]:4.2f} {columns[n][clip][1]:6.0f} st" for n in SETTINGS]
         print(f"{clip:{width}s}  " + "  ".join(f"{c:>14s}" for c in cells))
+    return columns
 
 
 if __name__ == "__main__":

@@ -355,3 +355,30 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     path = ProxyPolicy(trainer.policy().actor, mirrored, trainer.obs_dim).save(tmp_path / "mirrored.pt")
     assert train_proxy(ProxyTrainConfig(), log_dir=tmp_path / "c", iterations=1, init_from=path, progress=False) == 0
     assert json.loads((tmp_path / "c" / "config.json").read_text())["mirror_clips"] == ["walk_forward_loop_002__A022"]
+
+
+def test_randomization_probe_evaluates_each_term_group_alone(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "probe_randomization", Path(__file__).resolve().parents[1] / "scripts" / "probe_randomization.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    groups = {name: (c.randomize_dynamics, c.randomize_torque, c.randomize_pushes)
+              for name, c in probe.SETTINGS.items() if c is not None}
+    assert groups == {"dynamics": (True, False, False), "torque": (False, True, False),
+                      "pushes": (False, False, True), "all": (True, True, True)}
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    synthetic_clip("walk", seconds=1.0).save(clips / "walk.npz")
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
+    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    columns = probe.main([str(path), "--motion-dir", str(clips), "--repeats", "2"])
+    assert list(columns) == ["off", "dynamics", "torque", "pushes", "all"]
+    for cells in columns.values():
+        success, steps = cells["walk"]
+        assert 0.0 <= success <= 1.0 and 0 < steps <= 51
+    assert "walk" in capsys.readouterr().out.splitlines()[-1]
+    with pytest.raises(SystemExit):
+        probe.main([str(path), "nothing_matches", "--motion-dir", str(clips)])
