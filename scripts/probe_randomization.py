@@ -20,14 +20,17 @@ from bfm.motion.library import MotionLibrary, split_paths
 from bfm.proxy.policy import ProxyPolicy
 from bfm.sim.randomization import RandomizationConfig
 
-ALL_ON = RandomizationConfig()
-SETTINGS = {
-    "off": None,
-    "dynamics": dataclasses.replace(ALL_ON, randomize_torque=False, randomize_pushes=False),
-    "torque": dataclasses.replace(ALL_ON, randomize_dynamics=False, randomize_pushes=False),
-    "pushes": dataclasses.replace(ALL_ON, randomize_dynamics=False, randomize_torque=False),
-    "all": ALL_ON,
-}
+def settings(trained: RandomizationConfig) -> dict[str, RandomizationConfig | None]:
+    """Off, each group of terms alone, all: the ranges are the policy's training ones, as `bfm eval proxy
+    --randomize on` uses them (the defaults where it trained without randomisation)."""
+    full = trained if trained.enabled else RandomizationConfig()
+    return {
+        "off": None,
+        "dynamics": dataclasses.replace(full, randomize_torque=False, randomize_pushes=False),
+        "torque": dataclasses.replace(full, randomize_dynamics=False, randomize_pushes=False),
+        "pushes": dataclasses.replace(full, randomize_dynamics=False, randomize_torque=False),
+        "all": dataclasses.replace(full, randomize_dynamics=True, randomize_torque=True, randomize_pushes=True),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -47,19 +50,19 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"no training clip matches {args.clips}")
     library = MotionLibrary.from_files(paths)
     columns = {}
-    for name, randomization in SETTINGS.items():
-        env_config = policy.config.env if randomization is None else dataclasses.replace(
-            policy.config.env, randomization=randomization)
-        repeats = 1 if randomization is None else args.repeats  # off is deterministic
-        env = make_eval_env(library, env_config, randomize=randomization is not None, repeats=repeats, seed=args.seed)
+    for name, randomization in settings(policy.config.env.randomization).items():
+        on = randomization is not None
+        env_config = dataclasses.replace(policy.config.env, randomization=randomization) if on else policy.config.env
+        repeats = args.repeats if on else 1  # off is deterministic
+        env = make_eval_env(library, env_config, randomize=on, repeats=repeats, seed=args.seed)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
         columns[name] = {c.clip: (c.success, c.steps) for c in result.clips}
         print(f"evaluated: {name}", flush=True)
     width = max(len(n) for n in library.names)
-    print(f"\n{'clip':{width}s}  " + "  ".join(f"{n:>14s}" for n in SETTINGS))
+    print(f"\n{'clip':{width}s}  " + "  ".join(f"{n:>14s}" for n in columns))
     for clip in library.names:
-        cells = [f"{columns[n][clip][0]:4.2f} {columns[n][clip][1]:6.0f} st" for n in SETTINGS]
+        cells = [f"{columns[n][clip][0]:4.2f} {columns[n][clip][1]:6.0f} st" for n in columns]
         print(f"{clip:{width}s}  " + "  ".join(f"{c:>14s}" for c in cells))
     return columns
 

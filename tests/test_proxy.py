@@ -366,9 +366,10 @@ def test_randomization_probe_evaluates_each_term_group_alone(tmp_path, capsys):
     probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe)
     groups = {name: (c.randomize_dynamics, c.randomize_torque, c.randomize_pushes)
-              for name, c in probe.SETTINGS.items() if c is not None}
+              for name, c in probe.settings(RandomizationConfig()).items() if c is not None}
     assert groups == {"dynamics": (True, False, False), "torque": (False, True, False),
                       "pushes": (False, False, True), "all": (True, True, True)}
+    assert probe.settings(RandomizationConfig(friction=(0.2, 0.3)))["pushes"].friction == (0.2, 0.3)  # the policy's ranges
     clips = tmp_path / "clips"
     clips.mkdir()
     synthetic_clip("walk", seconds=1.0).save(clips / "walk.npz")

@@ -10,6 +10,7 @@ metrics) - never dropped silently.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -23,7 +24,7 @@ CARRIED_ITERATION = -1  # a FilteredClip's iteration when it was carried over fr
 
 def _finite_or_none(value: float | None) -> float | None:
     # Checkpoints written before carried filters recorded None stored NaN there.
-    return None if value is None or value != value else value
+    return None if value is None or math.isnan(value) else value
 
 
 @dataclasses.dataclass
