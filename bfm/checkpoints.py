@@ -19,6 +19,27 @@ def save_rotating(state: dict, directory: Path, iteration: int, keep: int = 3) -
     return path
 
 
+def keep_best(state: dict, directory: Path, iteration: int, score: int, keep: int = 3) -> Path | None:
+    """Keep ``state`` among the ``keep`` best-scoring checkpoints in DIRECTORY (``it<iteration>_score<score>.pt``);
+    a newer checkpoint replaces the oldest of the lowest score when it scores at least that. Returns the
+    written path, or None when the checkpoint did not qualify."""
+    directory.mkdir(parents=True, exist_ok=True)
+    kept = []
+    for path in directory.glob("it*_score*.pt"):
+        it, sc = path.stem.removeprefix("it").split("_score")
+        kept.append((int(sc), int(it), path))
+    kept.sort()
+    if len(kept) >= keep:
+        if not kept or score < kept[0][0]:
+            return None
+        kept[0][2].unlink()
+    path = directory / f"it{iteration:06d}_score{score:02d}.pt"
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+    return path
+
+
 def stored_config(log_dir: Path, config_type):
     """The typed config inside LOG_DIR/checkpoints/latest.pt, for ``--resume``."""
     from bfm.configs import from_dict

@@ -78,7 +78,7 @@ def fallen(result) -> torch.Tensor:
 
 def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
                   seed: int = 1234, success_distance: float = SUCCESS_DISTANCE) -> TrackingEnv:
-    randomization = env_config.randomization if randomize else RandomizationConfig.off()
+    randomization = env_config.randomization.for_evaluation() if randomize else RandomizationConfig.off()
     if randomize and not randomization.enabled:
         randomization = RandomizationConfig()
     cfg = dataclasses.replace(

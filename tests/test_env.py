@@ -201,6 +201,31 @@ def test_randomized_env_runs(small_lib):
     env.close()
 
 
+def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
+    """Training may push more often (a random phase at reset, a shorter interval); evaluation envs
+    built from the same config push on Table II's schedule, a full interval after the reset."""
+    from bfm.evaluation import make_eval_env
+
+    nominal = build_model(PhysicsConfig())
+    phased = DomainRandomizer(RandomizationConfig(push_phase_at_reset=True), nominal, seed=3)
+    first = phased.first_push_delay(2000)
+    assert first.min() >= 0.0 and first.max() <= 10.0 and (first < 5.0).mean() > 0.5
+    assert DomainRandomizer(RandomizationConfig(), nominal).first_push_delay(500).min() >= 5.0
+    frequent = DomainRandomizer(RandomizationConfig(training_push_interval_s=(1.0, 2.0)), nominal)
+    assert frequent.next_push_delay(500).max() <= 2.0
+    training = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(1.0, 2.0))
+    assert training.for_evaluation() == RandomizationConfig()
+    env_config = EnvConfig(num_envs=2, randomization=training)
+    evaluation = make_eval_env(small_lib, env_config, randomize=True)
+    assert evaluation.randomizer.config == RandomizationConfig()
+    assert evaluation.push_timer.min() >= 5.0  # first push a full Table II interval after the reset
+    env = make_env(small_lib, n=8, randomization=training)
+    for _ in range(100):  # 2 s of control: every world is pushed at least once at 1-2 s intervals
+        env.step(torch.zeros(8, 23))
+    assert env.pushes_applied >= 8
+    env.close(); evaluation.close()
+
+
 def test_public_clock_library_and_reward_free_steps(small_lib):
     env = make_env(small_lib, n=2)
     env.reset_to(torch.arange(2), torch.tensor([0, 1]), torch.zeros(2))

@@ -346,9 +346,14 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     saved = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, carried_filters=("idle_turn_270_001__A048",)))
     trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
     path = ProxyPolicy(trainer.policy().actor, saved, trainer.obs_dim).save(tmp_path / "proxy.pt")
-    cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022", "idle_turn_270_001__A048")))
+    pushes = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(2.0, 5.0), friction=(0.1, 0.2))
+    cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022", "idle_turn_270_001__A048")),
+                           env=dataclasses.replace(ProxyTrainConfig().env, randomization=pushes))
     assert train_proxy(cli, log_dir=tmp_path / "b", iterations=1, init_from=path, progress=False) == 0
     stored = json.loads((tmp_path / "b" / "config.json").read_text())
+    randomization = stored["env"]["randomization"]  # the training-only push knobs from the command line...
+    assert randomization["push_phase_at_reset"] and randomization["training_push_interval_s"] == [2.0, 5.0]
+    assert randomization["friction"] == list(saved.env.randomization.friction)  # ...the ranges from the policy
     assert stored["mining"]["carried_filters"] == ["idle_turn_270_001__A048", "walk_forward_loop_002__A022"]
     assert stored["env"]["num_envs"] == TINY.env.num_envs  # the rest from the policy's config
     mirrored = dataclasses.replace(saved, mirror_clips=("walk_forward_loop_002__A022",))
@@ -383,3 +388,29 @@ def test_randomization_probe_evaluates_each_term_group_alone(tmp_path, capsys):
     assert "walk" in capsys.readouterr().out.splitlines()[-1]
     with pytest.raises(SystemExit):
         probe.main([str(path), "nothing_matches", "--motion-dir", str(clips)])
+
+
+def test_keep_best_holds_the_highest_scores_and_prefers_the_newer_on_ties(tmp_path):
+    from bfm.checkpoints import keep_best
+
+    kept = lambda: sorted(p.name for p in tmp_path.glob("*.pt"))  # noqa: E731
+    for iteration, score in ((50, 5), (100, 3), (150, 7)):
+        assert keep_best({"iteration": iteration}, tmp_path, iteration, score, keep=2) is not None
+    assert kept() == ["it000050_score05.pt", "it000150_score07.pt"]  # 3 made way for 7
+    assert keep_best({"iteration": 200}, tmp_path, 200, 3, keep=2) is None
+    assert keep_best({"iteration": 250}, tmp_path, 250, 5, keep=2).name == "it000250_score05.pt"
+    assert kept() == ["it000150_score07.pt", "it000250_score05.pt"]
+    assert torch.load(tmp_path / "it000250_score05.pt")["iteration"] == 250
+
+
+def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_path):
+    trainer = ProxyTrainer(dataclasses.replace(TINY, keep_best=2), tmp_path, library=tiny_lib)
+    trainer.train(2, progress=False)  # one mining evaluation, at iteration 2
+    (first,) = (tmp_path / "checkpoints" / "best").glob("*.pt")
+    assert first.name == "it000002_score00.pt"  # the synthetic clips are not acceptance clips
+    result = EvalResult([ClipResult("walk_forward_loop_002__A022", 1.0, 10, {}),
+                         ClipResult("idle_turn_270_001__A048", 0.0, 3, {}), ClipResult("walk", 1.0, 10, {})])
+    assert trainer.keep_if_best(result).name == "it000002_score01.pt"
+    again = ProxyTrainer(TINY, tmp_path / "other", library=tiny_lib)
+    again.load(first)  # a kept checkpoint is a full training checkpoint
+    assert again.iteration == 2

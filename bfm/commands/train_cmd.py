@@ -52,7 +52,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         init_from: Start a new run from a proxy policy file (e.g. checkpoints/proxy/proxy.pt): its actor, and
             the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
             (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
-            come from the policy's config, ``--config.mining.carried-filters`` adding to its carried
+            come from the policy's config (the training-only push knobs ``push-phase-at-reset`` and
+            ``training-push-interval-s`` from this command line), ``--config.mining.carried-filters`` adding to its carried
             filters; its mirrored clips too, unless ``--config.mirror-clips`` names others. Mining
             weights start fresh (clips filtered in its run come back unless carried).
         progress: Show a progress bar.
@@ -70,7 +71,12 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
 
         saved = ProxyPolicy.load(init_from).config
         # The policy file stores deployable env settings; this machine's runtime ones come from the command line.
-        env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread)
+        # The training-only push schedule too: it changes what training sees, not the policy's protocol.
+        randomization = dataclasses.replace(
+            saved.env.randomization, push_phase_at_reset=config.env.randomization.push_phase_at_reset,
+            training_push_interval_s=config.env.randomization.training_push_interval_s)
+        env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread,
+                                  randomization=randomization)
         # Carried filters from the command line add to the policy's (e.g. keep out clips its card records).
         carried = tuple(dict.fromkeys(saved.mining.carried_filters + config.mining.carried_filters))
         # The mirrored clips are part of the data the policy learnt: kept unless the command line names others.

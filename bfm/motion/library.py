@@ -183,6 +183,12 @@ def load_splits(path: Path = SPLITS_FILE) -> dict:
     return json.loads(Path(path).read_text())
 
 
+def acceptance_clips(path: Path = SPLITS_FILE) -> set[str]:
+    """The proxy issue's acceptance set: the locomotion and turning clips of motions/splits.json."""
+    categories = load_splits(path)["categories"]
+    return set(categories["locomotion"]) | set(categories["turning"])
+
+
 def split_paths(split: str, motion_dir: str | Path | None = None) -> list[Path]:
     """Clip files of a named split of the fetched clips: 'train', 'test' or 'all'."""
     from bfm.assets import require_assets

@@ -102,6 +102,11 @@ class ProxyTrainConfig:
     mirror_clips: tuple[str, ...] = ()
     max_iterations: int = 100_000
     save_interval: int = 25
+    # Checkpoints kept under checkpoints/best/ by how many acceptance clips (locomotion + turning of
+    # motions/splits.json) the mining evaluation tracked to their end; 0: none. The rotating checkpoints keep
+    # only the last three, and the score moves by several clips between neighbouring evaluations (one
+    # randomised world per clip), so the good ones were lost; re-evaluate these with more worlds before shipping.
+    keep_best: int = 4
     curriculum_interval: int = 1  # iterations between penalty-curriculum updates
     # While collecting. The physics threads and torch never run at once (the env step is synchronous), so
     # torch may have both cores between physics calls: 2 instead of 1 took policy inference and the

@@ -14,10 +14,10 @@ from rsl_rl.storage import RolloutStorage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import load_checkpoint, save_rotating
+from bfm.checkpoints import keep_best, load_checkpoint, save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.evaluation import evaluate, make_eval_env
-from bfm.motion.library import MotionLibrary
+from bfm.motion.library import MotionLibrary, acceptance_clips
 from bfm.proxy.config import NETWORK_FIELDS, ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import (CHECKPOINT_KIND, LEARNER_COUNTERS, LEARNER_KIND, ProxyPolicy, build_actor,
@@ -81,7 +81,10 @@ class ProxyTrainer:
         return self.log_dir / "checkpoints"
 
     def save(self) -> Path:
-        state = {
+        return save_rotating(self.checkpoint_state(), self.checkpoint_dir, self.iteration)
+
+    def checkpoint_state(self) -> dict:
+        return {
             "kind": self.checkpoint_kind, "format": 1, "config": to_dict(self.config), "obs_dim": self.obs_dim,
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "alg": self.alg.save(), "learning_rate": self.alg.learning_rate, "miner": self.miner.state_dict(),
@@ -90,7 +93,16 @@ class ProxyTrainer:
             "env_rng": self.env.generator.get_state(), "randomizer_rng": self.env.randomizer.rng.bit_generator.state,
             **self.extra_state(),
         }
-        return save_rotating(state, self.checkpoint_dir, self.iteration)
+
+    def keep_if_best(self, result) -> Path | None:
+        """Keep this iteration's checkpoint under checkpoints/best/ if its mining evaluation tracked as
+        many acceptance clips as the kept ones (``keep_best``)."""
+        keep = getattr(self.config, "keep_best", 0)  # trainers on other configs (scratch baseline) keep none
+        if keep <= 0:
+            return None
+        accepted = acceptance_clips()
+        score = sum(1 for c in result.clips if c.clip in accepted and c.success >= 1.0)
+        return keep_best(self.checkpoint_state(), self.checkpoint_dir / "best", self.iteration, score, keep)
 
     def load(self, path: str | Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
@@ -226,7 +238,9 @@ class ProxyTrainer:
         while self.iteration < target:
             start = time.perf_counter()
             lengths_before = len(self.env.finished_episode_steps)
+            pushes_before = self.env.pushes_applied
             obs, t_env = self._collect(obs)
+            self._pushes = self.env.pushes_applied - pushes_before
             episode_lengths = list(self.env.finished_episode_steps[lengths_before:])
             t_collect = time.perf_counter() - start
             torch.set_num_threads(cfg.update_threads)
@@ -284,6 +298,8 @@ class ProxyTrainer:
             "episode_length": float(np.mean(episode_lengths)) if episode_lengths else float("nan"),
             "mean_link_distance_mm": 1000.0 * float(np.mean(link_distance)) if link_distance else float("nan"),
             "termination_distance": self.env.termination.distance,
+            # How often training met a push, per minute of simulated time (Table II's rate is 6-12).
+            "pushes_per_min": getattr(self, "_pushes", 0) / (samples * self.env.dt / 60.0),
             "fps": samples / elapsed, "time_env_share": t_env / elapsed, "time_learn_share": t_learn / elapsed,
             "learning_rate": self.alg.learning_rate, "curriculum_scale": self.env.curriculum.scale,
             "action_std": float(self.alg.get_policy().distribution.std_param.detach().mean()),
@@ -314,9 +330,11 @@ class ProxyTrainer:
         self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
         with open(self.log_dir / "mining.jsonl", "a") as f:
             f.write(json.dumps({**self.miner.history[-1], "eval": result.to_dict()}) + "\n")
+        kept = self.keep_if_best(result)
         if new or self.miner.filtered:
             (self.log_dir / "filtered_clips.json").write_text(
                 json.dumps([dataclasses.asdict(f) for f in self.miner.filtered], indent=2))
         tqdm.write(f"[mining it {self.iteration}] success {self.miner.history[-1]['success_rate']:.2f}, "
                    f"MPKPE {result.mean('mpkpe'):.1f} mm, failed {len(self.miner.history[-1]['failed'])}"
-                   + (f", filtered {[f.clip for f in new]}" if new else ""))
+                   + (f", filtered {[f.clip for f in new]}" if new else "")
+                   + (f", kept {kept.relative_to(self.log_dir)}" if kept else ""))

@@ -119,6 +119,7 @@ class TrackingEnv:
         self.air_time = torch.zeros(n, 2, **f32)
         self.foot_contact = torch.zeros(n, 2, dtype=torch.bool, device=self.device)
         self.push_timer = np.zeros(n)
+        self.pushes_applied = 0  # since construction: training logs pushes per env-minute
         self.frame_dim = obs_terms.real_proprio_frame_dim(nj)
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
         self.finished_episode_steps: list[int] = []
@@ -217,7 +218,7 @@ class TrackingEnv:
             for env_id in ids:
                 self.randomizer.randomize_world(self.backend.env_model(int(env_id)))
         self.backend.set_state(ids, qpos, qvel)
-        self.push_timer[ids] = self.randomizer.next_push_delay(len(ids))
+        self.push_timer[ids] = self.randomizer.first_push_delay(len(ids))
         self.episode_steps[env_ids] = 0
         self.action[env_ids] = 0.0
         self.last_action[env_ids] = 0.0
@@ -318,6 +319,7 @@ class TrackingEnv:
         due = np.flatnonzero(self.push_timer <= 0.0)
         if len(due):
             self.backend.qvel[due, :2] += self.randomizer.push_velocity(len(due))
+            self.pushes_applied += len(due)
             self.push_timer[due] = self.randomizer.next_push_delay(len(due))
 
     def update_curriculum(self) -> float:

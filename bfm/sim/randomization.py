@@ -4,6 +4,12 @@ Dynamics (resampled for a world each time it resets): base CoM offset U(-0.1, 0.
 masses U(0.9, 1.1) x default, friction U(0.5, 1.2), P and D gains U(0.9, 1.1) x default. Torque RFI
 (random force injection, Campanaro et al.): a joint torque U(-1, 1) x 0.05 x torque limit, resampled each
 control step. Pushes: every U(5, 10) s a world's root gets a random planar velocity change of up to 1 m/s.
+
+Two training-only knobs change how often training sees a push, never the evaluation protocol (see
+``for_evaluation``): ``push_phase_at_reset`` and ``training_push_interval_s``. With reference state
+initialisation, training episodes last ~4.4 s on average (iteration 15778 of the shipped run), shorter
+than the 5-10 s before a world's first push, so most training episodes never met one while every
+12-14 s evaluation clip meets one or two.
 """
 
 from __future__ import annotations
@@ -30,10 +36,21 @@ class RandomizationConfig:
     randomize_dynamics: bool = True
     randomize_torque: bool = True
     randomize_pushes: bool = True
+    # Training only. True: an episode's first push comes after U(0, 1) x one sampled interval, as if the
+    # push process had been running before the reset, so short (RSI) episodes meet pushes at the Table II
+    # rate; False: a full interval after the reset, as in evaluation.
+    push_phase_at_reset: bool = False
+    # Training only: push interval used instead of push_interval_s while training (more pushes per sample);
+    # evaluation keeps push_interval_s. None: push_interval_s.
+    training_push_interval_s: tuple[float, float] | None = None
 
     @classmethod
     def off(cls) -> "RandomizationConfig":
         return cls(enabled=False)
+
+    def for_evaluation(self) -> "RandomizationConfig":
+        """The same ranges with the training-only push knobs removed: the protocol evaluations share."""
+        return dataclasses.replace(self, push_phase_at_reset=False, training_push_interval_s=None)
 
 
 @dataclasses.dataclass
@@ -107,7 +124,13 @@ class DomainRandomizer:
         return qfrc
 
     def next_push_delay(self, n: int) -> np.ndarray:
-        return self.rng.uniform(*self.config.push_interval_s, size=n)
+        interval = self.config.training_push_interval_s or self.config.push_interval_s
+        return self.rng.uniform(*interval, size=n)
+
+    def first_push_delay(self, n: int) -> np.ndarray:
+        """Time from a reset to the episode's first push."""
+        delay = self.next_push_delay(n)
+        return delay * self.rng.uniform(0.0, 1.0, n) if self.config.push_phase_at_reset else delay
 
     def push_velocity(self, n: int) -> np.ndarray:
         """Planar velocity changes with norm at most push_max_velocity."""
