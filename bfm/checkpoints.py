@@ -73,9 +73,14 @@ def resume_config(log_dir: Path, config_type, command_line, retake: tuple[str, .
     if hasattr(stored, "env") and hasattr(command_line, "env"):
         env = {f: getattr(command_line.env, f) for f in RUNTIME_ENV_FIELDS}
         config = dataclasses.replace(config, env=dataclasses.replace(config.env, **env))
-    for path in retake:
+    return retake_fields(config, command_line, retake), state
+
+
+def retake_fields(config, command_line, paths: tuple[str, ...]):
+    """``config`` with the fields or sections at the dotted ``paths`` taken from ``command_line``."""
+    for path in paths:
         config = _replace_at(config, path.split("."), _get_at(command_line, path))
-    return config, state
+    return config
 
 
 def _get_at(config, path: str):

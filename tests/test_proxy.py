@@ -354,6 +354,13 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     randomization = stored["env"]["randomization"]  # the training-only push knobs from the command line...
     assert randomization["push_phase_at_reset"] and randomization["training_push_interval_s"] == [2.0, 5.0]
     assert randomization["friction"] == list(saved.env.randomization.friction)  # ...the ranges from the policy
+    assert stored["env"]["termination_distance"] == TINY.env.termination_distance
+    looser = dataclasses.replace(cli, env=dataclasses.replace(cli.env, termination_distance=0.5))
+    assert train_proxy(looser, log_dir=tmp_path / "d", iterations=1, init_from=path, progress=False,
+                       take=("env.termination_distance",)) == 0  # named fields from the command line
+    assert json.loads((tmp_path / "d" / "config.json").read_text())["env"]["termination_distance"] == 0.5
+    with pytest.raises(ValueError, match="no 'nope'"):
+        train_proxy(cli, log_dir=tmp_path / "e", iterations=1, init_from=path, progress=False, take=("env.nope",))
     assert stored["mining"]["carried_filters"] == ["idle_turn_270_001__A048", "walk_forward_loop_002__A022"]
     assert stored["env"]["num_envs"] == TINY.env.num_envs  # the rest from the policy's config
     mirrored = dataclasses.replace(saved, mirror_clips=("walk_forward_loop_002__A022",))

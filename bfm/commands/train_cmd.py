@@ -9,7 +9,7 @@ from typing import Literal
 
 from tyro.conf import Positional
 
-from bfm.checkpoints import resume_config
+from bfm.checkpoints import resume_config, retake_fields
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
@@ -41,7 +41,8 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
                 iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
-                progress: bool = True, resume_mining: bool = False, resume_reward: bool = False) -> int:
+                progress: bool = True, resume_mining: bool = False, resume_reward: bool = False,
+                take: tuple[str, ...] = ()) -> int:
     """Train the proxy agent with PPO (resumable; TensorBoard logs under LOG_DIR/tb).
 
     Args:
@@ -63,6 +64,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
             come back into the training set.
         resume_reward: With --resume, take the reward (weights and kernel widths, ``--config.env.reward.*``)
             from this command line instead of the checkpoint; the critic adapts to the new returns.
+        take: With --resume or --init-from, further config fields or sections, as dotted paths (e.g.
+            ``env.termination_distance``), taken from this command line instead of the checkpoint or policy.
     """
     from bfm.proxy.trainer import ProxyTrainer
 
@@ -81,8 +84,10 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         carried = tuple(dict.fromkeys(saved.mining.carried_filters + config.mining.carried_filters))
         # The mirrored clips are part of the data the policy learnt: kept unless the command line names others.
         mirrors = config.mirror_clips or saved.mirror_clips
+        command_line = config
         config = dataclasses.replace(config, ppo=saved.ppo, env=env, mirror_clips=mirrors,
                                      mining=dataclasses.replace(saved.mining, carried_filters=carried))
+        config = retake_fields(config, command_line, take)
 
     def warm_start(trainer):
         if init_from is not None:
@@ -91,7 +96,7 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
 
     return _run_training(lambda cfg, _: ProxyTrainer(cfg, log_dir), ProxyTrainConfig, config, log_dir, iterations,
                          resume, progress, on_fresh_start=warm_start,
-                         retake=("mining",) * resume_mining + ("env.reward",) * resume_reward)
+                         retake=("mining",) * resume_mining + ("env.reward",) * resume_reward + tuple(take))
 
 
 def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt"), learner: bool = True) -> int:
