@@ -29,10 +29,10 @@ def keep_best(state: dict, directory: Path, iteration: int, score: int, keep: in
         it, sc = path.stem.removeprefix("it").split("_score")
         kept.append((int(sc), int(it), path))
     kept.sort()
-    if len(kept) >= keep:
-        if not kept or score < kept[0][0]:
-            return None
-        kept[0][2].unlink()
+    if len(kept) >= keep and score < kept[0][0]:
+        return None
+    for _, _, old in kept[:len(kept) - keep + 1]:  # the lowest (oldest first on ties) make way
+        old.unlink()
     path = directory / f"it{iteration:06d}_score{score:02d}.pt"
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)

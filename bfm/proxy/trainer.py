@@ -68,6 +68,7 @@ class ProxyTrainer:
         self._episode_return = torch.zeros(self.env.num_envs)
         self._finished_returns: list[float] = []
         self._link_distance: list[float] = []
+        self._pushes = 0  # pushes met in the last collection
 
     def build_vec_env(self):
         return ProxyVecEnv(TrackingEnv(self.config.env, self.library))
@@ -299,7 +300,7 @@ class ProxyTrainer:
             "mean_link_distance_mm": 1000.0 * float(np.mean(link_distance)) if link_distance else float("nan"),
             "termination_distance": self.env.termination.distance,
             # How often training met a push, per minute of simulated time (Table II's rate is 6-12).
-            "pushes_per_min": getattr(self, "_pushes", 0) / (samples * self.env.dt / 60.0),
+            "pushes_per_min": self._pushes / (samples * self.env.dt / 60.0),
             "fps": samples / elapsed, "time_env_share": t_env / elapsed, "time_learn_share": t_learn / elapsed,
             "learning_rate": self.alg.learning_rate, "curriculum_scale": self.env.curriculum.scale,
             "action_std": float(self.alg.get_policy().distribution.std_param.detach().mean()),
