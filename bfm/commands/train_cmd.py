@@ -9,7 +9,7 @@ from typing import Literal
 
 from tyro.conf import Positional
 
-from bfm.checkpoints import resume_config, retake_fields
+from bfm.checkpoints import RUNTIME_ENV_FIELDS, resume_config, retake_fields
 from bfm.dagger import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
@@ -37,6 +37,10 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
         print(f"wrote {output}")
     print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps, {trainer.wall_time / 3600:.2f} h")
     return 0
+
+
+# Settings that change what training sees and that every evaluation strips (RandomizationConfig.for_evaluation).
+TRAINING_ONLY_ENV_FIELDS = ("env.randomization.push_phase_at_reset", "env.randomization.training_push_interval_s")
 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
@@ -73,21 +77,17 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         from bfm.proxy.policy import ProxyPolicy
 
         saved = ProxyPolicy.load(init_from).config
-        # The policy file stores deployable env settings; this machine's runtime ones come from the command line.
-        # The training-only push schedule too: it changes what training sees, not the policy's protocol.
-        randomization = dataclasses.replace(
-            saved.env.randomization, push_phase_at_reset=config.env.randomization.push_phase_at_reset,
-            training_push_interval_s=config.env.randomization.training_push_interval_s)
-        env = dataclasses.replace(saved.env, compile_tensor_ops=config.env.compile_tensor_ops, nthread=config.env.nthread,
-                                  randomization=randomization)
         # Carried filters from the command line add to the policy's (e.g. keep out clips its card records).
         carried = tuple(dict.fromkeys(saved.mining.carried_filters + config.mining.carried_filters))
         # The mirrored clips are part of the data the policy learnt: kept unless the command line names others.
         mirrors = config.mirror_clips or saved.mirror_clips
         command_line = config
-        config = dataclasses.replace(config, ppo=saved.ppo, env=env, mirror_clips=mirrors,
+        config = dataclasses.replace(config, ppo=saved.ppo, env=saved.env, mirror_clips=mirrors,
                                      mining=dataclasses.replace(saved.mining, carried_filters=carried))
-        config = retake_fields(config, command_line, take)
+        # The policy file stores deployable env settings: this machine's runtime ones, and the training-only
+        # push schedule (what training sees, not the policy's protocol), come from the command line.
+        runtime = tuple(f"env.{name}" for name in RUNTIME_ENV_FIELDS)
+        config = retake_fields(config, command_line, runtime + TRAINING_ONLY_ENV_FIELDS + tuple(take))
 
     def warm_start(trainer):
         if init_from is not None:
@@ -184,10 +184,9 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
 def _by_category(result) -> dict:
     """The evaluated clips of each category of motions/splits.json, and of locomotion + turning together
     (the proxy issue's acceptance set)."""
-    from bfm.motion.library import load_splits
+    from bfm.motion.library import acceptance_clips, load_splits
 
-    categories = load_splits()["categories"]
-    groups = {**categories, "locomotion+turning": categories["locomotion"] + categories["turning"]}
+    groups = {**load_splits()["categories"], "locomotion+turning": acceptance_clips()}
     subsets = {name: result.subset(set(clips)) for name, clips in groups.items()}
     return {name: sub for name, sub in subsets.items() if sub.clips}
 
