@@ -223,6 +223,12 @@ def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
     for _ in range(100):  # 2 s of control: every world is pushed at least once at 1-2 s intervals
         env.step(torch.zeros(8, 23))
     assert env.pushes_applied >= 8
+    steps = env.episode_steps.numpy()
+    pushed = env.last_push_step >= 0  # worlds that fell were reset; a reset world may not be pushed yet
+    assert pushed.any() and ((steps[pushed] - env.last_push_step[pushed]) >= 1).all()
+    assert (env.last_push_step[pushed] < steps[pushed]).all() and (steps[~pushed] <= 2 / env.dt).all()
+    env.reset(torch.arange(8))
+    assert (env.last_push_step == -1).all()  # no push yet in the new episode
     env.close(); evaluation.close()
 
 

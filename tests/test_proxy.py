@@ -10,8 +10,9 @@ from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.mining import FilteredClip, HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
-from bfm.sim.env import EnvConfig
+from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
+from bfm.sim.rewards import TerminationCurriculumConfig
 
 from conftest import synthetic_clip
 
@@ -393,8 +394,24 @@ def test_randomization_probe_evaluates_each_term_group_alone(tmp_path, capsys):
         success, steps = cells["walk"]
         assert 0.0 <= success <= 1.0 and 0 < steps <= 51
     assert "walk" in capsys.readouterr().out.splitlines()[-1]
+    probe.main([str(path), "--motion-dir", str(clips), "--repeats", "2", "--failures"])
+    out = capsys.readouterr().out
+    assert "failures with pushes:" in out and "failures with all:" in out and "failures with off" not in out
     with pytest.raises(SystemExit):
         probe.main([str(path), "nothing_matches", "--motion-dir", str(clips)])
+
+    # A recorded failure: every world pushed at its first step, a tolerance nothing can hold.
+    pushy = RandomizationConfig(randomize_dynamics=False, randomize_torque=False, training_push_interval_s=(0.01, 0.01))
+    no_curriculum = TerminationCurriculumConfig(enabled=False)
+    env = TrackingEnv(EnvConfig(num_envs=2, randomization=pushy, termination_distance=1e-4,
+                                termination_curriculum=no_curriculum, nthread=1),
+                      MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
+    recorder = probe.FailureRecorder(env.num_envs)
+    for _ in range(3):
+        recorder(env, env.step_targets(env.default_joint_pos.expand(2, -1), auto_reset=False))
+    assert [r["step"] for r in recorder.rows] == [1, 1]  # each world once, at the step it first failed
+    assert all(r["steps_since_push"] == 1 and 0.0 < r["height_ratio"] < 2.0 for r in recorder.rows)
+    env.close()
 
 
 def test_keep_best_holds_the_highest_scores_and_prefers_the_newer_on_ties(tmp_path):

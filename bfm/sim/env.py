@@ -120,6 +120,8 @@ class TrackingEnv:
         self.foot_contact = torch.zeros(n, 2, dtype=torch.bool, device=self.device)
         self.push_timer = np.zeros(n)
         self.pushes_applied = 0  # since construction: training logs pushes per env-minute
+        # Episode step of each world's last push, -1 before its first: how long a failure came after one.
+        self.last_push_step = np.full(n, -1, dtype=np.int64)
         self.frame_dim = obs_terms.real_proprio_frame_dim(nj)
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
         self.finished_episode_steps: list[int] = []
@@ -219,6 +221,7 @@ class TrackingEnv:
                 self.randomizer.randomize_world(self.backend.env_model(int(env_id)))
         self.backend.set_state(ids, qpos, qvel)
         self.push_timer[ids] = self.randomizer.first_push_delay(len(ids))
+        self.last_push_step[ids] = -1
         self.episode_steps[env_ids] = 0
         self.action[env_ids] = 0.0
         self.last_action[env_ids] = 0.0
@@ -320,6 +323,7 @@ class TrackingEnv:
         if len(due):
             self.backend.qvel[due, :2] += self.randomizer.push_velocity(len(due))
             self.pushes_applied += len(due)
+            self.last_push_step[due] = self.episode_steps[torch.as_tensor(due)].cpu().numpy()
             self.push_timer[due] = self.randomizer.next_push_delay(len(due))
 
     def update_curriculum(self) -> float:
