@@ -31,7 +31,7 @@ def keep_best(state: dict, directory: Path, iteration: int, score: int, keep: in
     kept.sort()
     if len(kept) >= keep and score < kept[0][0]:
         return None
-    for _, _, old in kept[:len(kept) - keep + 1]:  # the lowest (oldest first on ties) make way
+    for _, _, old in kept[:max(0, len(kept) - keep + 1)]:  # the lowest (oldest first on ties) make way
         old.unlink()
     path = directory / f"it{iteration:06d}_score{score:02d}.pt"
     tmp = path.with_suffix(".tmp")

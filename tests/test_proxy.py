@@ -425,6 +425,11 @@ def test_keep_best_holds_the_highest_scores_and_prefers_the_newer_on_ties(tmp_pa
     assert keep_best({"iteration": 250}, tmp_path, 250, 5, keep=2).name == "it000250_score05.pt"
     assert kept() == ["it000150_score07.pt", "it000250_score05.pt"]
     assert torch.load(tmp_path / "it000250_score05.pt")["iteration"] == 250
+    roomy = tmp_path / "roomy"  # fewer kept than allowed: nothing makes way
+    for iteration, score in ((50, 9), (100, 8), (150, 5)):
+        keep_best({"iteration": iteration}, roomy, iteration, score, keep=4)
+    assert sorted(p.name for p in roomy.glob("*.pt")) == ["it000050_score09.pt", "it000100_score08.pt",
+                                                          "it000150_score05.pt"]
 
 
 def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_path):
