@@ -396,7 +396,7 @@ class DAggerTrainer:
         if stored is not None and stored["fingerprint"] != self.teacher["fingerprint"]:
             raise ValueError(f"{path} was distilled from other teacher weights ({stored['path']}, fingerprint "
                              f"{stored['fingerprint']}) than {self.teacher['path']} has now "
-                             f"({self.teacher['fingerprint']}); resume with the original teacher file")
+                             f"({self.teacher['fingerprint']}); resume with the original teacher file (--proxy FILE names a copy)")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]

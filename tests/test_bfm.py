@@ -1,4 +1,5 @@
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
@@ -141,6 +142,13 @@ def test_resuming_with_other_teacher_weights_is_refused(tiny_lib, proxy_checkpoi
     other = DAggerTrainer(tiny_config(), other_teacher, tmp_path / "run", library=MotionLibrary(tiny_lib.clips))
     with pytest.raises(ValueError, match="other teacher weights"):
         other.resume_latest()
+    # The command resumes from the run's own teacher file unless --proxy names a copy of it.
+    from bfm.commands.train_cmd import DEFAULT_TEACHER, teacher_path
+
+    state = torch.load(tmp_path / "run" / "checkpoints" / "latest.pt", weights_only=False)
+    assert teacher_path(state, None) == Path(proxy_checkpoint)
+    assert teacher_path(state, tmp_path / "copy.pt") == tmp_path / "copy.pt"
+    assert teacher_path(None, None) == DEFAULT_TEACHER
 
 
 def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tmp_path):

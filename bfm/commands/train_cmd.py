@@ -201,13 +201,27 @@ COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy}
 EVAL_COMMANDS = {"proxy": eval_proxy}
 
 
-def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrainConfig = BFMTrainConfig(),
+DEFAULT_TEACHER = Path("checkpoints/proxy/proxy.pt")
+
+
+def teacher_path(state: dict | None, proxy: Path | None) -> Path:
+    """The teacher a DAgger run distils from: a fresh run's --proxy (default: the committed proxy); a resumed
+    run's own teacher file unless --proxy names another copy (its weights must match: the trainer checks the
+    fingerprint), e.g. when the committed proxy has moved on since the run began."""
+    if proxy is not None:
+        return proxy
+    return Path(state["proxy_checkpoint"]) if state is not None else DEFAULT_TEACHER
+
+
+def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig(),
               log_dir: Path = Path("runs/bfm"), iterations: int = 1000, resume: bool = False,
               progress: bool = True) -> int:
     """Distil the BFM (CVAE) from a proxy checkpoint with DAgger under Bernoulli masks (resumable).
 
     Args:
-        proxy: The frozen teacher: a proxy policy file or training checkpoint.
+        proxy: The frozen teacher: a proxy policy file or training checkpoint (default:
+            checkpoints/proxy/proxy.pt). With --resume, the run's own teacher file unless this names a copy
+            of the same weights (checked by fingerprint).
         config: The BFM training configuration (env, CVAE, DAgger, masks, mining).
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl.
         iterations: DAgger iterations in this call.
@@ -216,8 +230,8 @@ def train_bfm(proxy: Path = Path("checkpoints/proxy/proxy.pt"), config: BFMTrain
     """
     from bfm.dagger import DAggerTrainer
 
-    def make(cfg, state):  # a resumed run keeps the teacher it started with
-        return DAggerTrainer(cfg, Path(state["proxy_checkpoint"]) if state is not None else proxy, log_dir)
+    def make(cfg, state):  # a resumed run keeps the teacher weights it started with
+        return DAggerTrainer(cfg, teacher_path(state, proxy), log_dir)
 
     return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress)
 
