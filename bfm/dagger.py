@@ -72,6 +72,12 @@ class DAggerConfig:
     # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
     # DAgger's point is to label the states the deployed policy visits, so half the worlds visit them.
     prior_rollout_fraction: float = 0.5
+    # Weight of a second DAgger term on the deployed path (decoder on the prior's mean) beside the paper's
+    # on z ~ q; 0 is the paper's objective. With the iteration-14850 teacher the posterior path tracked the
+    # train clips at 52 mm (the teacher: 56) and the prior path at 126 mm after 9.2 M steps (session 8,
+    # randomisation off): the KL term alone did not bring the prior to the posterior's latent. Not in the
+    # paper; an option to close that gap.
+    prior_path_weight: float = 0.0
 
     def kl_weight_at(self, iteration: int) -> float:
         if self.kl_weight_final is None:
@@ -240,6 +246,8 @@ class DAggerTrainer:
         self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
+        if config.dagger.prior_path_weight < 0:
+            raise ValueError("prior_path_weight must be at least 0")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.library)
@@ -282,14 +290,21 @@ class DAggerTrainer:
         dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
         loss = dagger + self.config.dagger.kl_weight_at(self.iteration) * kl
-        return loss, {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
+        parts = {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
+        weight = self.config.dagger.prior_path_weight
+        if weight > 0:
+            deployed = model.decode(batch["proprio"], mu_p).float()
+            dagger_prior = (deployed - batch["teacher"]).pow(2).sum(-1).mean()
+            loss = loss + weight * dagger_prior
+            parts["dagger_prior"] = float(dagger_prior.detach())
+        return loss, parts
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.config.dagger
         self.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
         n = batch["proprio"].shape[0]
         size = n // cfg.num_mini_batches
-        totals = {"dagger": 0.0, "kl": 0.0}
+        totals: dict[str, float] = {}
         count = 0
         for _ in range(cfg.num_learning_epochs):
             order = torch.randperm(n, generator=self.generator)
@@ -301,8 +316,8 @@ class DAggerTrainer:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
-                for key in totals:
-                    totals[key] += parts[key]
+                for key, value in parts.items():
+                    totals[key] = totals.get(key, 0.0) + value
                 count += 1
         return {k: v / count for k, v in totals.items()}
 

@@ -99,6 +99,31 @@ def test_one_dagger_step_lowers_the_loss_on_a_fixed_batch(tiny_lib, proxy_checkp
     assert after < before
 
 
+def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_checkpoint, tmp_path):
+    dagger = DAggerConfig(num_steps_per_env=4, num_mini_batches=2, prior_path_weight=1.0)
+    trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=dagger), proxy_checkpoint, tmp_path,
+                            library=tiny_lib)
+    batch = trainer.collect()
+    trainer.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
+    _, parts = trainer.loss(batch)
+    with torch.no_grad():  # the term is the deployed policy's error against the teacher
+        mu_p, _ = trainer.model.encode_prior(batch["proprio"], batch["goal"], batch["mask"])
+        deployed = trainer.model.decode(batch["proprio"], mu_p)
+    assert parts["dagger_prior"] == pytest.approx(float((deployed - batch["teacher"]).pow(2).sum(-1).mean()), rel=1e-4)
+    for _ in range(5):
+        loss, _ = trainer.loss(batch)
+        trainer.optimizer.zero_grad()
+        loss.backward()
+        trainer.optimizer.step()
+    assert trainer.loss(batch)[1]["dagger_prior"] < parts["dagger_prior"]
+    assert set(trainer.update(batch)) == {"dagger", "kl", "dagger_prior"}
+    assert "dagger_prior" not in DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "paper",
+                                               library=tiny_lib).loss(batch)[1]  # off by default
+    with pytest.raises(ValueError, match="prior_path_weight"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(prior_path_weight=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
 def test_mask_curriculum_moves_p_towards_half_on_the_threshold():
     cur = MaskCurriculum(MaskCurriculumConfig(decay=0.5, episode_length_threshold=100))
     assert cur.p == 1.0

@@ -215,7 +215,7 @@ def teacher_path(state: dict | None, proxy: Path | None) -> Path:
 
 def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig(),
               log_dir: Path = Path("runs/bfm"), iterations: int = 1000, resume: bool = False,
-              progress: bool = True) -> int:
+              progress: bool = True, take: tuple[str, ...] = ()) -> int:
     """Distil the BFM (CVAE) from a proxy checkpoint with DAgger under Bernoulli masks (resumable).
 
     Args:
@@ -227,13 +227,15 @@ def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig
         iterations: DAgger iterations in this call.
         resume: Continue from LOG_DIR/checkpoints/latest.pt with the config stored there.
         progress: Show a progress bar.
+        take: With --resume, config fields or sections as dotted paths (e.g. ``dagger.prior_path_weight``)
+            taken from this command line instead of the checkpoint.
     """
     from bfm.dagger import DAggerTrainer
 
     def make(cfg, state):  # a resumed run keeps the teacher weights it started with
         return DAggerTrainer(cfg, teacher_path(state, proxy), log_dir)
 
-    return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress)
+    return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress, retake=tuple(take))
 
 
 def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None,
