@@ -99,7 +99,11 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
                          retake=("mining",) * resume_mining + ("env.reward",) * resume_reward + tuple(take))
 
 
-def export_proxy(run: Positional[Path], output: Path = Path("checkpoints/proxy/proxy.pt"), learner: bool = True) -> int:
+# The committed proxy policy: export-proxy's output and a fresh distillation's teacher.
+DEFAULT_TEACHER = Path("checkpoints/proxy/proxy.pt")
+
+
+def export_proxy(run: Positional[Path], output: Path = DEFAULT_TEACHER, learner: bool = True) -> int:
     """Write the deployable proxy actor (weights, normaliser, config) from a run's latest checkpoint, or
     from one training checkpoint file; its card records iteration, samples, wall time, curricula and the clips
     mining filtered. Beside it, the learner file (critic, learning rate, curricula, counters) with which
@@ -199,9 +203,6 @@ def _category_line(groups: dict) -> str:
 
 COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy}
 EVAL_COMMANDS = {"proxy": eval_proxy}
-
-
-DEFAULT_TEACHER = Path("checkpoints/proxy/proxy.pt")
 
 
 def teacher_path(state: dict | None, proxy: Path | None) -> Path:
