@@ -88,6 +88,32 @@ def test_perfect_tracking_scores_the_maximal_task_reward(train_library):
     env.close()
 
 
+def test_a_wider_selected_keypoint_kernel_keeps_a_gradient_far_from_the_path(train_library):
+    env = make_env(train_library, n=2)
+    ref = train_library.state(torch.tensor([0, 1]), torch.tensor([1.0, 2.0]))
+    inputs = RewardInputs(
+        robot=_robot_from_reference(ref), ref=ref, action=torch.zeros(2, 23), last_action=torch.zeros(2, 23),
+        terminated=torch.zeros(2, dtype=torch.bool), foot_contact=torch.zeros(2, 2, dtype=torch.bool),
+        first_contact=torch.zeros(2, 2, dtype=torch.bool), air_time=torch.zeros(2, 2), **env._static,
+    )
+    narrow, wide = RewardConfig(), RewardConfig(sigma_body_pos_selected=0.1)
+
+    def selected_term(cfg, offset_m):  # the whole robot shifted sideways, as a push leaves it
+        shifted = dataclasses.replace(inputs.robot, body_pos=inputs.robot.body_pos + torch.tensor([0.0, offset_m, 0.0]))
+        return compute_reward(dataclasses.replace(inputs, robot=shifted), cfg, 1.0)[1]
+
+    at_30, at_40 = selected_term(narrow, 0.3), selected_term(narrow, 0.4)
+    wide_30, wide_40 = selected_term(wide, 0.3), selected_term(wide, 0.4)
+    # 0.01 m^2: ~1e-4 of the weight at 0.3 m, nothing to climb; 0.1 m^2: ~0.4 of it, and it falls with distance
+    assert (at_30["body_pos_selected"] < 1e-3 * narrow.body_pos_selected).all()
+    assert (wide_30["body_pos_selected"] > 0.3 * wide.body_pos_selected).all()
+    assert (wide_40["body_pos_selected"] < wide_30["body_pos_selected"] - 0.1).all()
+    # the body and feet terms keep their own width
+    torch.testing.assert_close(wide_30["body_pos"], at_30["body_pos"])
+    torch.testing.assert_close(wide_40["body_pos_feet"], at_40["body_pos_feet"])
+    env.close()
+
+
 def test_curriculum_scales_penalties_only(train_library):
     env = make_env(train_library, n=2)
     result = env.step(torch.zeros(2, 23))

@@ -82,6 +82,11 @@ class RewardConfig:
     close_feet_distance: float = -0.5
     # Kernel widths of the task terms (mean squared error units).
     sigma_body_pos: float = 0.01  # m^2
+    # Width of the selected-keypoint term alone; None: sigma_body_pos. A wider one (BeyondMimic's anchor
+    # term has a 0.3 m std, i.e. ~0.1 m^2) keeps a gradient toward the reference's path out to ~0.5 m after
+    # a push, where the 0.01 m^2 kernels give none beyond 0.2 m, while the body and feet terms keep their
+    # precision.
+    sigma_body_pos_selected: float | None = None
     sigma_body_rot: float = 0.1  # rad^2
     sigma_body_vel: float = 1.0  # (m/s)^2
     sigma_body_ang_vel: float = 10.0  # (rad/s)^2
@@ -166,7 +171,8 @@ def body_pos(inp: RewardInputs, cfg: RewardConfig) -> torch.Tensor:
 
 def body_pos_selected(inp: RewardInputs, cfg: RewardConfig) -> torch.Tensor:
     sq = _body_sq(inp.robot.body_pos[:, inp.selected], inp.ref.body_pos[:, inp.selected])
-    return _kernel(sq.mean(-1), cfg.sigma_body_pos)
+    sigma = cfg.sigma_body_pos if cfg.sigma_body_pos_selected is None else cfg.sigma_body_pos_selected
+    return _kernel(sq.mean(-1), sigma)
 
 
 def body_pos_feet(inp: RewardInputs, cfg: RewardConfig) -> torch.Tensor:
