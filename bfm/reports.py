@@ -75,11 +75,18 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
     return output, summary
 
 
-def mining_summary(run: Path, since: int = 0, until: int | None = None) -> dict:
+def mining_summary(run: Path, since: int = 0, until: int | None = None,
+                   accepted: set[str] | None = None) -> dict:
     """The hard-negative-mining evaluations of a run (every training clip, randomisation on) between two
     iterations, averaged: how many, mean success rate (over the clips not filtered at the time, as the miner
-    counts it) and MPKPE (all clips), and each clip's share of evaluations tracked to the end. Comparing two
-    runs over the same iterations averages out the swing between neighbouring evaluations."""
+    counts it) and MPKPE (all clips), each clip's share of evaluations tracked to the end, and how many of
+    the ``accepted`` clips (default: the proxy issue's acceptance set) each evaluation tracked, over the
+    window and over its two halves (a trend within the window). Comparing two runs over the same iterations
+    averages out the swing between neighbouring evaluations."""
+    if accepted is None:
+        from bfm.motion.library import acceptance_clips
+
+        accepted = acceptance_clips()
     rows = [m for m in read_jsonl(run / "mining.jsonl")
             if m["iteration"] > since and (until is None or m["iteration"] <= until)]
     if not rows:
@@ -89,11 +96,17 @@ def mining_summary(run: Path, since: int = 0, until: int | None = None) -> dict:
         for c in m["eval"]["clips"]:
             clips.setdefault(c["clip"], []).append(float(c["success"]))
     mpkpe = [m["eval"]["mean"]["mpkpe"] for m in rows]
+    tracked = [sum(float(c["success"]) for c in m["eval"]["clips"] if c["clip"] in accepted) for m in rows]
+    half = max(1, len(tracked) // 2)
+    halves = [tracked[:half], tracked[half:] or tracked[:half]]
     return {
         "run": str(run), "evaluations": len(rows), "iterations": [rows[0]["iteration"], rows[-1]["iteration"]],
         "success_rate": sum(m["success_rate"] for m in rows) / len(rows),
         "mpkpe_mm": sum(mpkpe) / len(mpkpe),
         "clip_success": {name: sum(v) / len(v) for name, v in sorted(clips.items())},
+        "acceptance_clips": len(accepted & set(clips)),
+        "acceptance_tracked": sum(tracked) / len(tracked),
+        "acceptance_tracked_halves": [sum(h) / len(h) for h in halves],
     }
 
 

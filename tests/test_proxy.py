@@ -235,10 +235,18 @@ def test_mining_summary_averages_the_evaluations_of_a_window(tiny_lib, tmp_path,
     assert window["success_rate"] == pytest.approx((rows[1]["success_rate"] + rows[2]["success_rate"]) / 2)
     assert set(window["clip_success"]) == set(tiny_lib.names)
     assert all(0.0 <= v <= 1.0 for v in window["clip_success"].values())
+    # the acceptance count of a chosen set: the per-evaluation sum of its clips' successes, averaged
+    chosen = set(tiny_lib.names[:2])
+    counted = mining_summary(tmp_path, since=1, accepted=chosen)
+    per_eval = [sum(c["success"] for c in r["eval"]["clips"] if c["clip"] in chosen) for r in rows[1:]]
+    assert counted["acceptance_clips"] == 2
+    assert counted["acceptance_tracked"] == pytest.approx(sum(per_eval) / 2)
+    assert counted["acceptance_tracked_halves"] == pytest.approx(per_eval)
     with pytest.raises(ValueError, match="no mining evaluations"):
         mining_summary(tmp_path, since=3)
     assert mining([tmp_path, tmp_path], since=0) == 0
-    assert "success rate" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "success rate" in out and "acceptance clips tracked" in out
 
 
 def test_archive_keeps_a_runs_history_across_sessions(tiny_lib, tmp_path):

@@ -373,8 +373,9 @@ def compare(runs: Positional[list[Path]], labels: list[str] | None = None, outpu
 
 def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = None) -> int:
     """Mining evaluations of proxy runs (all training clips, randomisation on) averaged over an iteration
-    window, side by side: success rate (of the clips not filtered then), MPKPE, and each clip's share of
-    evaluations tracked to the end (filtered clips are still evaluated).
+    window, side by side: success rate (of the clips not filtered then), MPKPE, how many acceptance clips
+    (locomotion + turning) an evaluation tracked (over the window and its two halves), and each clip's
+    share of evaluations tracked to the end (filtered clips are still evaluated).
 
     Args:
         runs: Proxy run folders with mining.jsonl.
@@ -391,6 +392,11 @@ def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = Non
         f"{s['evaluations']:>3} ({s['iterations'][0]}-{s['iterations'][1]})".rjust(14) for s in summaries))
     print(f"{'success rate':{width}}  " + "  ".join(f"{s['success_rate']:>14.3f}" for s in summaries))
     print(f"{'MPKPE mm':{width}}  " + "  ".join(f"{s['mpkpe_mm']:>14.1f}" for s in summaries))
+    print(f"{'acceptance clips tracked':{width}}  " + "  ".join(
+        f"{s['acceptance_tracked']:.2f} of {s['acceptance_clips']}".rjust(14) for s in summaries))
+    print(f"{'  first half, second half':{width}}  " + "  ".join(
+        f"{s['acceptance_tracked_halves'][0]:.2f}, {s['acceptance_tracked_halves'][1]:.2f}".rjust(14)
+        for s in summaries))
     for name in names:
         cells = [s["clip_success"].get(name) for s in summaries]
         print(f"{name:{width}}  " + "  ".join(f"{c:>14.2f}" if c is not None else f"{'-':>14}" for c in cells))
