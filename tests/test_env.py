@@ -114,6 +114,14 @@ def test_a_wider_selected_keypoint_kernel_keeps_a_gradient_far_from_the_path(tra
     env.close()
 
 
+def test_a_kernel_width_that_is_not_positive_is_refused():
+    with pytest.raises(ValueError, match="sigma_body_pos_selected must be positive"):
+        RewardConfig(sigma_body_pos_selected=0.0)
+    with pytest.raises(ValueError, match="sigma_dof_vel must be positive"):
+        RewardConfig(sigma_dof_vel=-1.0)
+    assert RewardConfig(sigma_body_pos_selected=None).sigma_body_pos_selected is None
+
+
 def test_curriculum_scales_penalties_only(train_library):
     env = make_env(train_library, n=2)
     result = env.step(torch.zeros(2, 23))

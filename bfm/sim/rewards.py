@@ -98,6 +98,13 @@ class RewardConfig:
     min_feet_distance: float = 0.12  # m, in the ground plane
     contact_force: float = 1.0  # N: a sole with more normal force is in contact
 
+    def __post_init__(self):
+        # A kernel exp(-err / sigma) with sigma <= 0 gives inf or NaN rewards many steps later, in PPO's loss.
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if field.name.startswith("sigma_") and value is not None and not value > 0:
+                raise ValueError(f"reward kernel width {field.name} must be positive, got {value}")
+
 
 @dataclasses.dataclass(frozen=True)
 class CurriculumConfig:
