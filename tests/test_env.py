@@ -68,14 +68,20 @@ def _robot_from_reference(ref) -> RobotState:
     )
 
 
+def _perfect_tracking_inputs(env, ref) -> RewardInputs:
+    """Reward inputs of a robot exactly at the reference, standing still in its actions, feet in the air."""
+    n = ref.root_pos.shape[0]
+    return RewardInputs(
+        robot=_robot_from_reference(ref), ref=ref, action=torch.zeros(n, 23), last_action=torch.zeros(n, 23),
+        terminated=torch.zeros(n, dtype=torch.bool), foot_contact=torch.zeros(n, 2, dtype=torch.bool),
+        first_contact=torch.zeros(n, 2, dtype=torch.bool), air_time=torch.zeros(n, 2), **env._static,
+    )
+
+
 def test_perfect_tracking_scores_the_maximal_task_reward(train_library):
     env = make_env(train_library, n=3)
     ref = train_library.state(torch.tensor([0, 1, 2]), torch.tensor([1.0, 2.0, 0.5]))
-    inputs = RewardInputs(
-        robot=_robot_from_reference(ref), ref=ref, action=torch.zeros(3, 23), last_action=torch.zeros(3, 23),
-        terminated=torch.zeros(3, dtype=torch.bool), foot_contact=torch.zeros(3, 2, dtype=torch.bool),
-        first_contact=torch.zeros(3, 2, dtype=torch.bool), air_time=torch.zeros(3, 2), **env._static,
-    )
+    inputs = _perfect_tracking_inputs(env, ref)
     cfg = RewardConfig()
     total, terms = compute_reward(inputs, cfg, curriculum_scale=1.0)
     task = sum(terms[name] for name in TASK_TERMS)
@@ -91,11 +97,7 @@ def test_perfect_tracking_scores_the_maximal_task_reward(train_library):
 def test_a_wider_selected_keypoint_kernel_keeps_a_gradient_far_from_the_path(train_library):
     env = make_env(train_library, n=2)
     ref = train_library.state(torch.tensor([0, 1]), torch.tensor([1.0, 2.0]))
-    inputs = RewardInputs(
-        robot=_robot_from_reference(ref), ref=ref, action=torch.zeros(2, 23), last_action=torch.zeros(2, 23),
-        terminated=torch.zeros(2, dtype=torch.bool), foot_contact=torch.zeros(2, 2, dtype=torch.bool),
-        first_contact=torch.zeros(2, 2, dtype=torch.bool), air_time=torch.zeros(2, 2), **env._static,
-    )
+    inputs = _perfect_tracking_inputs(env, ref)
     narrow, wide = RewardConfig(), RewardConfig(sigma_body_pos_selected=0.1)
 
     def selected_term(cfg, offset_m):  # the whole robot shifted sideways, as a push leaves it
