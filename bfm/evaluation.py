@@ -76,11 +76,24 @@ def fallen(result) -> torch.Tensor:
     return result.robot.root_pos[:, 2] < FALL_HEIGHT_FRACTION * result.ref.root_pos[:, 2]
 
 
+# The parts of Table II's randomisation an evaluation can leave out, to see which of them costs the clips.
+RANDOMIZATION_PARTS = ("dynamics", "torque", "pushes")
+
+
 def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
-                  seed: int = 1234, success_distance: float = SUCCESS_DISTANCE) -> TrackingEnv:
+                  seed: int = 1234, success_distance: float = SUCCESS_DISTANCE,
+                  without: tuple[str, ...] = ()) -> TrackingEnv:
+    """The evaluation protocol's env: one world per clip and repeat, no resets, no termination curriculum.
+
+    ``without`` names parts of the randomisation (RANDOMIZATION_PARTS) left out when ``randomize`` is on."""
+    unknown = sorted(set(without) - set(RANDOMIZATION_PARTS))
+    if unknown:
+        raise ValueError(f"unknown randomisation part(s) {unknown}; choose from {list(RANDOMIZATION_PARTS)}")
     randomization = env_config.randomization.for_evaluation() if randomize else RandomizationConfig.off()
     if randomize and not randomization.enabled:
         randomization = RandomizationConfig()
+    if randomize and without:
+        randomization = dataclasses.replace(randomization, **{f"randomize_{part}": False for part in without})
     cfg = dataclasses.replace(
         env_config, num_envs=library.num_clips * repeats, randomization=randomization, seed=seed,
         max_episode_s=1.0e9, termination_distance=success_distance,

@@ -268,6 +268,25 @@ def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
     env.close(); evaluation.close()
 
 
+def test_an_evaluation_can_leave_parts_of_the_randomisation_out(small_lib):
+    """``without`` turns off named parts of Table II for a diagnosis; the rest stays on, and a name that is
+    not a part is refused before any world is built."""
+    from bfm.evaluation import make_eval_env
+
+    env_config = EnvConfig(num_envs=2)
+    no_pushes = make_eval_env(small_lib, env_config, randomize=True, without=("pushes",))
+    cfg = no_pushes.randomizer.config
+    assert cfg.enabled and cfg.randomize_dynamics and cfg.randomize_torque and not cfg.randomize_pushes
+    assert no_pushes.randomizer.dynamics_on and not no_pushes.randomizer.pushes_on
+    no_pushes.close()
+    only_pushes = make_eval_env(small_lib, env_config, randomize=True, without=("dynamics", "torque"))
+    cfg = only_pushes.randomizer.config
+    assert cfg.randomize_pushes and not cfg.randomize_dynamics and not cfg.randomize_torque
+    only_pushes.close()
+    with pytest.raises(ValueError, match="unknown randomisation part"):
+        make_eval_env(small_lib, env_config, randomize=True, without=("friction",))
+
+
 def test_public_clock_library_and_reward_free_steps(small_lib):
     env = make_env(small_lib, n=2)
     env.reset_to(torch.arange(2), torch.tensor([0, 1]), torch.zeros(2))

@@ -140,7 +140,8 @@ def export_proxy(run: Positional[Path], output: Path = DEFAULT_TEACHER, learner:
 
 def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
                randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
-               output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234) -> int:
+               output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234,
+               without: tuple[Literal["dynamics", "torque", "pushes"], ...] = ()) -> int:
     """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
 
     Args:
@@ -152,15 +153,17 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
         seed: Seed of the randomised worlds (the reported tables use the default; choose snapshots with
             another, so the choice does not pick the luck of the reported worlds).
+        without: Parts of the randomisation left out with it on (dynamics: CoM, masses, friction, gains;
+            torque: the random torque injection; pushes), to see which of them the failures come from.
     """
     from bfm.proxy.policy import ProxyPolicy
 
     return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output,
-                                seed)
+                                seed, without)
 
 
 def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
-                         output: Path | None, seed: int = 1234) -> int:
+                         output: Path | None, seed: int = 1234, without: tuple[str, ...] = ()) -> int:
     """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
     from bfm.evaluation import evaluate, make_eval_env
     from bfm.motion.library import MotionLibrary
@@ -168,11 +171,15 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
     library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
-        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed)
+        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed,
+                            without=without)
         result = evaluate(policy, env, repeats=repeats)
         env.close()
-        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}"))
+        left_out = f" without {', '.join(without)}" if setting == "on" and without else ""
+        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}{left_out}"))
         results[setting] = result.to_dict()
+        if left_out:
+            results[setting]["without"] = list(without)
         groups = _by_category(result)
         if groups:
             print(_category_line(groups))
