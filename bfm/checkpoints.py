@@ -19,21 +19,25 @@ def save_rotating(state: dict, directory: Path, iteration: int, keep: int = 3) -
     return path
 
 
-def keep_best(state: dict, directory: Path, iteration: int, score: int, keep: int = 3) -> Path | None:
-    """Keep ``state`` among the ``keep`` best-scoring checkpoints in DIRECTORY (``it<iteration>_score<score>.pt``);
-    a newer checkpoint replaces the oldest of the lowest score when it scores at least that. Returns the
-    written path, or None when the checkpoint did not qualify."""
+def _score_text(score: float) -> str:
+    return f"{round(score):02d}" if abs(score - round(score)) < 1e-9 else f"{score:05.2f}"
+
+
+def keep_best(state: dict, directory: Path, iteration: int, score: float, keep: int = 3) -> Path | None:
+    """Keep ``state`` among the ``keep`` best-scoring checkpoints in DIRECTORY (``it<iteration>_score<score>.pt``,
+    e.g. ``score10`` or ``score08.75``); a newer checkpoint replaces the oldest of the lowest score when it
+    scores at least that. Returns the written path, or None when the checkpoint did not qualify."""
     directory.mkdir(parents=True, exist_ok=True)
     kept = []
     for path in directory.glob("it*_score*.pt"):
         it, sc = path.stem.removeprefix("it").split("_score")
-        kept.append((int(sc), int(it), path))
+        kept.append((float(sc), int(it), path))
     kept.sort()
     if len(kept) >= keep and score < kept[0][0]:
         return None
     for _, _, old in kept[:max(0, len(kept) - keep + 1)]:  # the lowest (oldest first on ties) make way
         old.unlink()
-    path = directory / f"it{iteration:06d}_score{score:02d}.pt"
+    path = directory / f"it{iteration:06d}_score{_score_text(score)}.pt"
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)

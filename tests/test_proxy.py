@@ -106,6 +106,31 @@ def test_mining_raises_failed_and_lowers_tracked_weights(tiny_lib):
     assert miner.history[-1]["failed"] == ["walk"]
 
 
+def test_with_several_worlds_per_clip_mining_moves_weights_by_the_tracked_share(tiny_lib):
+    """eval_repeats > 1: a clip tracked in 3 of 4 worlds moves by up^0.25 x down^0.75 and does not count as
+    failed; one tracked in 1 of 4 does; the success rate is the mean share."""
+    lib = MotionLibrary(tiny_lib.clips)
+    miner = HardNegativeMiner(MiningConfig(up=2.0, down=0.5, eval_repeats=4), lib)
+    miner.update(_result(lib.names, [0.25, 0.75]), iteration=1)
+    assert torch.allclose(lib.weights, torch.tensor([2.0 ** 0.75 * 0.5 ** 0.25, 2.0 ** 0.25 * 0.5 ** 0.75]))
+    assert miner.history[-1]["failed"] == ["walk"] and miner.history[-1]["success_rate"] == pytest.approx(0.5)
+    assert miner.consecutive_failures.tolist() == [1, 0]
+    with pytest.raises(ValueError, match="at least 1"):
+        MiningConfig(eval_repeats=0)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        lib.update_weights(torch.tensor([1.5, 0.0]))
+
+
+def test_the_mining_evaluation_runs_eval_repeats_worlds_per_clip(tiny_lib, tmp_path):
+    config = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, eval_repeats=3))
+    trainer = ProxyTrainer(config, tmp_path, library=tiny_lib)
+    assert trainer.eval_env.num_envs == 3 * tiny_lib.num_clips
+    trainer.train(2, progress=False)  # one mining evaluation, at iteration 2
+    (row,) = [json.loads(line) for line in (tmp_path / "mining.jsonl").read_text().splitlines()]
+    shares = [c["success"] for c in row["eval"]["clips"]]
+    assert all(round(3 * s) == pytest.approx(3 * s) for s in shares)  # shares of three worlds
+
+
 def test_persistent_failures_are_filtered_and_reported_on_a_plateau(tiny_lib):
     lib = MotionLibrary(tiny_lib.clips)
     miner = HardNegativeMiner(MiningConfig(plateau_patience=2, filter_after_failures=3, filter_min_success=0.5,
@@ -438,6 +463,11 @@ def test_keep_best_holds_the_highest_scores_and_prefers_the_newer_on_ties(tmp_pa
         keep_best({"iteration": iteration}, roomy, iteration, score, keep=4)
     assert sorted(p.name for p in roomy.glob("*.pt")) == ["it000050_score09.pt", "it000100_score08.pt",
                                                           "it000150_score05.pt"]
+    shares = tmp_path / "shares"  # scores from several worlds per clip: mean clips tracked, ordered as numbers
+    for iteration, score in ((50, 8.75), (100, 10), (150, 9.5)):
+        keep_best({"iteration": iteration}, shares, iteration, score, keep=2)
+    assert sorted(p.name for p in shares.glob("*.pt")) == ["it000100_score10.pt", "it000150_score09.50.pt"]
+    assert keep_best({"iteration": 200}, shares, 200, 9.25, keep=2) is None
 
 
 def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_path):

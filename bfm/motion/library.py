@@ -167,9 +167,14 @@ class MotionLibrary:
     # --- hard-negative mining ---------------------------------------------------------------------
     def update_weights(self, failed: torch.Tensor, up: float = 2.0, down: float = 0.5,
                        floor: float = 0.05, ceiling: float = 50.0) -> None:
-        """Multiply a failed clip's weight by ``up`` and a tracked one's by ``down`` (paper III.C)."""
-        failed = failed.to(self.device, torch.bool)
-        factor = torch.where(failed, torch.full_like(self.weights, up), torch.full_like(self.weights, down))
+        """Multiply a failed clip's weight by ``up`` and a tracked one's by ``down`` (paper III.C).
+
+        ``failed`` is a bool per clip, or the share of its evaluated worlds that failed: the factor is then
+        up^share x down^(1 - share), the same product as judging each world on its own."""
+        share = failed.to(self.device, torch.float32)
+        if ((share < 0) | (share > 1)).any():
+            raise ValueError("failed shares must lie in [0, 1]")
+        factor = torch.pow(up, share) * torch.pow(down, 1.0 - share)
         self.weights = (self.weights * factor).clamp(floor, ceiling)
 
     def set_enabled(self, enabled: torch.Tensor) -> None:

@@ -66,6 +66,13 @@ class MiningConfig:
     min_weight: float = 0.1
     max_weight: float = 20.0
     max_eval_seconds: float = 30.0  # long clips are judged on their first part
+    # Randomised worlds per clip in each evaluation. With one, a clip's verdict is one draw of pushes and
+    # dynamics: checkpoints kept for scoring 10 of 13 acceptance clips tracked 7.2-8.25 on 52 worlds
+    # (session 10). With more, a clip's weight moves by its success share s (x up^(1-s) down^s), it counts
+    # as failed when s < 0.5, and checkpoints are kept by the mean acceptance clips tracked. Cost, 14
+    # training clips with the 30 s cap beside two training runs: 9.9 s for 1, 13.3 s for 2, 17.3 s for 4
+    # worlds per clip (measured), against ~180 s of training between evaluations.
+    eval_repeats: int = 1
     plateau_patience: int = 5  # evaluations without a better success rate before filtering
     plateau_tolerance: float = 0.01
     # Consecutive failed evaluations that mark a clip implausible: 20 x 50 iterations. With 5 the main run
@@ -87,6 +94,10 @@ class MiningConfig:
     # of this one; still evaluated, recorded in filtered_clips.json with iteration -1. A new run from a
     # policy file otherwise re-admits every clip.
     carried_filters: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if self.eval_repeats < 1:
+            raise ValueError(f"mining.eval_repeats must be at least 1, got {self.eval_repeats}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -63,13 +63,16 @@ class HardNegativeMiner:
     def update(self, result: EvalResult, iteration: int) -> list[FilteredClip]:
         """Apply one evaluation: reweight clips; filter persistent failures on a plateau. Returns new filters."""
         by_name = {c.clip: c for c in result.clips}
-        failed = torch.tensor([by_name[n].success < 1.0 for n in self.library.names])
+        # The share of a clip's worlds tracked to the end: 0 or 1 with one world per clip (eval_repeats).
+        tracked_share = torch.tensor([by_name[n].success for n in self.library.names], dtype=torch.float32)
+        failed = tracked_share < 0.5
         enabled = self.enabled_clips
         self.consecutive_failures = torch.where(failed, self.consecutive_failures + 1,
                                                 torch.zeros_like(self.consecutive_failures))
         c = self.config
-        self.library.update_weights(failed, up=c.up, down=c.down, floor=c.min_weight, ceiling=c.max_weight)
-        success = float((~failed[enabled]).float().mean()) if enabled.any() else 0.0
+        self.library.update_weights(1.0 - tracked_share, up=c.up, down=c.down, floor=c.min_weight,
+                                    ceiling=c.max_weight)
+        success = float(tracked_share[enabled].mean()) if enabled.any() else 0.0
         if success > self.best_success + c.plateau_tolerance:
             self.best_success, self.evals_since_best = success, 0
         else:

@@ -97,12 +97,13 @@ class ProxyTrainer:
 
     def keep_if_best(self, result) -> Path | None:
         """Keep this iteration's checkpoint under checkpoints/best/ if its mining evaluation tracked as
-        many acceptance clips as the kept ones (``keep_best``)."""
+        many acceptance clips as the kept ones (``keep_best``): the sum over them of the share of their
+        worlds tracked, a whole number with one world per clip."""
         keep = getattr(self.config, "keep_best", 0)  # trainers on other configs (scratch baseline) keep none
         if keep <= 0:
             return None
         accepted = acceptance_clips()
-        score = sum(1 for c in result.clips if c.clip in accepted and c.success >= 1.0)
+        score = sum(c.success for c in result.clips if c.clip in accepted)
         return keep_best(self.checkpoint_state(), self.checkpoint_dir / "best", self.iteration, score, keep)
 
     def load(self, path: str | Path) -> None:
@@ -320,12 +321,14 @@ class ProxyTrainer:
     @property
     def eval_env(self) -> TrackingEnv:
         if self._eval_env is None:
-            self._eval_env = make_eval_env(self.library, self.config.env, randomize=True, seed=self.config.seed + 7)
+            self._eval_env = make_eval_env(self.library, self.config.env, randomize=True,
+                                           repeats=self.config.mining.eval_repeats, seed=self.config.seed + 7)
         return self._eval_env
 
     def mine(self) -> None:
         """Evaluate every training clip and update the sampling weights (and filters)."""
-        result = evaluate(self.policy(), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
+        result = evaluate(self.policy(), self.eval_env, repeats=self.config.mining.eval_repeats,
+                          max_seconds=self.config.mining.max_eval_seconds)
         new = self.miner.update(result, self.iteration)
         self.writer.add_scalar("mining/success_rate", self.miner.history[-1]["success_rate"], self.iteration)
         self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
