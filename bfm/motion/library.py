@@ -170,7 +170,7 @@ class MotionLibrary:
         """Multiply a failed clip's weight by ``up`` and a tracked one's by ``down`` (paper III.C).
 
         ``failed`` is a bool per clip, or the share of its evaluated worlds that failed: the factor is then
-        up^share x down^(1 - share), the same product as judging each world on its own."""
+        up^share x down^(1 - share), the geometric mean of the factors its worlds would give one by one."""
         share = failed.to(self.device, torch.float32)
         if ((share < 0) | (share > 1)).any():
             raise ValueError("failed shares must lie in [0, 1]")
