@@ -35,10 +35,15 @@ def main() -> None:
     state = load_checkpoint(args.checkpoint, (CHECKPOINT_KIND + ".train",), "proxy training")
     config = from_dict(ProxyTrainConfig, state["config"])
     config = dataclasses.replace(config, torch_threads=args.threads, update_threads=args.threads,
-                                 mining=dataclasses.replace(config.mining, interval=25))
+                                 # the probe trains the chosen clips, so the run's carried filters do not apply
+                                 mining=dataclasses.replace(config.mining, interval=25, carried_filters=()))
     paths = [p for p in split_paths(config.split) if any(k in p.name for k in args.clips)]
     if not paths:
         raise SystemExit(f"no {config.split} clip matches {args.clips}")
+    # mirrors of clips outside the subset stay out with their originals
+    names = {p.stem for p in paths}
+    mirrors = config.mirror_clips if config.mirror_clips == ("all",) else tuple(c for c in config.mirror_clips if c in names)
+    config = dataclasses.replace(config, mirror_clips=mirrors)
     trainer = ProxyTrainer(config, args.out_dir, library=MotionLibrary.from_files(paths))
     trainer.restore_learner(state)
     print(f"probe from {args.checkpoint} (iteration {state['iteration']}) on {trainer.library.names}", flush=True)
