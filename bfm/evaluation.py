@@ -123,7 +123,11 @@ def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: fl
     durations = lib.duration[clip_ids]
     if max_seconds is not None:
         durations = durations.clamp(max=max_seconds)
-    horizon = int(torch.ceil(durations.max() / env.dt).item())
+    # Control steps to each clip's end, counted rather than read off the float32 clock: 344 steps of 0.02 s
+    # sum to 6.879994 s, short of a 6.88 s clip, and the loop ended there, so the longest clip of a set
+    # could never count as tracked (seen on a two-clip probe).
+    needed = torch.ceil((durations - 1e-6) / env.dt).clamp_min(1)
+    horizon = int(needed.max().item())
     for _ in range(horizon):
         targets = policy(env)
         result = env.step_targets(targets, auto_reset=False)
@@ -131,15 +135,13 @@ def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: fl
             on_step(env, result)
         acc.add(frame_errors(result.robot, result.ref), alive)
         steps += alive.float()
-        reached_end = env.times >= durations - 1e-6
+        reached_end = steps >= needed
         failed = result.terminated if failure is None else failure(result) | result.unstable
         success |= alive & reached_end & ~failed
         alive &= ~failed & ~reached_end
         if not alive.any():
             break
     means = acc.means()
-    # the step at which a clip counts as reached its end (the reached_end test above)
-    needed = torch.ceil((durations - 1e-6) / env.dt).clamp_min(1)
     tracked = (steps / needed).clamp(max=1.0)
     clips = []
     for c, name in enumerate(lib.names):

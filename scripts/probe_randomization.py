@@ -60,7 +60,8 @@ class FailureRecorder:
                 height_ratio=float(robot.root_pos[i, 2] / ref.root_pos[i, 2]),
                 root_offset=float((robot.root_pos[i, :2] - ref.root_pos[i, :2]).norm()), pose_distance=float(pose),
             ))
-        self.finished |= result.terminated | (env.times >= durations - 1e-6)
+        needed = torch.ceil((durations - 1e-6) / env.dt)  # steps to the end, as evaluate counts them
+        self.finished |= result.terminated | (env.episode_steps >= needed)
 
 
 def print_failures(name: str, rows: list[dict]) -> None:

@@ -160,6 +160,17 @@ def test_a_failing_clip_that_follows_more_of_itself_each_time_is_not_filtered(ti
         assert [f.clip for f in miner.filtered] == filtered, (margin, rising)
 
 
+def test_the_longest_clip_of_a_set_can_count_as_tracked(tiny_lib):
+    """150 control steps of 0.02 s add up to 2.9999979 s on the float32 clock, short of the 3 s clip that
+    sets the horizon; with nothing terminating (no distance limit), every clip must still reach its end."""
+    assert tiny_lib.duration.max() == pytest.approx(3.0)
+    env = make_eval_env(tiny_lib, TINY.env, randomize=False, success_distance=float("inf"))
+    result = evaluate(lambda e: e.action_to_target(torch.zeros(e.num_envs, 23)), env)
+    env.close()
+    assert [c.success for c in result.clips] == [1.0, 1.0]
+    assert [c.steps for c in result.clips] == [150, 100]
+
+
 def test_evaluation_reports_every_clip(tiny_lib):
     env = make_eval_env(tiny_lib, TINY.env, randomize=False)
     result = evaluate(lambda e: e.action_to_target(torch.zeros(e.num_envs, 23)), env, max_seconds=0.4)
