@@ -227,6 +227,26 @@ def test_resumed_mining_with_new_bounds_clamps_weights_and_keeps_filtered_clips_
     stricter.load_state_dict(state)
     assert stricter.filtered == [] and stricter_lib.weights.tolist() == [10.0, 1.0, 10.0]
     assert bool(stricter.enabled_clips.all())
+    # the re-admitted clip's failure streak starts afresh (it failed while filtered too); the others' carry on
+    assert stricter.consecutive_failures.tolist() == [3, 0, 0]
+
+
+def test_a_clip_no_longer_carried_comes_back_with_a_fresh_failure_streak(tiny_lib):
+    """Un-carrying a filter on resume re-admits the clip; the failures it ran up while filtered (it is still
+    evaluated) must not filter it again at the next plateau check."""
+    lib = MotionLibrary(tiny_lib.clips)
+    config = MiningConfig(carried_filters=("stand",), plateau_patience=1, filter_after_failures=3,
+                          filter_min_success=0.0, max_filter_fraction=1.0, filter_progress_margin=None)
+    miner = HardNegativeMiner(config, lib)
+    for it in range(5):
+        miner.update(_result(lib.names, [1.0, 0.0]), iteration=it)
+    assert miner.consecutive_failures.tolist() == [0, 5]
+    readmitted_lib = MotionLibrary(tiny_lib.clips)
+    readmitted = HardNegativeMiner(dataclasses.replace(config, carried_filters=()), readmitted_lib)
+    readmitted.load_state_dict(miner.state_dict())
+    assert readmitted.filtered == [] and readmitted.consecutive_failures.tolist() == [0, 0]
+    assert readmitted.update(_result(lib.names, [1.0, 0.0]), iteration=5) == []
+    assert readmitted_lib.weights[readmitted_lib.clip_index("stand")] > 0
 
 
 def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(tiny_lib, tmp_path):

@@ -138,4 +138,11 @@ class HardNegativeMiner:
                          if f["consecutive_failures"] >= self.config.filter_after_failures
                          or f["clip"] in self.config.carried_filters]
         self._carry_filters()
+        # A clip this schedule re-admits (no longer carried, or filtered on fewer failures than it asks)
+        # starts its failure streak afresh: it kept failing while filtered, since filtered clips are still
+        # evaluated, and the old streak would filter it again at the first evaluation (seen at 20700).
+        still_filtered = {f.clip for f in self.filtered}
+        for entry in state["filtered"]:
+            if entry["clip"] not in still_filtered:
+                self.consecutive_failures[self.library.clip_index(entry["clip"])] = 0
         self.library.set_enabled(self.enabled_clips)
