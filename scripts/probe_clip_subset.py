@@ -42,7 +42,8 @@ def main() -> None:
         raise SystemExit(f"no {config.split} clip matches {args.clips}")
     # mirrors of clips outside the subset stay out with their originals
     names = {p.stem for p in paths}
-    mirrors = config.mirror_clips if config.mirror_clips == ("all",) else tuple(c for c in config.mirror_clips if c in names)
+    mirrors = (config.mirror_clips if config.mirror_clips == ("all",)
+               else tuple(c for c in config.mirror_clips if c in names))
     config = dataclasses.replace(config, mirror_clips=mirrors)
     trainer = ProxyTrainer(config, args.out_dir, library=MotionLibrary.from_files(paths))
     trainer.restore_learner(state)
