@@ -80,6 +80,13 @@ def fallen(result) -> torch.Tensor:
 RANDOMIZATION_PARTS = ("dynamics", "torque", "pushes")
 
 
+def steps_to_end(durations: torch.Tensor, dt: float) -> torch.Tensor:
+    """Control steps from t=0 to each clip's end (at least one). Counted, not read off the float32 clock:
+    344 steps of 0.02 s sum to 6.879994 s, short of a 6.88 s clip, so the longest clip of a set could never
+    count as tracked (seen on a two-clip probe)."""
+    return torch.ceil((durations - 1e-6) / dt).clamp_min(1)
+
+
 def make_eval_env(library: MotionLibrary, env_config: EnvConfig, randomize: bool, repeats: int = 1,
                   seed: int = 1234, success_distance: float = SUCCESS_DISTANCE,
                   without: tuple[str, ...] = ()) -> TrackingEnv:
@@ -123,10 +130,7 @@ def evaluate(policy: Policy, env: TrackingEnv, repeats: int = 1, max_seconds: fl
     durations = lib.duration[clip_ids]
     if max_seconds is not None:
         durations = durations.clamp(max=max_seconds)
-    # Control steps to each clip's end, counted rather than read off the float32 clock: 344 steps of 0.02 s
-    # sum to 6.879994 s, short of a 6.88 s clip, and the loop ended there, so the longest clip of a set
-    # could never count as tracked (seen on a two-clip probe).
-    needed = torch.ceil((durations - 1e-6) / env.dt).clamp_min(1)
+    needed = steps_to_end(durations, env.dt)
     horizon = int(needed.max().item())
     for _ in range(horizon):
         targets = policy(env)

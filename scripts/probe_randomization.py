@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from bfm.evaluation import evaluate, make_eval_env
+from bfm.evaluation import evaluate, make_eval_env, steps_to_end
 from bfm.motion.library import MotionLibrary, split_paths
 from bfm.proxy.policy import ProxyPolicy
 from bfm.sim.randomization import RandomizationConfig
@@ -60,8 +60,7 @@ class FailureRecorder:
                 height_ratio=float(robot.root_pos[i, 2] / ref.root_pos[i, 2]),
                 root_offset=float((robot.root_pos[i, :2] - ref.root_pos[i, :2]).norm()), pose_distance=float(pose),
             ))
-        needed = torch.ceil((durations - 1e-6) / env.dt)  # steps to the end, as evaluate counts them
-        self.finished |= result.terminated | (env.episode_steps >= needed)
+        self.finished |= result.terminated | (env.episode_steps >= steps_to_end(durations, env.dt))
 
 
 def print_failures(name: str, rows: list[dict]) -> None:
