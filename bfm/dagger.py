@@ -66,7 +66,7 @@ class DAggerConfig:
     # path (and the teacher) tracked at 113 mm (measured at 3.3 M steps); a larger late lambda_KL pushes
     # the encoder's residual towards zero so the prior carries the behaviour.
     kl_weight_final: float | None = None
-    kl_ramp: tuple[int, int] = (0, 0)
+    kl_ramp: tuple[int, int] = (0, 0)  # (start, end) iterations of the ramp; (0, 0): no ramp
     # Share of worlds that act as the deployed BFM does (decoder on the prior's mean) while collecting; the
     # rest act on z ~ q as MaskedMimic does. With posterior-only rollouts the prior path is never on-policy:
     # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
@@ -101,8 +101,8 @@ class BFMTrainConfig:
     masks: MaskCurriculumConfig = MaskCurriculumConfig()
     mining: MiningConfig = MiningConfig()
     split: str = "train"
-    max_iterations: int = 100_000
-    save_interval: int = 25
+    max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
+    save_interval: int = 25  # iterations between checkpoints
     torch_threads: int = 1
     update_threads: int = 2
     seed: int = 0

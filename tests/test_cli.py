@@ -38,3 +38,25 @@ def test_demo_runs_as_a_process(assets):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "world-steps" in out.stdout
+
+
+def test_no_two_options_share_one_description():
+    """tyro reads a field's description from the comment above it; a field without one used to take the
+    block above its neighbour (``--config.max-iterations`` showed the mirror-clips text)."""
+    import warnings
+
+    import tyro
+
+    for group, commands in _registry().items():
+        for fn in ([commands] if callable(commands) else commands.values()):
+            seen = {}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # get_parser: still the way to the actions
+                parser = tyro.extras.get_parser(fn)
+            for action in parser._actions:
+                text = (action.help or "").split("(default")[0].strip()
+                if len(text) < 40 or not action.option_strings:
+                    continue
+                option = action.option_strings[0]
+                assert text not in seen, f"{fn.__name__}: {option} repeats the description of {seen[text]}"
+                seen[text] = option

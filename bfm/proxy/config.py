@@ -31,10 +31,10 @@ class PPOConfig:
     # 0.5 x action_scale 0.25 = 0.125 rad of exploration on top of the reference; 1.0 shook the robot so
     # hard that episodes stayed at ~0.5 s for the first 0.5M steps (measured).
     init_noise_std: float = 0.5
-    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
-    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
-    activation: str = "elu"
-    obs_normalization: bool = True
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)  # MLP widths, as rsl-rl's humanoid tasks
+    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)  # MLP widths of the value network
+    activation: str = "elu"  # hidden-layer activation, by its rsl-rl name
+    obs_normalization: bool = True  # running mean / std normalisation of the actor's and critic's inputs
     # bf16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``). On this machine's AMX/AVX512-bf16
     # CPU a minibatch of the 1104-dim actor + critic takes 23 ms instead of 65-75 ms (measured); the update
     # was 60% of an iteration. "auto" turns it on only where oneDNN reports bf16 support.
@@ -111,8 +111,8 @@ class ProxyTrainConfig:
     # left, a clockwise arc -> anticlockwise); the iteration-8950 policy tracked 0.29 of the mirrored train
     # clips against 0.64 of the originals (DR off), so it has not learnt the symmetry by itself.
     mirror_clips: tuple[str, ...] = ()
-    max_iterations: int = 100_000
-    save_interval: int = 25
+    max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
+    save_interval: int = 25  # iterations between checkpoints (latest.pt and a numbered model_*.pt)
     # Checkpoints kept under checkpoints/best/ by how many acceptance clips (locomotion + turning of
     # motions/splits.json) the mining evaluation tracked to their end; 0: none. The rotating checkpoints keep
     # only the last three, and the score moves by several clips between neighbouring evaluations (one

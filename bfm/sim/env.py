@@ -40,13 +40,13 @@ class EnvConfig:
     # This is the final tolerance; the termination curriculum starts looser and tightens towards it.
     termination_distance: float = 0.3
     termination_curriculum: TerminationCurriculumConfig = TerminationCurriculumConfig()
-    max_episode_s: float = 20.0
+    max_episode_s: float = 20.0  # episode time limit (s): a timeout, not a termination
     # Joint targets = anchor + action_scale * action. "reference" anchors at the reference's next joint
     # positions (the policy learns a correction; far cheaper to learn on a CPU budget), "default" at the
     # standing pose. Either way the simulator receives absolute target joint positions, as in the paper.
     action_anchor: Literal["reference", "default"] = "reference"
-    action_scale: float = 0.25
-    action_clip: float = 10.0
+    action_scale: float = 0.25  # rad of joint target per unit of action
+    action_clip: float = 10.0  # actions are clamped to +-this before scaling
     history_length: int = 25  # steps of real proprioception (paper IV.B)
     rsi_end_margin_s: float = 0.5  # RSI never starts this close to a clip's end
     nthread: int | None = None
@@ -55,7 +55,7 @@ class EnvConfig:
     # of 4.4-6.0 ms at N=256 (measured); the first step of a process compiles (~45 s, then cached on
     # disk), so it is for training runs and off by default (tests, the studio, short evaluations).
     compile_tensor_ops: bool = False
-    seed: int = 0
+    seed: int = 0  # seeds the randomisation and the clip and start time each reset draws
 
 
 @dataclasses.dataclass
