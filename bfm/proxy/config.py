@@ -31,7 +31,7 @@ class PPOConfig:
     # 0.5 x action_scale 0.25 = 0.125 rad of exploration on top of the reference; 1.0 shook the robot so
     # hard that episodes stayed at ~0.5 s for the first 0.5M steps (measured).
     init_noise_std: float = 0.5
-    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)  # MLP widths, as rsl-rl's humanoid tasks
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)  # MLP widths of the policy network
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)  # MLP widths of the value network
     activation: str = "elu"  # hidden-layer activation, by its rsl-rl name
     obs_normalization: bool = True  # running mean / std normalisation of the actor's and critic's inputs
