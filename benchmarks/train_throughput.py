@@ -5,10 +5,11 @@ physics (the rollout call), observations, rewards and resets (the rest of the en
 inference and the network update; then the bare simulator (env steps with zero actions) and raw
 mujoco.rollout over the same states, for the same N.
 
-    python benchmarks/train_throughput.py [--num-envs 256] [--iterations 5] [--precision off on]
+    python benchmarks/train_throughput.py [--num-envs 256 1024] [--iterations 5] [--precision off on]
 
 With two precisions (fp32 "off", bf16 autocast "on") it trains both in the same run and prints the
-speed-up of the bf16 update beside the fp32 one.
+speed-up of the bf16 update beside the fp32 one; with several world counts, each one's training
+throughput beside the first's (a larger N amortises the per-step tensor work over more worlds).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ class Timers:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[256],
+                        help="world counts to measure, in this order (each with every precision)")
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--precision", nargs="+", default=["off", "on"], choices=["off", "on", "auto"],
                         help="PPO update precision(s) to measure, in this order")
@@ -58,15 +60,24 @@ def main() -> None:
         print("this CPU reports no bf16 support: measuring fp32 only")
         args.precision = ["off"]
     fps = {}
-    for precision in args.precision:
-        fps[precision] = measure(args, precision)
-    if "off" in fps and "on" in fps:
-        print(f"\nbf16 update vs fp32: training throughput x{fps['on'] / fps['off']:.2f} "
-              f"({fps['on']:.0f} vs {fps['off']:.0f} env steps/s)")
+    for num_envs in args.num_envs:
+        for precision in args.precision:
+            fps[num_envs, precision] = measure(num_envs, args.iterations, precision)
+    for num_envs in args.num_envs:
+        if (num_envs, "off") in fps and (num_envs, "on") in fps:
+            on, off = fps[num_envs, "on"], fps[num_envs, "off"]
+            print(f"\nN={num_envs}: bf16 update vs fp32: training throughput x{on / off:.2f} "
+                  f"({on:.0f} vs {off:.0f} env steps/s)")
+    first = args.num_envs[0]
+    for num_envs in args.num_envs[1:]:
+        for precision in args.precision:
+            a, b = fps[num_envs, precision], fps[first, precision]
+            print(f"\nupdate precision {precision}: N={num_envs} vs N={first}: training throughput "
+                  f"x{a / b:.2f} ({a:.0f} vs {b:.0f} env steps/s)")
 
 
-def measure(args, precision: str) -> float:
-    base = ProxyTrainConfig(env=EnvConfig(num_envs=args.num_envs))
+def measure(num_envs: int, iterations: int, precision: str) -> float:
+    base = ProxyTrainConfig(env=EnvConfig(num_envs=num_envs))
     config = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, mixed_precision=precision))
     timers = Timers()
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,16 +91,16 @@ def measure(args, precision: str) -> float:
         timers.wrap(trainer.alg, "update", "network update")
         timers.wrap(trainer.alg, "compute_returns", "returns (GAE)")
         start = time.perf_counter()
-        trainer.train(args.iterations, progress=False)
+        trainer.train(iterations, progress=False)
         total = time.perf_counter() - start
         measured = dict(timers.totals)  # before the env-only runs below add to the counters
-        samples = args.iterations * config.env.num_envs * config.ppo.num_steps_per_env
+        samples = iterations * config.env.num_envs * config.ppo.num_steps_per_env
         env = trainer.env
         recorder = sim_throughput.RecordingBackend(env)
         env.backend.step = recorder
         sim_fps = sim_throughput.env_steps(env, 50)
         raw_fps = sim_throughput.raw_rollout(env, recorder.records)
-    print(f"\n== update precision {precision}: N={config.env.num_envs}, {args.iterations} PPO iterations "
+    print(f"\n== update precision {precision}: N={config.env.num_envs}, {iterations} PPO iterations "
           f"of {config.ppo.num_steps_per_env} steps")
     print(f"PPO training: {samples / total:8.0f} env steps/s")
     print(f"env alone:    {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
