@@ -6,13 +6,21 @@ import pytest
 from bfm.cli import _registry, main
 
 
-def test_every_subcommand_has_help(capsys):
+def _commands():
+    """(argv prefix, function) of every command: single commands and those of each group."""
     for group, commands in _registry().items():
-        for args in ([[group]] if callable(commands) else [[group, name] for name in commands]):
-            with pytest.raises(SystemExit) as exc:
-                main([*args, "--help"])
-            assert exc.value.code == 0
-            assert "usage" in capsys.readouterr().out.lower()
+        if callable(commands):
+            yield [group], commands
+        else:
+            yield from (([group, name], fn) for name, fn in commands.items())
+
+
+def test_every_subcommand_has_help(capsys):
+    for args, _ in _commands():
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--help"])
+        assert exc.value.code == 0
+        assert "usage" in capsys.readouterr().out.lower()
 
 
 def test_top_level_help_lists_commands(capsys):
@@ -47,16 +55,15 @@ def test_no_two_options_share_one_description():
 
     import tyro
 
-    for group, commands in _registry().items():
-        for fn in ([commands] if callable(commands) else commands.values()):
-            seen = {}
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DeprecationWarning)  # get_parser: still the way to the actions
-                parser = tyro.extras.get_parser(fn)
-            for action in parser._actions:
-                text = (action.help or "").split("(default")[0].strip()
-                if len(text) < 40 or not action.option_strings:
-                    continue
-                option = action.option_strings[0]
-                assert text not in seen, f"{fn.__name__}: {option} repeats the description of {seen[text]}"
-                seen[text] = option
+    for _, fn in _commands():
+        seen = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # get_parser: still the way to the actions
+            parser = tyro.extras.get_parser(fn)
+        for action in parser._actions:
+            text = (action.help or "").split("(default")[0].strip()
+            if len(text) < 40 or not action.option_strings:
+                continue
+            option = action.option_strings[0]
+            assert text not in seen, f"{fn.__name__}: {option} repeats the description of {seen[text]}"
+            seen[text] = option
