@@ -246,7 +246,8 @@ def test_a_clip_no_longer_carried_comes_back_with_a_fresh_failure_streak(tiny_li
     readmitted.load_state_dict(miner.state_dict())
     assert readmitted.filtered == [] and readmitted.consecutive_failures.tolist() == [0, 0]
     assert readmitted.update(_result(lib.names, [1.0, 0.0]), iteration=5) == []
-    assert readmitted_lib.weights[readmitted_lib.clip_index("stand")] > 0
+    # back at the top weight (it was failing), not at the floor its disabled weight of zero clamps to
+    assert readmitted_lib.weights[readmitted_lib.clip_index("stand")] == config.max_weight
 
 
 def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(tiny_lib, tmp_path):
