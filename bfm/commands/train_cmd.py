@@ -64,8 +64,8 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
             filtering) from this command line instead of the checkpoint; current weights are clamped to the
-            new bounds, and clips filtered on fewer consecutive failures than a new filter-after-failures
-            come back into the training set.
+            new bounds, and clips filtered on fewer consecutive failures than a new filter-after-failures (or
+            no longer carried) come back into the training set, at the top weight.
         resume_reward: With --resume, take the reward (weights and kernel widths, ``--config.env.reward.*``)
             from this command line instead of the checkpoint; the critic adapts to the new returns.
         take: With --resume or --init-from, further config fields or sections, as dotted paths (e.g.
