@@ -141,9 +141,8 @@ class HardNegativeMiner:
         # A clip this schedule re-admits (no longer carried, or filtered on fewer failures than it asks)
         # starts its failure streak afresh: it kept failing while filtered, since filtered clips are still
         # evaluated, and the old streak would filter it again at the first evaluation (seen at 20700).
-        # It also comes back at the top weight: it was failing when filtered, which is where the up-factor
-        # had taken it, and its stored weight is the zero of a disabled clip (clamped to the floor, each jog
-        # re-admitted in session 13 would have drawn 2% of the resets, against 16% at the top weight).
+        # It comes back at the top weight, where failing had put it: its stored weight is a disabled clip's
+        # zero, and the floor that clamps to gave each jog re-admitted in session 13 2% of the resets.
         still_filtered = {f.clip for f in self.filtered}
         for entry in state["filtered"]:
             if entry["clip"] not in still_filtered:
