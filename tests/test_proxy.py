@@ -513,3 +513,27 @@ def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_
     again = ProxyTrainer(TINY, tmp_path / "other", library=tiny_lib)
     again.load(first)  # a kept checkpoint is a full training checkpoint
     assert again.iteration == 2
+
+
+def test_eval_proxy_cli_writes_reproducible_tables_on_one_torch_thread(tmp_path):
+    from bfm.commands.train_cmd import eval_proxy
+
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    synthetic_clip("walk", seconds=1.0).save(clips / "walk.npz")
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
+    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    threads = torch.get_num_threads()
+    try:
+        for name in ("a", "b"):
+            assert eval_proxy(path, randomize="on", repeats=2, seed=5, motion_dir=clips,
+                              output=tmp_path / f"{name}.json") == 0
+        # Evaluation batches are tiny: a second torch thread only fights the physics pool for the cores.
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    first = json.loads((tmp_path / "a.json").read_text())
+    assert first == json.loads((tmp_path / "b.json").read_text())  # the seed fixes the randomised worlds
+    assert [c["clip"] for c in first["on"]["clips"]] == ["walk"]
+    with pytest.raises(FileNotFoundError):
+        eval_proxy(tmp_path / "missing.pt", motion_dir=clips)

@@ -165,9 +165,15 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
 def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
                          output: Path | None, seed: int = 1234, without: tuple[str, ...] = ()) -> int:
     """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
+    import torch
+
     from bfm.evaluation import evaluate, make_eval_env
     from bfm.motion.library import MotionLibrary
 
+    # The batch is one world per clip and repeat, so the matmuls are tiny and the physics pool owns the
+    # cores; a second torch thread only spins against it (a 4-repeat train eval beside training: 157 s
+    # with torch's default 2 threads, 31 s with 1; alone 26 s and 23 s).
+    torch.set_num_threads(1)
     library = MotionLibrary.from_split(split, motion_dir)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
