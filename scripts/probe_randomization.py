@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
+    torch.set_num_threads(1)  # one world per clip and repeat: tiny matmuls, and the physics pool owns the cores
 
     policy = ProxyPolicy.load(args.checkpoint)
     paths = [p for p in split_paths("train", args.motion_dir) if not args.clips or any(k in p.name for k in args.clips)]
