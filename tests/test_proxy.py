@@ -537,3 +537,49 @@ def test_eval_proxy_cli_writes_reproducible_tables_on_one_torch_thread(tmp_path)
     assert [c["clip"] for c in first["on"]["clips"]] == ["walk"]
     with pytest.raises(FileNotFoundError):
         eval_proxy(tmp_path / "missing.pt", motion_dir=clips)
+
+
+def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_its_files(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "score_snapshots", Path(__file__).resolve().parents[1] / "scripts" / "score_snapshots.py")
+    scorer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scorer)
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    walk = synthetic_clip("walk_forward_loop_002__A022", seconds=1.0)  # an acceptance clip's name
+    walk.save(clips / f"{walk.name}.npz")
+    synthetic_clip("not_in_the_split_file", seconds=1.0).save(clips / "not_in_the_split_file.npz")
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([walk]))
+    trainer.train(1, progress=False)
+    checkpoint = tmp_path / "run" / "checkpoints" / "latest.pt"
+    args = [str(checkpoint), "--motion-dir", str(clips), "--seeds", "3", "5", "--repeats", "2",
+            "--output-dir", str(tmp_path / "scores")]
+    threads = torch.get_num_threads()
+    try:
+        table = scorer.main(args)
+    finally:
+        torch.set_num_threads(threads)
+    row = table["run_latest"]
+    assert list(row["seeds"]) == [3, 5] and list(row["worlds_lost"]) == [walk.name]  # only acceptance clips
+    for seed, value in row["seeds"].items():
+        saved = json.loads((tmp_path / "scores" / f"run_latest_s{seed}.json").read_text())["on"]["clips"]
+        assert value == sum(c["success"] for c in saved if c["clip"] == walk.name)
+    assert row["mean"] == pytest.approx(sum(row["seeds"].values()) / 2)
+    assert "run_latest:" in capsys.readouterr().out
+    # A second scoring reads the files instead of evaluating: an edited file shows through.
+    path = tmp_path / "scores" / "run_latest_s3.json"
+    saved = json.loads(path.read_text())
+    for c in saved["on"]["clips"]:
+        c["success"] = 0.5 if c["clip"] == walk.name else c["success"]
+    path.write_text(json.dumps(saved))
+    assert scorer.main(args)["run_latest"]["seeds"][3] == 0.5
+    with pytest.raises(SystemExit):
+        scorer.main([str(tmp_path / "missing.pt"), "--motion-dir", str(clips)])
+    other = tmp_path / "other"
+    other.mkdir()
+    synthetic_clip("not_in_the_split_file", seconds=1.0).save(other / "x.npz")
+    with pytest.raises(SystemExit, match="acceptance"):
+        scorer.main([str(checkpoint), "--motion-dir", str(other), "--seeds", "3"])
