@@ -9,9 +9,10 @@ of 13, where a clip tracked in 3 of 4 worlds counts 0.75.
     python scripts/score_snapshots.py RUN/checkpoints/best/it023300_score11.25.pt checkpoints/proxy/proxy.pt \\
         --seeds 11 23 37 53 71 --output-dir /tmp/scores
 
-With --output-dir, each evaluation is written as NAME_sSEED.json (the CLI's --output format) and an existing
-file is read instead of evaluated again, so an interrupted scoring resumes. NAME is the checkpoint's file
-stem, prefixed with its run folder's name for a run's checkpoints (``RUN/checkpoints/[best/]FILE.pt``).
+With --output-dir, each evaluation is written as NAME_sSEED.json (the CLI's --output format, without its
+per-category summary), and an existing file is read instead of evaluated again, so an interrupted scoring
+resumes. NAME is the checkpoint's file stem, prefixed with its run folder's name for a run's checkpoints
+(``RUN/checkpoints/[best/]FILE.pt``).
 """
 
 from __future__ import annotations
