@@ -10,9 +10,9 @@ of 13, where a clip tracked in 3 of 4 worlds counts 0.75.
         --seeds 11 23 37 53 71 --output-dir /tmp/scores
 
 With --output-dir, each evaluation is written as NAME_sSEED.json (the CLI's --output format, without its
-per-category summary), and an existing file is read instead of evaluated again, so an interrupted scoring
-resumes. NAME is the checkpoint's file stem, prefixed with its run folder's name for a run's checkpoints
-(``RUN/checkpoints/[best/]FILE.pt``).
+per-category summary, plus the worlds per clip), and an existing file is read instead of evaluated again, so
+an interrupted scoring resumes; a file of another --repeats is refused. NAME is the checkpoint's file stem,
+prefixed with its run folder's name for a run's checkpoints (``RUN/checkpoints/[best/]FILE.pt``).
 """
 
 from __future__ import annotations
@@ -70,15 +70,19 @@ def main(argv: list[str] | None = None) -> dict:
         for seed in args.seeds:
             path = args.output_dir / f"{name}_s{seed}.json" if args.output_dir is not None else None
             if path is not None and path.exists():
-                clips = json.loads(path.read_text())["on"]["clips"]
+                saved = json.loads(path.read_text())
+                if saved.get("repeats", args.repeats) != args.repeats:  # the CLI's files do not record it
+                    raise SystemExit(f"{path} holds {saved['repeats']} worlds per clip, not --repeats {args.repeats}")
+                clips = saved["on"]["clips"]
             else:
-                policy = policy or ProxyPolicy.load(checkpoint)
+                if policy is None:
+                    policy = ProxyPolicy.load(checkpoint)
                 env = make_eval_env(library, policy.config.env, randomize=True, repeats=args.repeats, seed=seed)
-                result = evaluate(policy, env, repeats=args.repeats)
+                on = evaluate(policy, env, repeats=args.repeats).to_dict()
                 env.close()
-                clips = result.to_dict()["clips"]
+                clips = on["clips"]
                 if path is not None:
-                    path.write_text(json.dumps({"on": result.to_dict()}, indent=2))
+                    path.write_text(json.dumps({"on": on, "repeats": args.repeats}, indent=2))
             per_seed[seed] = score(clips, accepted)
             for c in clips:
                 if c["clip"] in accepted:

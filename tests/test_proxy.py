@@ -576,6 +576,8 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
         c["success"] = 0.5 if c["clip"] == walk.name else c["success"]
     path.write_text(json.dumps(saved))
     assert scorer.main(args)["run_latest"]["seeds"][3] == 0.5
+    with pytest.raises(SystemExit, match="worlds per clip"):  # files of another --repeats are not mixed in
+        scorer.main([*args[:-3], "3", "--output-dir", str(tmp_path / "scores")])
     with pytest.raises(SystemExit):
         scorer.main([str(tmp_path / "missing.pt"), "--motion-dir", str(clips)])
     other = tmp_path / "other"
