@@ -238,7 +238,7 @@ def test_randomized_env_runs(small_lib):
 
 
 def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
-    """Training may push more often (a random phase at reset, a shorter interval); evaluation envs
+    """Training may push more often (a random phase at reset, a shorter interval) and harder; evaluation envs
     built from the same config push on Table II's schedule, a full interval after the reset."""
     from bfm.evaluation import make_eval_env
 
@@ -249,7 +249,14 @@ def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
     assert DomainRandomizer(RandomizationConfig(), nominal).first_push_delay(500).min() >= 5.0
     frequent = DomainRandomizer(RandomizationConfig(training_push_interval_s=(1.0, 2.0)), nominal)
     assert frequent.next_push_delay(500).max() <= 2.0
-    training = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(1.0, 2.0))
+    harder = DomainRandomizer(RandomizationConfig(training_push_max_velocity=1.5), nominal, seed=4)
+    speeds = np.linalg.norm(harder.push_velocity(4000), axis=1)
+    assert speeds.max() <= 1.5 and (speeds > 1.0).mean() > 0.25  # uniform speed: a third above Table II's
+    assert np.linalg.norm(DomainRandomizer(RandomizationConfig(), nominal).push_velocity(500), axis=1).max() <= 1.0
+    with pytest.raises(ValueError, match="training_push_max_velocity"):
+        RandomizationConfig(training_push_max_velocity=-0.5)
+    training = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(1.0, 2.0),
+                                   training_push_max_velocity=1.5)
     assert training.for_evaluation() == RandomizationConfig()
     env_config = EnvConfig(num_envs=2, randomization=training)
     evaluation = make_eval_env(small_lib, env_config, randomize=True)

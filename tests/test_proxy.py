@@ -412,13 +412,15 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     saved = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, carried_filters=("idle_turn_270_001__A048",)))
     trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
     path = ProxyPolicy(trainer.policy().actor, saved, trainer.obs_dim).save(tmp_path / "proxy.pt")
-    pushes = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(2.0, 5.0), friction=(0.1, 0.2))
+    pushes = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(2.0, 5.0),
+                                 training_push_max_velocity=1.5, friction=(0.1, 0.2))
     cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022", "idle_turn_270_001__A048")),
                            env=dataclasses.replace(ProxyTrainConfig().env, randomization=pushes))
     assert train_proxy(cli, log_dir=tmp_path / "b", iterations=1, init_from=path, progress=False) == 0
     stored = json.loads((tmp_path / "b" / "config.json").read_text())
     randomization = stored["env"]["randomization"]  # the training-only push knobs from the command line...
     assert randomization["push_phase_at_reset"] and randomization["training_push_interval_s"] == [2.0, 5.0]
+    assert randomization["training_push_max_velocity"] == 1.5
     assert randomization["friction"] == list(saved.env.randomization.friction)  # ...the ranges from the policy
     assert stored["env"]["termination_distance"] == TINY.env.termination_distance
     looser = dataclasses.replace(cli, env=dataclasses.replace(cli.env, termination_distance=0.5))

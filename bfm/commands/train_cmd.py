@@ -40,7 +40,8 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
 
 
 # Settings that change what training sees and that every evaluation strips (RandomizationConfig.for_evaluation).
-TRAINING_ONLY_ENV_FIELDS = ("env.randomization.push_phase_at_reset", "env.randomization.training_push_interval_s")
+TRAINING_ONLY_ENV_FIELDS = ("env.randomization.push_phase_at_reset", "env.randomization.training_push_interval_s",
+                            "env.randomization.training_push_max_velocity")
 
 
 def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),

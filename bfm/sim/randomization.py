@@ -5,11 +5,11 @@ masses U(0.9, 1.1) x default, friction U(0.5, 1.2), P and D gains U(0.9, 1.1) x 
 (random force injection, Campanaro et al.): a joint torque U(-1, 1) x 0.05 x torque limit, resampled each
 control step. Pushes: every U(5, 10) s a world's root gets a random planar velocity change of up to 1 m/s.
 
-Two training-only knobs change how often training sees a push, never the evaluation protocol (see
-``for_evaluation``): ``push_phase_at_reset`` and ``training_push_interval_s``. With reference state
-initialisation, training episodes last ~4.4 s on average (iteration 15778 of the shipped run), shorter
-than the 5-10 s before a world's first push, so most training episodes never met one while every
-12-14 s evaluation clip meets one or two.
+Three training-only knobs change how often and how hard training pushes, never the evaluation protocol
+(see ``for_evaluation``): ``push_phase_at_reset``, ``training_push_interval_s`` and
+``training_push_max_velocity``. With reference state initialisation, training episodes last ~4.4 s on
+average (iteration 15778 of the shipped run), shorter than the 5-10 s before a world's first push, so most
+training episodes never met one while every 12-14 s evaluation clip meets one or two.
 """
 
 from __future__ import annotations
@@ -43,6 +43,14 @@ class RandomizationConfig:
     # Training only: push interval used instead of push_interval_s while training (more pushes per sample);
     # evaluation keeps push_interval_s. None: push_interval_s.
     training_push_interval_s: tuple[float, float] | None = None
+    # Training only: the largest push used instead of push_max_velocity while training, so that Table II's
+    # pushes sit inside what training practised rather than at its edge (the usual margin in sim-to-real
+    # pipelines; evaluation keeps push_max_velocity). None: push_max_velocity.
+    training_push_max_velocity: float | None = None
+
+    def __post_init__(self):
+        if self.training_push_max_velocity is not None and not self.training_push_max_velocity >= 0:
+            raise ValueError(f"training_push_max_velocity must be >= 0 m/s, got {self.training_push_max_velocity}")
 
     @classmethod
     def off(cls) -> "RandomizationConfig":
@@ -50,7 +58,14 @@ class RandomizationConfig:
 
     def for_evaluation(self) -> "RandomizationConfig":
         """The same ranges with the training-only push knobs removed: the protocol evaluations share."""
-        return dataclasses.replace(self, push_phase_at_reset=False, training_push_interval_s=None)
+        return dataclasses.replace(self, push_phase_at_reset=False, training_push_interval_s=None,
+                                   training_push_max_velocity=None)
+
+    @property
+    def effective_push_max_velocity(self) -> float:
+        if self.training_push_max_velocity is None:
+            return self.push_max_velocity
+        return self.training_push_max_velocity
 
 
 @dataclasses.dataclass
@@ -133,11 +148,11 @@ class DomainRandomizer:
         return delay * self.rng.uniform(0.0, 1.0, n) if self.config.push_phase_at_reset else delay
 
     def push_velocity(self, n: int) -> np.ndarray:
-        """Planar velocity changes with norm at most push_max_velocity."""
+        """Planar velocity changes with norm at most the (training) push_max_velocity."""
         angle = self.rng.uniform(0.0, 2 * np.pi, n)
-        speed = self.rng.uniform(0.0, self.config.push_max_velocity, n)
+        speed = self.rng.uniform(0.0, self.config.effective_push_max_velocity, n)
         return np.stack((speed * np.cos(angle), speed * np.sin(angle)), axis=1)
 
     @property
     def pushes_on(self) -> bool:
-        return self.config.enabled and self.config.randomize_pushes and self.config.push_max_velocity > 0
+        return self.config.enabled and self.config.randomize_pushes and self.config.effective_push_max_velocity > 0
