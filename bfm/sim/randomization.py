@@ -50,7 +50,8 @@ class RandomizationConfig:
 
     def __post_init__(self):
         if self.training_push_max_velocity is not None and not self.training_push_max_velocity >= 0:
-            raise ValueError(f"training_push_max_velocity must be >= 0 m/s, got {self.training_push_max_velocity}")
+            raise ValueError(
+                f"training_push_max_velocity must be >= 0 m/s, got {self.training_push_max_velocity}")
 
     @classmethod
     def off(cls) -> "RandomizationConfig":
@@ -61,11 +62,15 @@ class RandomizationConfig:
         return dataclasses.replace(self, push_phase_at_reset=False, training_push_interval_s=None,
                                    training_push_max_velocity=None)
 
+    # What a world is pushed with: the training override where one is set, else Table II's value. Both
+    # knobs resolve here, so a training override of 0 m/s means no pushes rather than falling back.
+    @property
+    def effective_push_interval_s(self) -> tuple[float, float]:
+        return self.push_interval_s if self.training_push_interval_s is None else self.training_push_interval_s
+
     @property
     def effective_push_max_velocity(self) -> float:
-        if self.training_push_max_velocity is None:
-            return self.push_max_velocity
-        return self.training_push_max_velocity
+        return self.push_max_velocity if self.training_push_max_velocity is None else self.training_push_max_velocity
 
 
 @dataclasses.dataclass
@@ -139,8 +144,7 @@ class DomainRandomizer:
         return qfrc
 
     def next_push_delay(self, n: int) -> np.ndarray:
-        interval = self.config.training_push_interval_s or self.config.push_interval_s
-        return self.rng.uniform(*interval, size=n)
+        return self.rng.uniform(*self.config.effective_push_interval_s, size=n)
 
     def first_push_delay(self, n: int) -> np.ndarray:
         """Time from a reset to the episode's first push."""
