@@ -2,7 +2,10 @@
 over many seeds of randomised worlds, side by side: the protocol the shipped snapshots are chosen by.
 
 One seed of four worlds per clip moves by about a clip between neighbouring snapshots, and by more between
-seeds of one snapshot (the proxy card, sessions 13-14), so a choice needs several seeds. Each cell is one
+seeds of one snapshot (the proxy card, sessions 13-14), so a choice needs many seeds: the default is twenty,
+because two sets of ten seeds gave one snapshot means 0.37 apart (session 16). With several checkpoints,
+each one after the first is also compared with the first, seed by seed on the same worlds: the mean
+difference and its standard error. Each cell is one
 ``bfm eval proxy CKPT --split train --randomize on --repeats R --seed S``: the acceptance clips tracked, out
 of 13, where a clip tracked in 3 of 4 worlds counts 0.75.
 
@@ -27,7 +30,7 @@ from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary, acceptance_clips
 from bfm.proxy.policy import ProxyPolicy
 
-DEFAULT_SEEDS = (11, 23, 37, 53, 71, 101, 103, 107, 109, 113)
+DEFAULT_SEEDS = (11, 23, 37, 53, 71, 101, 103, 107, 109, 113, 127, 131, 137, 139, 149, 151, 157, 163, 167, 173)
 
 
 def snapshot_name(checkpoint: Path) -> str:
@@ -39,6 +42,20 @@ def snapshot_name(checkpoint: Path) -> str:
 
 def score(clips: list[dict], accepted: set[str]) -> float:
     return sum(c["success"] for c in clips if c["clip"] in accepted)
+
+
+def paired_difference(scores: dict[int, float], baseline: dict[int, float]) -> tuple[float, float]:
+    """Mean and standard error of scores - baseline over the seeds both were scored on. The worlds of a
+    seed are the same for every checkpoint, so the pairing removes the seed-to-seed spread."""
+    differences = [scores[s] - baseline[s] for s in scores if s in baseline]
+    if not differences:
+        raise ValueError("no seed in common")
+    n = len(differences)
+    mean = sum(differences) / n
+    if n == 1:
+        return mean, float("nan")
+    variance = sum((d - mean) ** 2 for d in differences) / (n - 1)
+    return mean, (variance / n) ** 0.5
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -93,6 +110,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{name}: {mean:.3f} of {len(accepted)} over {len(per_seed)} seeds | {cells}", flush=True)
         worst = {clip: n for clip, n in sorted(lost.items(), key=lambda kv: -kv[1]) if n}
         print(f"  worlds lost of {args.repeats * len(per_seed)} per clip: {worst or 'none'}", flush=True)
+        first = next(iter(table))
+        if name != first:
+            difference, error = paired_difference(per_seed, table[first]["seeds"])
+            table[name]["against_first"] = {"difference": difference, "standard_error": error}
+            print(f"  against {first}, seed by seed: {difference:+.3f} +- {error:.3f}", flush=True)
     return table
 
 

@@ -578,6 +578,17 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
         c["success"] = 0.5 if c["clip"] == walk.name else c["success"]
     path.write_text(json.dumps(saved))
     assert scorer.main(args)["run_latest"]["seeds"][3] == 0.5
+    # A second checkpoint is compared with the first on the same seeds.
+    twin = tmp_path / "twin.pt"
+    twin.write_bytes(checkpoint.read_bytes())
+    both = scorer.main([str(checkpoint), str(twin), *args[1:]])
+    assert both["twin"]["against_first"]["difference"] == pytest.approx(
+        sum(both["twin"]["seeds"][s] - both["run_latest"]["seeds"][s] for s in (3, 5)) / 2)
+    assert "against run_latest, seed by seed" in capsys.readouterr().out
+    assert scorer.paired_difference({1: 11.0, 2: 12.0, 3: 12.5}, {1: 10.5, 2: 11.5, 3: 11.5, 4: 9.0}) == (
+        pytest.approx(2.0 / 3), pytest.approx(1.0 / 6))  # differences 0.5, 0.5, 1.0
+    with pytest.raises(ValueError, match="no seed"):
+        scorer.paired_difference({1: 1.0}, {2: 1.0})
     with pytest.raises(SystemExit, match="worlds per clip"):  # files of another --repeats are not mixed in
         scorer.main([*args[:-3], "3", "--output-dir", str(tmp_path / "scores")])
     with pytest.raises(SystemExit):
