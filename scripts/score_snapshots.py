@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from pathlib import Path
 
 import torch
@@ -50,12 +51,9 @@ def paired_difference(scores: dict[int, float], baseline: dict[int, float]) -> t
     differences = [scores[s] - baseline[s] for s in scores if s in baseline]
     if not differences:
         raise ValueError("no seed in common")
-    n = len(differences)
-    mean = sum(differences) / n
-    if n == 1:
-        return mean, float("nan")
-    variance = sum((d - mean) ** 2 for d in differences) / (n - 1)
-    return mean, (variance / n) ** 0.5
+    if len(differences) == 1:
+        return differences[0], float("nan")
+    return statistics.fmean(differences), statistics.stdev(differences) / len(differences) ** 0.5
 
 
 def main(argv: list[str] | None = None) -> dict:
