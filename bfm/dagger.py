@@ -372,17 +372,26 @@ class DAggerTrainer:
         return self._eval_env
 
     def mine(self) -> None:
-        """Hard-negative mining as for the proxy, on the BFM in motion-tracking mode (a specialist: its mode)."""
+        """Hard-negative mining as for the proxy, on the deployed BFM (prior mean, then decoder) in
+        motion-tracking mode (a specialist: its mode). The encoder's path is evaluated beside it on the same
+        worlds and logged: the gap between the two is what the distillation still has to close."""
         masks = self.config.masks
         mode = masks.mode if masks.strategy == "fixed" else "tracking"
-        result = evaluate(self.policy(mode), self.eval_env, max_seconds=self.config.mining.max_eval_seconds)
+        seconds = self.config.mining.max_eval_seconds
+        result = evaluate(self.policy(mode), self.eval_env, max_seconds=seconds)
+        posterior = evaluate(self.policy(mode).with_latent("posterior"), self.eval_env, max_seconds=seconds)
         self.model.train()
         self.miner.update(result, self.iteration)
-        self.writer.add_scalar("mining/success_rate", self.miner.history[-1]["success_rate"], self.iteration)
+        record = self.miner.history[-1]
+        self.writer.add_scalar("mining/success_rate", record["success_rate"], self.iteration)
+        self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
+        self.writer.add_scalar("mining/posterior_success_rate", posterior.success_rate, self.iteration)
+        self.writer.add_scalar("mining/posterior_mpkpe_mm", posterior.mean("mpkpe"), self.iteration)
         with open(self.log_dir / "mining.jsonl", "a") as f:
-            f.write(json.dumps({**self.miner.history[-1], "eval": result.to_dict()}) + "\n")
-        tqdm.write(f"[mining it {self.iteration}] success {self.miner.history[-1]['success_rate']:.2f}, "
-                   f"MPKPE {result.mean('mpkpe'):.1f} mm")
+            f.write(json.dumps({**record, "eval": result.to_dict(), "eval_posterior": posterior.to_dict()}) + "\n")
+        tqdm.write(f"[mining it {self.iteration}] prior: success {result.success_rate:.2f}, MPKPE "
+                   f"{result.mean('mpkpe'):.1f} mm; posterior: success {posterior.success_rate:.2f}, "
+                   f"MPKPE {posterior.mean('mpkpe'):.1f} mm")
 
     # --- checkpoints ------------------------------------------------------------------------------
     @property

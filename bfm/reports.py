@@ -175,7 +175,11 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
         xs = list(np.interp([m["iteration"] for m in mining], [r["iteration"] for r in rows],
                             [r["env_steps"] for r in rows], left=np.nan, right=np.nan) / 1e6)
         ys = [m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe", float("nan"))) for m in mining]
-        axes[2].plot(xs, ys, "o-", label="eval (all clips, DR on)")
+        axes[2].plot(xs, ys, "o-", label="eval (all clips, DR on)" if not any("eval_posterior" in m for m in mining)
+                     else "eval, deployed prior path (all clips, DR on)")
+        if any("eval_posterior" in m for m in mining):  # DAgger runs: the encoder's path beside the deployed one
+            post = [m.get("eval_posterior", {}).get("mean", {}).get("mpkpe", float("nan")) for m in mining]
+            axes[2].plot(xs, post, "s--", label="eval, encoder (posterior) path")
     axes[2].set_ylabel("mean link distance / MPKPE (mm)")
     axes[2].legend(fontsize=8)
     for ax in axes:

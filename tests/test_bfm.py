@@ -239,3 +239,21 @@ def test_half_precision_policy_file(tiny_lib, proxy_checkpoint, tmp_path):
     assert stored["decoder.0.weight"].dtype == torch.float16 and stored["proprio_norm.mean"].dtype == torch.float32
     assert half.stat().st_size < 0.7 * full.stat().st_size
     torch.testing.assert_close(BFMPolicy.load(half)(trainer.env), BFMPolicy.load(full)(trainer.env), atol=5e-3, rtol=1e-2)
+
+
+def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoint, tmp_path):
+    import json
+
+    from bfm.reports import learning_curve
+
+    cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
+    for p in trainer.model.encoder.parameters():  # an encoder that differs from the prior
+        torch.nn.init.normal_(p, std=0.05)
+    trainer.train(1, progress=False)
+    record = json.loads((tmp_path / "mining.jsonl").read_text().splitlines()[-1])
+    prior, posterior = record["eval"], record["eval_posterior"]
+    assert [c["clip"] for c in prior["clips"]] == [c["clip"] for c in posterior["clips"]] == list(tiny_lib.names)
+    assert np.isfinite(prior["mean"]["mpkpe"]) and np.isfinite(posterior["mean"]["mpkpe"])
+    assert prior["mean"]["mpkpe"] != posterior["mean"]["mpkpe"]
+    assert learning_curve(tmp_path, tmp_path / "curve.png").stat().st_size > 0
