@@ -142,20 +142,88 @@ def archive_run(run: Path, archive: Path, every: int = 10) -> dict:
     return counts
 
 
+CURVE_CSV_COLUMNS = ("iteration", "env_steps", "wall_time_s", "episode_length", "episode_return",
+                     "mean_link_distance_mm", "mining_success_rate", "mining_mpkpe_mm")
+
+
+def write_curve_csv(run: Path, output: Path, every: int = 50, until: int | None = None) -> int:
+    """A run's learning curve as one compact CSV: a row per ``every`` iterations (the mining interval),
+    the training columns averaged over the iterations since the row before, the mining evaluation at the
+    row's iteration where there is one (blank otherwise); steps and wall time are interpolated to the
+    row's iteration. ``learning_curve`` draws it again. Rows after ``until`` are left out (a snapshot's
+    own lineage ends at its iteration). Returns the number of rows."""
+    import csv
+
+    import numpy as np
+
+    logged = read_jsonl(run / "progress.jsonl")
+    rows = [r for r in logged if until is None or r["iteration"] <= until]
+    if not rows:
+        raise FileNotFoundError(f"no progress.jsonl in {run}")
+    its = [r["iteration"] for r in logged]
+
+    def at(end, key):
+        return float(np.interp(end, its, [r[key] for r in logged]))
+    mining = {m["iteration"]: m for m in read_jsonl(run / "mining.jsonl")}
+    bins: dict[int, list[dict]] = {}
+    for r in rows:
+        bins.setdefault(-(-r["iteration"] // every) * every, []).append(r)
+
+    def mean(group, key):
+        values = [g[key] for g in group if key in g and g[key] == g[key]]
+        return round(sum(values) / len(values), 3) if values else ""
+
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with output.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(CURVE_CSV_COLUMNS)
+        for end, group in sorted(bins.items()):
+            m = mining.get(end, {})
+            mpkpe = m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe"))
+            writer.writerow([end, round(at(end, "env_steps")), round(at(end, "wall_time"), 1),
+                             mean(group, "episode_length"), mean(group, "episode_return"),
+                             mean(group, "mean_link_distance_mm"),
+                             round(m["success_rate"], 4) if "success_rate" in m else "",
+                             round(mpkpe, 2) if mpkpe is not None else ""])
+    return len(bins)
+
+
+def read_curve_csv(path: Path) -> tuple[list[dict], list[dict]]:
+    """The progress rows and mining evaluations of a ``write_curve_csv`` file, in the logs' key names."""
+    import csv
+
+    progress, mining = [], []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            it = int(row["iteration"])
+            cells = {k: float(v) if v != "" else float("nan") for k, v in row.items() if k != "iteration"}
+            progress.append({"iteration": it, "env_steps": int(cells["env_steps"]), "wall_time": cells["wall_time_s"],
+                             "episode_length": cells["episode_length"], "episode_return": cells["episode_return"],
+                             "mean_link_distance_mm": cells["mean_link_distance_mm"]})
+            if row["mining_mpkpe_mm"] != "":
+                mining.append({"iteration": it, "success_rate": cells["mining_success_rate"],
+                               "mpkpe_mm": cells["mining_mpkpe_mm"]})
+    return progress, mining
+
+
 def learning_curve(run: Path, output: Path, title: str = "") -> Path:
-    """Episode length, return and mean link distance over environment steps, with the mining evals."""
+    """Episode length, return and mean link distance over environment steps, with the mining evals.
+    ``run`` is a run folder (progress.jsonl, mining.jsonl) or a ``write_curve_csv`` file."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_jsonl(run / "progress.jsonl")
+    if run.suffix == ".csv":  # rows already averaged over the mining interval: drawn as they are
+        rows, mining = read_curve_csv(run)
+        smooth = list
+    else:
+        rows, mining = read_jsonl(run / "progress.jsonl"), read_jsonl(run / "mining.jsonl")
+        smooth = _smooth
     if not rows:
-        raise FileNotFoundError(f"no progress.jsonl in {run}")
-    mining = read_jsonl(run / "mining.jsonl")
+        raise FileNotFoundError(f"no progress rows in {run}")
     steps = [r["env_steps"] / 1e6 for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
-    smooth = _smooth
 
     axes[0].plot(steps, smooth([r["episode_length"] for r in rows]))
     axes[0].set_ylabel("episode length (control steps)")

@@ -306,24 +306,29 @@ def test_mining_summary_averages_the_evaluations_of_a_window(tiny_lib, tmp_path,
     assert "success rate" in out and "acceptance clips tracked" in out
 
 
-def test_archive_keeps_a_runs_history_across_sessions(tiny_lib, tmp_path):
-    from bfm.reports import archive_run, learning_curve, read_jsonl
+def test_archive_keeps_a_runs_history_across_run_folders(tiny_lib, tmp_path):
+    from bfm.reports import archive_run, learning_curve, read_curve_csv, read_jsonl, write_curve_csv
 
     cfg = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, interval=2))
-    first = ProxyTrainer(cfg, tmp_path / "session1", library=tiny_lib)
+    first = ProxyTrainer(cfg, tmp_path / "run1", library=tiny_lib)
     first.train(4, progress=False)
     archive = tmp_path / "archive"
-    assert archive_run(tmp_path / "session1", archive, every=2) == {"progress.jsonl": 3, "mining.jsonl": 2}
-    # The next session's run folder starts from the policy file at iteration 4 (its own logs only)...
+    assert archive_run(tmp_path / "run1", archive, every=2) == {"progress.jsonl": 3, "mining.jsonl": 2}
+    # The next run folder starts from the policy file at iteration 4 (its own logs only)...
     path = first.policy().save(tmp_path / "proxy.pt", card={"iteration": 2, "env_steps": 0})
-    second = ProxyTrainer(cfg, tmp_path / "session2", library=MotionLibrary(tiny_lib.clips))
+    second = ProxyTrainer(cfg, tmp_path / "run2", library=MotionLibrary(tiny_lib.clips))
     second.init_actor_from(path)  # ...here from an older snapshot, at iteration 2: rows from 2 on are replaced
     second.train(4, progress=False)
-    archive_run(tmp_path / "session2", archive, every=2)
+    archive_run(tmp_path / "run2", archive, every=2)
     iterations = [r["iteration"] for r in read_jsonl(archive / "progress.jsonl")]
-    assert iterations == [1, 3, 5, 6]  # 1 from the first session, then every second row, and the last
-    assert [m["iteration"] for m in read_jsonl(archive / "mining.jsonl")] == [2, 4, 6]  # 4 from session 2
+    assert iterations == [1, 3, 5, 6]  # 1 from the first run, then every second row, and the last
+    assert [m["iteration"] for m in read_jsonl(archive / "mining.jsonl")] == [2, 4, 6]  # 4 from the second run
     assert learning_curve(archive, tmp_path / "curve.png").exists()
+    # the compact CSV: one row per two iterations, each mining evaluation on its row
+    assert write_curve_csv(archive, tmp_path / "curve.csv", every=2, until=4) == 2
+    progress, mining = read_curve_csv(tmp_path / "curve.csv")
+    assert [r["iteration"] for r in progress] == [2, 4] and [m["iteration"] for m in mining] == [2, 4]
+    assert learning_curve(tmp_path / "curve.csv", tmp_path / "curve_csv.png").exists()
     with pytest.raises(FileNotFoundError):
         archive_run(tmp_path / "nothing", archive)
 
