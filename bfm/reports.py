@@ -80,7 +80,7 @@ def mining_summary(run: Path, since: int = 0, until: int | None = None,
     """The hard-negative-mining evaluations of a run (every training clip, randomisation on) between two
     iterations, averaged: how many, mean success rate (over the clips not filtered at the time, as the miner
     counts it) and MPKPE (all clips), each clip's share of evaluations tracked to the end, and how many of
-    the ``accepted`` clips (default: the proxy issue's acceptance set) each evaluation tracked, over the
+    the ``accepted`` clips (default: the proxy's acceptance clips) each evaluation tracked, over the
     window and over its two halves (a trend within the window). Comparing two runs over the same iterations
     averages out the swing between neighbouring evaluations."""
     if accepted is None:
@@ -118,8 +118,8 @@ ARCHIVED_PROGRESS_KEYS = ("iteration", "env_steps", "wall_time", "episode_length
 def archive_run(run: Path, archive: Path, every: int = 10) -> dict:
     """Keep a run's logs where a fresh checkout finds them: every ``every``-th progress row (the curve's
     keys only) and every mining evaluation, merged after what ``archive`` already holds from earlier
-    sessions (archived rows from the run's first iteration on are replaced), so one folder carries a
-    run's whole history even when each session's run folder is lost. ``archive`` is then a run folder
+    run folders (archived rows from the run's first iteration on are replaced), so one folder carries a
+    lineage's whole history after the earlier run folders are gone. ``archive`` is then a run folder
     for ``learning_curve`` and ``mining_summary``. Returns row counts."""
     rows = read_jsonl(run / "progress.jsonl")
     if not rows:

@@ -189,7 +189,7 @@ def load_splits(path: Path = SPLITS_FILE) -> dict:
 
 
 def acceptance_clips(path: Path = SPLITS_FILE) -> set[str]:
-    """The proxy issue's acceptance set: the locomotion and turning clips of motions/splits.json."""
+    """The proxy's acceptance clips: the locomotion and turning clips of motions/splits.json."""
     categories = load_splits(path)["categories"]
     return set(categories["locomotion"]) | set(categories["turning"])
 

@@ -142,7 +142,7 @@ class HardNegativeMiner:
         # starts its failure streak afresh: it kept failing while filtered, since filtered clips are still
         # evaluated, and the old streak would filter it again at the first evaluation (seen at 20700).
         # It comes back at the top weight, where failing had put it: its stored weight is a disabled clip's
-        # zero, and the floor that clamps to gave each jog re-admitted in session 13 2% of the resets.
+        # zero, and the floor that clamps to gave each jog re-admitted at iteration 22350 2% of the resets.
         still_filtered = {f.clip for f in self.filtered}
         for entry in state["filtered"]:
             if entry["clip"] not in still_filtered:
