@@ -67,8 +67,8 @@ class MiningConfig:
     max_weight: float = 20.0
     max_eval_seconds: float = 30.0  # long clips are judged on their first part
     # Randomised worlds per clip in each evaluation. With one, a clip's verdict is one draw of pushes and
-    # dynamics: checkpoints kept for scoring 10 of 13 acceptance clips tracked 7.2-8.25 on 52 worlds
-    # (session 10). With more, a clip's weight moves by its success share s (x up^(1-s) down^s), it counts
+    # dynamics: checkpoints of iterations 17850-19150 kept for scoring 10 of 13 acceptance clips tracked
+    # 7.2-8.25 on 52 worlds. With more, a clip's weight moves by its success share s (x up^(1-s) down^s), it counts
     # as failed when s < 0.5, and checkpoints are kept by the mean acceptance clips tracked. Cost, 14
     # training clips with the 30 s cap beside two training runs: 9.9 s for 1, 13.3 s for 2, 17.3 s for 4
     # worlds per clip (measured), against ~180 s of training between evaluations.
@@ -82,7 +82,7 @@ class MiningConfig:
     filter_after_failures: int = 20
     # ...unless it is still being learnt: a clip whose mean tracked share (steps followed before failing,
     # over its length) rose by more than this from the first to the second half of those evaluations is
-    # kept. In session 5 walk_backward failed 20 evaluations in a row while surviving 160-390 of 520 steps
+    # kept. Before iteration 10200 walk_backward failed 20 evaluations in a row while surviving 160-390 of 520 steps
     # and rising (mean 0.47 -> 0.62); "consistently fails" (paper III.C) should not cover that. None: off.
     filter_progress_margin: float | None = 0.05
     # Filtering judges clips "beyond the capabilities of the current proxy"; that only means something once
