@@ -16,9 +16,10 @@ class PPOConfig:
     num_mini_batches: int = 4
     # Starts low: with a 1104-dim privileged input, Adam's first steps move the mean action so far that
     # 1e-3 gave a KL of ~9 in the first update (measured); the adaptive schedule raises it when KL allows.
-    # It never does in practice: from iteration-6175 weights one update moves KL(old || new) by 0.013 at
-    # rsl-rl's 1e-5 floor, 0.11 at 1e-4 and 80-200 at 1e-3 (benchmarks/ppo_kl.py), so the rate sits at
-    # the floor with KL inside the [0.005, 0.02] band.
+    # With 256 worlds it never does: from iteration-6175 weights one full update (same weights, same
+    # rollout) moves KL(old || new) by 0.013 at rsl-rl's 1e-5 floor, 0.11 at 1e-4 and 80-200 at 1e-3
+    # (measured), so the rate sits at the floor with KL inside the [0.005, 0.02] band. With 1024 and 4096
+    # worlds per update it moved between 1e-5 and 7.6e-5.
     learning_rate: float = 3.0e-5
     schedule: str = "adaptive"  # adaptive to the KL target, as in rsl-rl
     desired_kl: float = 0.01
