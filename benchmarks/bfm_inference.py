@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bfm.cvae import BFMCVAE, CVAEConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig
 from bfm.interface import INTERFACE
 from bfm.robot import G1
 from bfm.sim import observations as obs
@@ -41,7 +41,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.checkpoint is not None:
-        from bfm.dagger import BFMPolicy
+        from bfm.foundation.policy import BFMPolicy
 
         model, label = BFMPolicy.load(args.checkpoint).model, str(args.checkpoint)
     else:

@@ -35,8 +35,9 @@ CHROMIUM = "/usr/bin/chromium"
 
 
 def untrained_bfm(folder: Path) -> Path:
-    from bfm.cvae import BFMCVAE
-    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.foundation.config import BFMTrainConfig
+    from bfm.foundation.cvae import BFMCVAE
+    from bfm.foundation.policy import BFMPolicy
     from bfm.robot import G1
     from bfm.sim import observations as obs
 

@@ -58,7 +58,7 @@ def stored_config(log_dir: Path, config_type):
 # Settings of how a run uses this machine, not of what it learns: on --resume they come from the command
 # line (e.g. one update thread while another run shares the cores; how far to train), everything else
 # from the checkpoint.
-RUNTIME_FIELDS = ("torch_threads", "update_threads", "max_iterations")
+RUNTIME_FIELDS = ("run.torch_threads", "run.update_threads", "run.max_iterations")
 RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 
 
@@ -72,8 +72,7 @@ def resume_config(log_dir: Path, config_type, command_line, retake: tuple[str, .
     import dataclasses
 
     stored, state = stored_config(log_dir, config_type)
-    runtime = {f: getattr(command_line, f) for f in RUNTIME_FIELDS if hasattr(command_line, f)}
-    config = dataclasses.replace(stored, **runtime)
+    config = retake_fields(stored, command_line, RUNTIME_FIELDS)
     if hasattr(stored, "env") and hasattr(command_line, "env"):
         env = {f: getattr(command_line.env, f) for f in RUNTIME_ENV_FIELDS}
         config = dataclasses.replace(config, env=dataclasses.replace(config.env, **env))

@@ -10,35 +10,27 @@ from typing import Callable
 
 import tyro
 
-from bfm.commands import assets_cmd, demo_cmd, motions_cmd
+from bfm.commands import assets_cmd, demo_cmd, eval_cmd, motions_cmd, report_cmd, retarget_cmd, train_cmd
 
 Command = Callable[..., object]
 
 
 def _registry() -> dict[str, dict[str, Command] | Command]:
-    groups: dict[str, dict[str, Command] | Command] = {
+    """The command table: a group of commands, or a single command."""
+    return {
         "assets": {"fetch": assets_cmd.fetch},
         "motions": {
             "list": motions_cmd.list_clips, "show": motions_cmd.show,
             "import": motions_cmd.import_clip, "export": motions_cmd.export_clip,
         },
         "demo": {"track": demo_cmd.track},
+        "retarget": retarget_cmd.bvh,
+        "retarget-human": retarget_cmd.human,
+        "train": train_cmd.COMMANDS,
+        "eval": eval_cmd.COMMANDS,
+        "report": report_cmd.COMMANDS,
+        "tsne": report_cmd.tsne,
     }
-    from bfm.commands import retarget_cmd
-
-    groups["retarget"] = retarget_cmd.bvh
-    groups["retarget-human"] = retarget_cmd.human
-    # Later stages register here when their modules exist.
-    try:
-        from bfm.commands import train_cmd
-
-        groups["train"] = train_cmd.COMMANDS
-        groups["eval"] = train_cmd.EVAL_COMMANDS
-        groups["tsne"] = train_cmd.tsne
-        groups["report"] = train_cmd.REPORT_COMMANDS
-    except ImportError:
-        pass
-    return groups
 
 
 def _usage(groups: dict[str, dict[str, Command] | Command]) -> str:

@@ -1,4 +1,5 @@
-"""Typed configs to and from plain dicts, so a checkpoint stores the config that made it."""
+"""Typed configs to and from plain dicts, so a checkpoint stores the config that made it; and the run
+settings every trainer shares."""
 
 from __future__ import annotations
 
@@ -9,14 +10,29 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """How long a training run goes and how it uses the machine (nested as ``run`` in each trainer's config)."""
+
+    max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
+    save_interval: int = 25  # iterations between checkpoints (latest.pt and a numbered model_*.pt)
+    torch_threads: int = 1  # while collecting
+    update_threads: int = 2  # during the update nothing else runs, so the matmuls get every core
+    seed: int = 0
+
+
 def to_dict(config: Any) -> dict:
     return dataclasses.asdict(config)
 
 
 def from_dict(cls: type[T], data: dict) -> T:
-    """Rebuild a (nested) dataclass from ``to_dict`` output; unknown keys are an error, missing ones default."""
+    """Rebuild a (nested) dataclass from ``to_dict`` output; unknown keys are an error, missing ones default.
+
+    Stored configs of an older layout load too: keys that have since moved one level down into a section
+    (the run settings into ``run``) are moved there when the stored dict has no such section."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    data = _fold_moved_keys(cls, hints, fields, data)
     unknown = set(data) - set(fields)
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
@@ -30,3 +46,24 @@ def from_dict(cls: type[T], data: dict) -> T:
         else:
             kwargs[name] = value
     return cls(**kwargs)
+
+
+def _fold_moved_keys(cls: type, hints: dict, fields: dict, data: dict) -> dict:
+    """``data`` with its top-level keys that belong to an absent nested section moved into that section."""
+    unknown = set(data) - set(fields)
+    if not unknown:
+        return data
+    data = dict(data)
+    for name in fields:
+        hint = hints[name]
+        if name in data or not dataclasses.is_dataclass(hint):
+            continue
+        moved = unknown & {f.name for f in dataclasses.fields(hint)}
+        if moved:
+            # Start from the field's default section, so a trainer's own defaults (e.g. two torch threads)
+            # fill what the old layout did not store.
+            default = fields[name].default
+            section = to_dict(default) if dataclasses.is_dataclass(default) else {}
+            data[name] = {**section, **{key: data.pop(key) for key in sorted(moved)}}
+            unknown -= moved
+    return data

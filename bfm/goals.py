@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import torch
 
+from bfm.foundation.modes import mode_mask
 from bfm.interface import INTERFACE, ControlInterface
-from bfm.modes import mode_mask
 from bfm.motion.library import ReferenceState
 from bfm.robot import G1, STAND_ROOT_HEIGHT, short_body_name
 from bfm.rotations import quat_rotate_inverse, yaw_quat

@@ -4,7 +4,7 @@
 - MPKPE (mm): mean per-keypoint position error over the tracked links, in the world frame.
 - E_lin (m/s), E_ang (rad/s): norm of the root linear / angular velocity error (world frame).
 - E_lin,xy (m/s), E_ang,z (rad/s): the locomotion metrics: planar root velocity error in the heading frame
-  and yaw-rate error.
+  and yaw-rate error (``command_errors``: the same against a velocity command instead of a reference).
 Each is averaged over the frames a world was alive (up to and including its termination).
 """
 
@@ -21,11 +21,14 @@ from bfm.sim.rewards import RobotState
 METRIC_NAMES = ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")
 
 
+def planar_velocity(root_quat: torch.Tensor, root_lin_vel: torch.Tensor) -> torch.Tensor:
+    """(N, 2) root velocity in the heading frame (x forward, y left), as a locomotion command reads it."""
+    return quat_rotate_inverse(yaw_quat(root_quat), root_lin_vel)[:, :2]
+
+
 def frame_errors(robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
-    heading = yaw_quat(robot.root_quat)
-    ref_heading = yaw_quat(ref.root_quat)
-    vel_xy = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
-    ref_vel_xy = quat_rotate_inverse(ref_heading, ref.root_lin_vel)[:, :2]
+    vel_xy = planar_velocity(robot.root_quat, robot.root_lin_vel)
+    ref_vel_xy = planar_velocity(ref.root_quat, ref.root_lin_vel)
     return {
         "mpjpe": (robot.joint_pos - ref.joint_pos).abs().mean(-1),
         "mpkpe": (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1) * 1000.0,
@@ -34,6 +37,13 @@ def frame_errors(robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tens
         "e_lin_xy": (vel_xy - ref_vel_xy).norm(dim=-1),
         "e_ang_z": (robot.root_ang_vel[:, 2] - ref.root_ang_vel[:, 2]).abs(),
     }
+
+
+def command_errors(robot: RobotState, command: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Errors to velocity commands (N, 3: vx, vy in the heading frame, yaw rate): |v_xy - command| (m/s)
+    and |yaw rate - command| (rad/s)."""
+    return {"speed": (planar_velocity(robot.root_quat, robot.root_lin_vel) - command[:, :2]).norm(dim=-1),
+            "yaw_rate": (robot.root_ang_vel[:, 2] - command[:, 2]).abs()}
 
 
 @dataclasses.dataclass

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from bfm.cvae import BFMCVAE, DeployableBFM
+from bfm.foundation.cvae import BFMCVAE, DeployableBFM
 
 
 def export_onnx(model: BFMCVAE, path: str | Path) -> Path:

@@ -22,9 +22,9 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from bfm.checkpoints import deployable
-from bfm.configs import from_dict, to_dict
-from bfm.dagger import BFMPolicy, denormalize_actions
-from bfm.modes import mode_mask
+from bfm.configs import RunConfig, from_dict, to_dict
+from bfm.foundation.modes import mode_mask
+from bfm.foundation.policy import ACTION_ANCHOR, BFMPolicy
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig
 from bfm.proxy.trainer import ProxyTrainer
@@ -48,13 +48,9 @@ class ResidualTrainConfig:
     termination_per_second: float = 0.02  # m per second of clip
     termination_max: float = 0.6
     split: str = "train"  # unused (the library is the one clip); kept for the shared trainer
-    max_iterations: int = 100_000
-    save_interval: int = 25
+    run: RunConfig = RunConfig()
     curriculum_interval: int = 1
-    torch_threads: int = 1
-    update_threads: int = 2
     normalizer_warmup_steps: int = 24
-    seed: int = 0
 
     def termination_for(self, duration_s: float) -> float:
         return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)
@@ -84,7 +80,7 @@ class ResidualVecEnv(ProxyVecEnv):
 
     def step(self, actions: torch.Tensor):
         action = self._base_action + actions
-        result = self.env.step_targets(denormalize_actions(self.env, action), action=actions)
+        result = self.env.step_targets(self.env.action_to_target(action, ACTION_ANCHOR), action=actions)
         self.last_result = result
         return self.get_observations(), result.reward, result.done, {"time_outs": result.truncated}
 
@@ -166,11 +162,11 @@ class ResidualPolicy:
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
         proprio, goal = env.real_proprio(), env.control_goal()
         if self.bfm is None:
-            return denormalize_actions(env, self.delta(proprio, goal))
+            return env.action_to_target(self.delta(proprio, goal), ACTION_ANCHOR)
         mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)
         mu, _ = self.bfm.model.encode_prior(proprio, goal, mask)
         action = self.bfm.model.decode(proprio, mu) + self.delta(proprio, mu)
-        return denormalize_actions(env, action)
+        return env.action_to_target(action, ACTION_ANCHOR)
 
     def save(self, path: str | Path, card: dict | None = None) -> Path:
         """Self-contained: the BFM's weights and config travel with the residual."""
@@ -186,8 +182,8 @@ class ResidualPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> "ResidualPolicy":
-        from bfm.cvae import BFMCVAE
-        from bfm.dagger import BFMTrainConfig
+        from bfm.foundation.config import BFMTrainConfig
+        from bfm.foundation.cvae import BFMCVAE
 
         from bfm.checkpoints import load_checkpoint
 

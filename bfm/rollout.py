@@ -9,9 +9,10 @@ from typing import Callable
 
 import torch
 
-from bfm.cvae import BFMCVAE
+from bfm.foundation.cvae import BFMCVAE
+from bfm.foundation.latent import LatentRule, latent_action
+from bfm.foundation.policy import ACTION_ANCHOR
 from bfm.goals import velocity_goal
-from bfm.latent import LatentRule, latent_action
 from bfm.metrics import METRIC_NAMES, frame_errors
 from bfm.sim.env import TrackingEnv
 
@@ -72,7 +73,7 @@ def run_rollout(model: BFMCVAE, env: TrackingEnv, rule: LatentRule, steps: int,
         action, z = latent_action(model, rule, proprio, goal)
         if residual is not None:
             action = action + residual(proprio, z)
-        targets = env.default_joint_pos + env.cfg.action_scale * action
+        targets = env.action_to_target(action, ACTION_ANCHOR)
         result = env.step_targets(targets, action=action, auto_reset=False)
         robot = result.robot
         for key, value in (("root_pos", robot.root_pos), ("root_lin_vel", robot.root_lin_vel),

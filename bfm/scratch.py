@@ -24,8 +24,11 @@ import torch
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
-from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
-from bfm.dagger import BFMPolicy, BFMTrainConfig, MaskCurriculum, MaskCurriculumConfig, denormalize_actions
+from bfm.configs import RunConfig
+from bfm.foundation.config import BFMTrainConfig, MaskCurriculumConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.foundation.masks import MaskCurriculum
+from bfm.foundation.policy import ACTION_ANCHOR, BFMPolicy
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig
 from bfm.proxy.trainer import ProxyTrainer
@@ -45,13 +48,9 @@ class ScratchTrainConfig:
     kl_weight: float = 0.01  # lambda_KL, as for the distilled BFM
     mining: MiningConfig = MiningConfig()
     split: str = "train"
-    max_iterations: int = 100_000
-    save_interval: int = 25
+    run: RunConfig = RunConfig()
     curriculum_interval: int = 1
-    torch_threads: int = 1
-    update_threads: int = 2
     normalizer_warmup_steps: int = 24  # seeds the CVAE's own normalisers (then updated after each PPO update)
-    seed: int = 0
 
 
 class ObsLayout:
@@ -119,7 +118,7 @@ class ScratchVecEnv(ProxyVecEnv):
         return TensorDict({"policy": flat, "critic": privileged}, batch_size=[self.num_envs])
 
     def step(self, actions: torch.Tensor):
-        result = self.env.step_targets(denormalize_actions(self.env, actions), action=actions)
+        result = self.env.step_targets(self.env.action_to_target(actions, ACTION_ANCHOR), action=actions)
         self.last_result = result
         if result.done.any():
             done = torch.nonzero(result.done).squeeze(-1)
@@ -132,7 +131,7 @@ class ScratchTrainer(ProxyTrainer):
 
     def __init__(self, config: ScratchTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None):
         self.masks_curriculum = MaskCurriculum(config.masks)
-        self.mask_generator = torch.Generator().manual_seed(config.seed + 1)
+        self.mask_generator = torch.Generator().manual_seed(config.run.seed + 1)
         super().__init__(config, log_dir, library=library)
 
     def build_vec_env(self):
@@ -163,7 +162,8 @@ class ScratchTrainer(ProxyTrainer):
 
     def bfm_config(self) -> BFMTrainConfig:
         c = self.config
-        return BFMTrainConfig(env=c.env, cvae=c.cvae, masks=c.masks, mining=c.mining, split=c.split, seed=c.seed)
+        return BFMTrainConfig(env=c.env, cvae=c.cvae, masks=c.masks, mining=c.mining, split=c.split,
+                              run=RunConfig(seed=c.run.seed))
 
     def policy(self) -> BFMPolicy:
         """The trained CVAE as a BFM policy file (evaluated through its prior, like the distilled BFM)."""

@@ -86,7 +86,7 @@ def load_row_policy(row: Row, path: str):
         from bfm.proxy.policy import ProxyPolicy
 
         return ProxyPolicy.load(path)
-    from bfm.dagger import BFMPolicy
+    from bfm.foundation.policy import BFMPolicy
 
     return BFMPolicy.load(path).with_mode(row.mode).with_modulation(row.lam)
 
@@ -158,7 +158,7 @@ def provenance(config: TablesConfig) -> dict[str, dict]:
     """Per model file: what its card says (iterations, samples, the teacher it was distilled from), plus
     the proxy's own weights fingerprint, so a table shows whether its rows share a teacher and a budget."""
     from bfm.checkpoints import load_checkpoint
-    from bfm.dagger import CHECKPOINT_KIND
+    from bfm.foundation.policy import CHECKPOINT_KIND
     from bfm.proxy.policy import ProxyPolicy
 
     out = {}
@@ -253,8 +253,8 @@ def composition_sweep(policy, library: MotionLibrary, clip: str, mode_a: str, mo
                       alphas: np.ndarray, seconds: float | None = None) -> dict:
     """Track one clip from its start with z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), one world per
     alpha (all in one batch), and report each alpha's tracking error and survival."""
-    from bfm.latent import LatentRule
-    from bfm.modes import mode_mask
+    from bfm.foundation.latent import LatentRule
+    from bfm.foundation.modes import mode_mask
     from bfm.rollout import run_rollout
     from bfm.sim.env import TrackingEnv
     from bfm.sim.randomization import RandomizationConfig

@@ -13,11 +13,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bfm.latent import LatentRule
-from bfm.modes import mode_mask
-from bfm.motion.clip import MotionClip
+from bfm.foundation.latent import LatentRule
+from bfm.foundation.modes import mode_mask
+from bfm.motion.clip import standing_clip
 from bfm.motion.library import MotionLibrary
-from bfm.robot import G1, STAND_ROOT_HEIGHT
 from bfm.rollout import run_rollout
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
@@ -28,15 +27,6 @@ BEHAVIOURS = {
     "left sidestep": "walk_sideway_left_loop_002__A021",
     "right sidestep": "walk_sideway_right_loop_001__A022",
 }
-
-
-def standing_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
-    frames = int(seconds * fps) + 1
-    joints = np.zeros((frames, 29))
-    joints[:, G1.controlled_in_29] = G1.default_joint_pos
-    return MotionClip(name="standing", fps=fps, root_pos=np.tile([0.0, 0.0, STAND_ROOT_HEIGHT], (frames, 1)),
-                      root_quat=np.tile([1.0, 0.0, 0.0, 0.0], (frames, 1)), joint_pos=joints,
-                      source="default pose")
 
 
 def behaviour_library() -> tuple[MotionLibrary, list[str]]:

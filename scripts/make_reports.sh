@@ -38,7 +38,7 @@ for step in "${STEPS[@]}"; do
       "$B" tsne --checkpoint "$BFM_FILE" --output reports/tsne ;;
     residual)
       common=(--config.clip "$RESIDUAL_CLIP" --iterations "$RESIDUAL_ITERATIONS" --no-progress
-              --config.max-iterations "$RESIDUAL_ITERATIONS" --config.update-threads 1)
+              --config.run.max-iterations "$RESIDUAL_ITERATIONS" --config.run.update-threads 1)
       for base in bfm none; do
         dir="$RUNS/residual_$base"
         resume=()

@@ -22,8 +22,8 @@ THRESHOLD=${THRESHOLD:-65}  # mask-curriculum episode length, as the BFM was tra
 read -r -a DAGGER_ARGS <<< "${DAGGER_ARGS:-}"
 BFM=.venv/bin/bfm
 mkdir -p "$RUNS"
-common=(--iterations "$ITERATIONS" --no-progress --config.max-iterations "$ITERATIONS"
-        --config.update-threads 1 --config.env.compile-tensor-ops)
+common=(--iterations "$ITERATIONS" --no-progress --config.run.max-iterations "$ITERATIONS"
+        --config.run.update-threads 1 --config.env.compile-tensor-ops)
 for name in "${NAMES[@]}"; do
   dir="$RUNS/$name"
   resume=()

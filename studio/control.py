@@ -1,10 +1,10 @@
 """How the studio's controls become an action: mode presets, goal overrides, and the latent math.
 
-- Modes are the named element masks of ``bfm.modes`` (``MODES``); any other mask is "custom".
+- Modes are the named element masks of ``bfm.foundation.modes`` (``MODES``); any other mask is "custom".
 - The goal is the reference's full goal (``ControlInterface.goal_from_reference``) with two live
   overrides from ``bfm.goals``: VR targets (world positions of head and hands) replace those keypoints,
   and a velocity command replaces the locomotion elements (planar velocity, yaw rate, height, level trunk).
-- With a latent model (the BFM), z comes from the prior through ``bfm.latent.LatentRule``:
+- With a latent model (the BFM), z comes from the prior through ``bfm.foundation.latent.LatentRule``:
   composition ``z = (1 - α) μ(s, g⊙m_A) + α μ(s, g⊙m_B)`` (paper V.C, interpolation),
   modulation ``z = (1 + λ) z_0 - λ μ(s, ∅)`` (classifier-free-guidance-like extrapolation), where z_0 is
   μ(s, g⊙m) or the composition; then the decoder gives the action.
@@ -17,31 +17,19 @@ import dataclasses
 import numpy as np
 import torch
 
+from bfm.foundation.latent import LatentRule
+from bfm.foundation.modes import MODES as MODE_PATTERNS
+from bfm.foundation.modes import mode_mask, mode_of
 from bfm.goals import velocity_goal, vr_goal
-from bfm.interface import INTERFACE, MaskError
-from bfm.latent import LatentRule
-from bfm.modes import MODES as BFM_MODES
+from bfm.interface import INTERFACE
+from bfm.metrics import MetricAccumulator, command_errors, frame_errors
 from bfm.robot import G1
-from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_quat
+from bfm.rotations import projected_gravity
 from bfm.sim.env import TrackingEnv
 from studio.policy import LoadedPolicy
 
-MODE_PATTERNS: dict[str, tuple[str, ...]] = dict(BFM_MODES)  # the library's one definition of the modes
-MODES: dict[str, np.ndarray] = {name: INTERFACE.select(list(p)) for name, p in MODE_PATTERNS.items()}
+MODES: dict[str, np.ndarray] = {name: mode_mask(name) for name in MODE_PATTERNS}
 VR_TARGETS = ("head", "left_hand", "right_hand")
-
-
-def mode_of(mask: np.ndarray) -> str:
-    for name, preset in MODES.items():
-        if np.array_equal(preset, mask):
-            return name
-    return "custom"
-
-
-def mask_from_mode(name: str) -> np.ndarray:
-    if name not in MODES:
-        raise MaskError(f"unknown mode '{name}'; modes are {sorted(MODES)}")
-    return MODES[name].copy()
 
 
 @dataclasses.dataclass
@@ -97,10 +85,10 @@ class Decision:
 
 
 def latent_rule(controls: Controls) -> LatentRule:
-    """The session's mask, or its composition of two modes, with its λ (``bfm.latent``)."""
+    """The session's mask, or its composition of two modes, with its λ (``bfm.foundation.latent``)."""
     if controls.blend_enabled:
-        return LatentRule(torch.as_tensor(mask_from_mode(controls.blend_a)),
-                          torch.as_tensor(mask_from_mode(controls.blend_b)), controls.alpha, controls.lam)
+        return LatentRule(torch.as_tensor(mode_mask(controls.blend_a)),
+                          torch.as_tensor(mode_mask(controls.blend_b)), controls.alpha, controls.lam)
     return LatentRule(torch.as_tensor(controls.mask), None, 0.0, controls.lam)
 
 
@@ -110,11 +98,7 @@ def latent(model, proprio: torch.Tensor, goal: torch.Tensor, controls: Controls)
 
 def action_to_targets(env: TrackingEnv, model, action: torch.Tensor) -> torch.Tensor:
     """A latent model's action in its own action space (``action_anchor``, default the env's)."""
-    anchor = getattr(model, "action_anchor", env.cfg.action_anchor)
-    scale = getattr(model, "action_scale", env.cfg.action_scale)
-    action = action.clamp(-env.cfg.action_clip, env.cfg.action_clip)
-    base = env.ref_next.joint_pos if anchor == "reference" else env.default_joint_pos.expand_as(action)
-    return base + scale * action
+    return env.action_to_target(action, getattr(model, "action_anchor", None), getattr(model, "action_scale", None))
 
 
 @torch.no_grad()
@@ -145,13 +129,12 @@ _VR_BODIES = G1.tracked_index(G1.vr_bodies)
 
 def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Controls) -> dict[str, float]:
     """Keypoint error to the reference, velocity error to the goal in effect, VR error when on (env 0)."""
-    robot, ref = result.robot, result.ref
-    heading = yaw_quat(robot.root_quat)
-    vel_xy = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
+    robot = result.robot
+    to_command = command_errors(robot, goal[:, _VEL])
     out = {
-        "keypoint_error_mm": float((robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1)[0] * 1000.0),
-        "velocity_error_mps": float((vel_xy - goal[:, _VEL[:2]]).norm(dim=-1)[0]),
-        "yaw_rate_error": float((robot.root_ang_vel[:, 2] - goal[:, _VEL[2]]).abs()[0]),
+        "keypoint_error_mm": float(frame_errors(robot, result.ref)["mpkpe"][0]),
+        "velocity_error_mps": float(to_command["speed"][0]),
+        "yaw_rate_error": float(to_command["yaw_rate"][0]),
     }
     if controls.vr_enabled:
         targets = torch.as_tensor(controls.vr_targets, dtype=robot.body_pos.dtype)
@@ -160,6 +143,9 @@ def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Control
 
 
 # --- headless rollouts ------------------------------------------------------------------------------
+_ROLLOUT_METRICS = {"mpkpe_mm": "mpkpe", "mpjpe_rad": "mpjpe", "e_lin_xy": "e_lin_xy", "e_ang_z": "e_ang_z"}
+
+
 @torch.no_grad()
 def rollout(library, policy: LoadedPolicy, controls: Controls, clip_ids: list[int], seconds: float,
             start_times: list[float] | None = None) -> list[dict]:
@@ -173,21 +159,14 @@ def rollout(library, policy: LoadedPolicy, controls: Controls, clip_ids: list[in
     env = TrackingEnv(cfg, library)
     ids = torch.as_tensor(clip_ids)
     env.reset_to(torch.arange(n), ids, torch.as_tensor(start_times or [0.0] * n, dtype=torch.float32))
-    sums = {k: torch.zeros(n, dtype=torch.float64) for k in ("mpkpe_mm", "mpjpe_rad", "e_lin_xy", "e_ang_z")}
+    acc = MetricAccumulator(n)
     falls = torch.zeros(n, dtype=torch.long)
     steps = int(round(seconds / env.dt))
     try:
         for _ in range(steps):
             decision = decide(env, policy, controls, overrides=False)
             result = env.step_targets(decision.targets, auto_reset=False)
-            robot, ref = result.robot, result.ref
-            heading, ref_heading = yaw_quat(robot.root_quat), yaw_quat(ref.root_quat)
-            vel = quat_rotate_inverse(heading, robot.root_lin_vel)[:, :2]
-            ref_vel = quat_rotate_inverse(ref_heading, ref.root_lin_vel)[:, :2]
-            sums["mpkpe_mm"] += (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1).double() * 1000.0
-            sums["mpjpe_rad"] += (robot.joint_pos - ref.joint_pos).abs().mean(-1).double()
-            sums["e_lin_xy"] += (vel - ref_vel).norm(dim=-1).double()
-            sums["e_ang_z"] += (robot.root_ang_vel[:, 2] - ref.root_ang_vel[:, 2]).abs().double()
+            acc.add(frame_errors(result.robot, result.ref), torch.ones(n, dtype=torch.bool))
             down = fallen(env) | result.unstable
             falls += down.long()
             if down.any():
@@ -195,6 +174,7 @@ def rollout(library, policy: LoadedPolicy, controls: Controls, clip_ids: list[in
                 env.reset_to(idx, env.clip_ids[idx], env.times[idx])
     finally:
         env.close()
+    means = acc.means()
     return [{"clip": library.names[int(c)], "steps": steps, "falls": int(falls[k]),
-             **{m: round(float(v[k] / max(steps, 1)), 5) for m, v in sums.items()}}
+             **{key: round(float(means[metric][k]), 5) for key, metric in _ROLLOUT_METRICS.items()}}
             for k, c in enumerate(clip_ids)]

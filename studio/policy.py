@@ -97,11 +97,10 @@ class BFMLatent:
 
 
 def load_bfm(path: str | Path) -> BFMLatent:
-    from bfm.dagger import BFMPolicy
+    from bfm.foundation.policy import ACTION_ANCHOR, BFMPolicy
 
     policy = BFMPolicy.load(path)
-    # bfm.dagger denormalises BFM actions around the standing pose: default + action_scale * action.
-    return BFMLatent(policy.model, "default", policy.config.env.action_scale)
+    return BFMLatent(policy.model, ACTION_ANCHOR, policy.config.env.action_scale)
 
 
 class CheckpointError(ValueError):

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bfm.foundation.modes import mode_mask
 from bfm.interface import INTERFACE, MaskError
 from bfm.motion.clip import ClipError, load_clip
 from bfm.motion.library import MotionLibrary, split_paths
@@ -25,7 +26,7 @@ from bfm.robot import G1
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
 from studio import control
-from studio.control import MODES, Controls, VR_TARGETS, mask_from_mode
+from studio.control import MODES, Controls, VR_TARGETS
 from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy
 
 _VR_BODIES = G1.tracked_index(G1.vr_bodies)
@@ -147,7 +148,7 @@ class Session:
     # --- commands: the only way state changes -----------------------------------------------------
     def set_mode(self, mode: str) -> None:
         with self.lock:
-            mask = mask_from_mode(mode)
+            mask = mode_mask(mode)
             self.controls.mask = mask
             self.controls.vr_enabled = mode == "vr"
             self.controls.velocity_enabled = mode == "locomotion"
@@ -304,7 +305,7 @@ class Session:
                 raise SessionError(f"unknown clips {unknown}; clips are {self.library.names}")
             library, policy, controls = self.library, self.policy, self.controls.copy()
         if mode is not None:
-            controls.mask = mask_from_mode(mode)
+            controls.mask = mode_mask(mode)
         if mask is not None:
             controls.mask = INTERFACE.select(list(mask))
         if blend is not None:

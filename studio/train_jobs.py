@@ -137,7 +137,8 @@ def train_proxy(ctx, clips: list[str], iterations: int, num_envs: int, seed: int
     from bfm.proxy.config import ProxyTrainConfig
     from bfm.proxy.trainer import ProxyTrainer
 
-    config = ProxyTrainConfig(env=EnvConfig(num_envs=num_envs, seed=seed), seed=seed)
+    config = ProxyTrainConfig(env=EnvConfig(num_envs=num_envs, seed=seed),
+                              run=dataclasses.replace(ProxyTrainConfig().run, seed=seed))
     library = MotionLibrary.from_files(ctx.clip_paths(clips))
     trainer = ProxyTrainer(config, ctx.job_dir / "run", library=library)
     return _ppo_job(ctx, trainer, iterations, "proxy.pt", "proxy", {"clips": library.names})
@@ -150,7 +151,8 @@ def train_residual(ctx, clips: list[str], bfm_checkpoint: str | None, iterations
     if bfm_checkpoint is None:
         raise ValueError("residual fine-tuning needs a BFM checkpoint, and none was given or found")
     defaults = ResidualTrainConfig()
-    config = dataclasses.replace(defaults, bfm_checkpoint=bfm_checkpoint, clip=clips[0], seed=seed,
+    config = dataclasses.replace(defaults, bfm_checkpoint=bfm_checkpoint, clip=clips[0],
+                                 run=dataclasses.replace(defaults.run, seed=seed),
                                  env=dataclasses.replace(defaults.env, num_envs=num_envs, seed=seed))
     library = MotionLibrary.from_files(ctx.clip_paths(clips))
     trainer = ResidualTrainer(config, ctx.job_dir / "run", library=library)

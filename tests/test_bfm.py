@@ -1,4 +1,5 @@
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -6,10 +7,14 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
-from bfm.dagger import BFMPolicy, BFMTrainConfig, DAggerConfig, DAggerTrainer, MaskCurriculum, MaskCurriculumConfig
+from bfm.configs import RunConfig
+from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.foundation.dagger import DAggerTrainer
+from bfm.foundation.masks import MaskCurriculum
+from bfm.foundation.modes import MODES, mode_mask
+from bfm.foundation.policy import BFMPolicy
 from bfm.interface import INTERFACE
-from bfm.modes import MODES, mode_mask
 from bfm.motion.library import MotionLibrary
 from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
@@ -33,7 +38,7 @@ def tiny_lib(assets):
 @pytest.fixture(scope="module")
 def proxy_checkpoint(tiny_lib, tmp_path_factory):
     cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
-                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, update_threads=1)
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, run=RunConfig(update_threads=1))
     out = tmp_path_factory.mktemp("proxy")
     trainer = ProxyTrainer(cfg, out, library=tiny_lib)
     trainer.train(1, progress=False)
@@ -41,8 +46,9 @@ def proxy_checkpoint(tiny_lib, tmp_path_factory):
 
 
 def tiny_config(**kw) -> BFMTrainConfig:
+    kw = {"run": RunConfig(update_threads=1), **kw}
     return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2),
-                          mining=MiningConfig(enabled=False), update_threads=1, **kw)
+                          mining=MiningConfig(enabled=False), **kw)
 
 
 def test_shapes_and_masking_semantics():
@@ -257,3 +263,82 @@ def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoin
     assert np.isfinite(prior["mean"]["mpkpe"]) and np.isfinite(posterior["mean"]["mpkpe"])
     assert prior["mean"]["mpkpe"] != posterior["mean"]["mpkpe"]
     assert learning_curve(tmp_path, tmp_path / "curve.png").stat().st_size > 0
+
+
+def _old_layout(config) -> dict:
+    """A stored config as checkpoints wrote it before the run settings moved into ``run``."""
+    from bfm.configs import to_dict
+
+    data = to_dict(config)
+    return {**{k: v for k, v in data.items() if k != "run"}, **data["run"]}
+
+
+def test_configs_of_the_old_flat_layout_load():
+    from bfm.configs import from_dict
+
+    config = tiny_config(run=RunConfig(max_iterations=77, update_threads=1, seed=5))
+    assert from_dict(BFMTrainConfig, _old_layout(config)) == config
+    # fields the old layout did not store take the trainer's own defaults (the proxy collects on 2 threads)
+    old = {k: v for k, v in _old_layout(ProxyTrainConfig()).items() if k != "torch_threads"}
+    assert from_dict(ProxyTrainConfig, old).run.torch_threads == 2
+    with pytest.raises(ValueError, match="unknown config keys"):
+        from_dict(BFMTrainConfig, {**_old_layout(config), "no_such_field": 1})
+
+
+def test_a_run_checkpointed_in_the_old_layout_resumes(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.checkpoints import resume_config
+    from bfm.configs import from_dict
+
+    DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib).train(1, progress=False)
+    latest = tmp_path / "checkpoints" / "latest.pt"
+    state = torch.load(latest, weights_only=False)
+    torch.save({**state, "config": _old_layout(from_dict(BFMTrainConfig, state["config"]))}, latest)
+    config, _ = resume_config(tmp_path, BFMTrainConfig, tiny_config(run=RunConfig(max_iterations=3)))
+    assert config.run.max_iterations == 3 and config.cvae == TINY_CVAE
+    trainer = DAggerTrainer(config, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert trainer.resume_latest() and trainer.iteration == 1
+    assert BFMPolicy.load(latest).config.cvae == TINY_CVAE  # the policy loader reads it too
+
+
+def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.commands.train_cmd import export_bfm
+
+    first = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "run", library=tiny_lib)
+    first.train(2, progress=False)
+    first.masks_curriculum.p = 0.8
+    first.save()
+    export_bfm(tmp_path / "run", output=tmp_path / "bfm.pt")
+    fresh = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "new", library=MotionLibrary(tiny_lib.clips))
+    restored = fresh.init_from_policy(tmp_path / "bfm.pt")
+    assert "mask p 0.800" in restored and fresh.iteration == 2 and fresh.env_steps == first.env_steps
+    for a, b in zip(first.model.state_dict().values(), fresh.model.state_dict().values()):
+        assert torch.equal(a, b)
+    fresh.train(1, progress=False)
+    assert fresh.iteration == 3
+    # another teacher's (or an unrecorded) fingerprint is refused
+    changed = ProxyPolicy.load(proxy_checkpoint)
+    with torch.no_grad():
+        next(changed.actor.parameters()).add_(0.01)
+    other = DAggerTrainer(tiny_config(), changed.save(tmp_path / "other.pt"), tmp_path / "other",
+                          library=MotionLibrary(tiny_lib.clips))
+    with pytest.raises(ValueError, match="fingerprint"):
+        other.init_from_policy(tmp_path / "bfm.pt")
+    with pytest.raises(ValueError, match="no teacher fingerprint"):
+        fresh.init_from_policy(first.policy().save(tmp_path / "bare.pt"))
+
+
+def test_velocity_commands_from_a_standing_start(tiny_lib, proxy_checkpoint, tmp_path, capsys):
+    from bfm.commands.eval_cmd import eval_commands
+    from bfm.velocity_eval import COMMANDS, follow_commands
+
+    policy = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib).policy()
+    results, overall = follow_commands(policy, ENV, worlds=2, seconds=0.4)
+    assert [r.name for r in results] == list(COMMANDS) and COMMANDS["forward 0.5"] == (0.5, 0.0, 0.0)
+    assert all(r.world_minutes == pytest.approx(2 * 0.4 / 60) for r in results)
+    assert overall.falls == sum(r.falls for r in results) and np.isfinite(overall.speed_error)
+    assert results[0].speed_error < 0.5  # the untrained BFM stands at first: little speed when told to stand
+    path = policy.save(tmp_path / "bfm.pt")
+    assert eval_commands(path, worlds=1, seconds=0.2, randomize="on", output=tmp_path / "c.json") == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("commands: falls_per_min=") and " speed_err=" in last and " yaw_err=" in last
+    assert set(json.loads((tmp_path / "c.json").read_text())["on"]["commands"]) == set(COMMANDS)

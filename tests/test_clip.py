@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from bfm.motion.clip import ClipError, MotionClip, export_mjlab_clip, import_mjlab_clip, load_clip
+from bfm.motion.clip import ClipError, MotionClip, import_mjlab_clip, load_clip
+from bfm.motion.export import export_mjlab_clip
 from bfm.robot import JOINT_NAMES, JOINT_NAMES_29
 
 from conftest import synthetic_clip

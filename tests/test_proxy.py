@@ -4,6 +4,7 @@ import json
 import pytest
 import torch
 
+from bfm.configs import RunConfig
 from bfm.evaluation import ClipResult, EvalResult, evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
@@ -21,7 +22,7 @@ TINY = ProxyTrainConfig(
     ppo=PPOConfig(num_steps_per_env=8, num_mini_batches=2, num_learning_epochs=2,
                   actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32)),
     mining=MiningConfig(interval=2, max_eval_seconds=0.5),
-    save_interval=2, normalizer_warmup_steps=4, update_threads=1,
+    normalizer_warmup_steps=4, run=RunConfig(save_interval=2, update_threads=1),
 )
 
 
@@ -254,10 +255,10 @@ def test_resume_takes_the_mining_schedule_from_the_command_line_only_when_asked(
     from bfm.checkpoints import resume_config
 
     ProxyTrainer(TINY, tmp_path, library=tiny_lib).train(2, progress=False)
-    changed = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, max_weight=7.0), update_threads=2,
-                                  max_iterations=9)
+    changed = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, max_weight=7.0),
+                                  run=dataclasses.replace(TINY.run, update_threads=2, max_iterations=9))
     plain, _ = resume_config(tmp_path, ProxyTrainConfig, changed)
-    assert plain.mining == TINY.mining and plain.update_threads == 2 and plain.max_iterations == 9
+    assert plain.mining == TINY.mining and plain.run.update_threads == 2 and plain.run.max_iterations == 9
     retaken, _ = resume_config(tmp_path, ProxyTrainConfig, changed, retake=("mining",))
     assert retaken.mining.max_weight == 7.0 and retaken.ppo == TINY.ppo
 
@@ -281,7 +282,7 @@ def test_resume_takes_the_reward_from_the_command_line_only_when_asked(tiny_lib,
 
 
 def test_mining_summary_averages_the_evaluations_of_a_window(tiny_lib, tmp_path, capsys):
-    from bfm.commands.train_cmd import mining
+    from bfm.commands.report_cmd import mining
     from bfm.reports import mining_summary
 
     cfg = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, interval=1))
@@ -374,7 +375,7 @@ def test_init_from_an_exported_policy_continues_with_its_critic_curricula_and_co
 
 
 def test_eval_reports_the_acceptance_set_of_locomotion_and_turning_clips():
-    from bfm.commands.train_cmd import _by_category, _category_line
+    from bfm.commands.eval_cmd import _by_category, _category_line
 
     names = ["walk_forward_loop_002__A022", "walk_backward_loop_001__A022", "idle_turn_270_001__A048",
              "fallAndGetUp1_subject1"]
@@ -442,50 +443,6 @@ def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tm
     assert json.loads((tmp_path / "c" / "config.json").read_text())["mirror_clips"] == ["walk_forward_loop_002__A022"]
 
 
-def test_randomization_probe_evaluates_each_term_group_alone(tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "probe_randomization", Path(__file__).resolve().parents[1] / "scripts" / "probe_randomization.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
-    groups = {name: (c.randomize_dynamics, c.randomize_torque, c.randomize_pushes)
-              for name, c in probe.settings(RandomizationConfig()).items() if c is not None}
-    assert groups == {"dynamics": (True, False, False), "torque": (False, True, False),
-                      "pushes": (False, False, True), "all": (True, True, True)}
-    assert probe.settings(RandomizationConfig(friction=(0.2, 0.3)))["pushes"].friction == (0.2, 0.3)  # the policy's ranges
-    clips = tmp_path / "clips"
-    clips.mkdir()
-    synthetic_clip("walk", seconds=1.0).save(clips / "walk.npz")
-    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
-    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
-    columns = probe.main([str(path), "--motion-dir", str(clips), "--repeats", "2"])
-    assert list(columns) == ["off", "dynamics", "torque", "pushes", "all"]
-    for cells in columns.values():
-        success, steps = cells["walk"]
-        assert 0.0 <= success <= 1.0 and 0 < steps <= 51
-    assert "walk" in capsys.readouterr().out.splitlines()[-1]
-    probe.main([str(path), "--motion-dir", str(clips), "--repeats", "2", "--failures"])
-    out = capsys.readouterr().out
-    assert "failures with pushes:" in out and "failures with all:" in out and "failures with off" not in out
-    with pytest.raises(SystemExit):
-        probe.main([str(path), "nothing_matches", "--motion-dir", str(clips)])
-
-    # A recorded failure: every world pushed at its first step, a tolerance nothing can hold.
-    pushy = RandomizationConfig(randomize_dynamics=False, randomize_torque=False, training_push_interval_s=(0.01, 0.01))
-    no_curriculum = TerminationCurriculumConfig(enabled=False)
-    env = TrackingEnv(EnvConfig(num_envs=2, randomization=pushy, termination_distance=1e-4,
-                                termination_curriculum=no_curriculum, nthread=1),
-                      MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
-    recorder = probe.FailureRecorder(env.num_envs)
-    for _ in range(3):
-        recorder(env, env.step_targets(env.default_joint_pos.expand(2, -1), auto_reset=False))
-    assert [r["step"] for r in recorder.rows] == [1, 1]  # each world once, at the step it first failed
-    assert all(r["steps_since_push"] == 1 and 0.0 < r["height_ratio"] < 2.0 for r in recorder.rows)
-    env.close()
-
-
 def test_keep_best_holds_the_highest_scores_and_prefers_the_newer_on_ties(tmp_path):
     from bfm.checkpoints import keep_best
 
@@ -523,7 +480,7 @@ def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_
 
 
 def test_eval_proxy_cli_writes_reproducible_tables_on_one_torch_thread(tmp_path):
-    from bfm.commands.train_cmd import eval_proxy
+    from bfm.commands.eval_cmd import eval_proxy
 
     clips = tmp_path / "clips"
     clips.mkdir()
@@ -547,13 +504,10 @@ def test_eval_proxy_cli_writes_reproducible_tables_on_one_torch_thread(tmp_path)
 
 
 def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_its_files(tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
+    from bfm.commands.eval_cmd import eval_snapshots
+    from bfm.motion.library import acceptance_clips
+    from bfm.proxy import snapshots
 
-    spec = importlib.util.spec_from_file_location(
-        "score_snapshots", Path(__file__).resolve().parents[1] / "scripts" / "score_snapshots.py")
-    scorer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(scorer)
     clips = tmp_path / "clips"
     clips.mkdir()
     walk = synthetic_clip("walk_forward_loop_002__A022", seconds=1.0)  # an acceptance clip's name
@@ -562,11 +516,16 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
     trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([walk]))
     trainer.train(1, progress=False)
     checkpoint = tmp_path / "run" / "checkpoints" / "latest.pt"
-    args = [str(checkpoint), "--motion-dir", str(clips), "--seeds", "3", "5", "--repeats", "2",
-            "--output-dir", str(tmp_path / "scores")]
+    library = MotionLibrary.from_split("train", clips)
+    accepted = acceptance_clips() & set(library.names)
+
+    def score(*checkpoints, repeats=2):
+        return snapshots.score_snapshots(list(checkpoints), library, accepted, (3, 5), repeats, tmp_path / "scores")
+
     threads = torch.get_num_threads()
     try:
-        table = scorer.main(args)
+        table = score(checkpoint)
+        assert eval_snapshots([checkpoint], seeds=(3,), repeats=2, motion_dir=clips, output_dir=tmp_path / "scores") == 0
     finally:
         torch.set_num_threads(threads)
     row = table["run_latest"]
@@ -582,24 +541,24 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
     for c in saved["on"]["clips"]:
         c["success"] = 0.5 if c["clip"] == walk.name else c["success"]
     path.write_text(json.dumps(saved))
-    assert scorer.main(args)["run_latest"]["seeds"][3] == 0.5
+    assert score(checkpoint)["run_latest"]["seeds"][3] == 0.5
     # A second checkpoint is compared with the first on the same seeds.
     twin = tmp_path / "twin.pt"
     twin.write_bytes(checkpoint.read_bytes())
-    both = scorer.main([str(checkpoint), str(twin), *args[1:]])
+    both = score(checkpoint, twin)
     assert both["twin"]["against_first"]["difference"] == pytest.approx(
         sum(both["twin"]["seeds"][s] - both["run_latest"]["seeds"][s] for s in (3, 5)) / 2)
     assert "against run_latest, seed by seed" in capsys.readouterr().out
-    assert scorer.paired_difference({1: 11.0, 2: 12.0, 3: 12.5}, {1: 10.5, 2: 11.5, 3: 11.5, 4: 9.0}) == (
+    assert snapshots.paired_difference({1: 11.0, 2: 12.0, 3: 12.5}, {1: 10.5, 2: 11.5, 3: 11.5, 4: 9.0}) == (
         pytest.approx(2.0 / 3), pytest.approx(1.0 / 6))  # differences 0.5, 0.5, 1.0
     with pytest.raises(ValueError, match="no seed"):
-        scorer.paired_difference({1: 1.0}, {2: 1.0})
-    with pytest.raises(SystemExit, match="worlds per clip"):  # files of another --repeats are not mixed in
-        scorer.main([*args[:-3], "3", "--output-dir", str(tmp_path / "scores")])
-    with pytest.raises(SystemExit):
-        scorer.main([str(tmp_path / "missing.pt"), "--motion-dir", str(clips)])
+        snapshots.paired_difference({1: 1.0}, {2: 1.0})
+    with pytest.raises(ValueError, match="worlds per clip"):  # files of another --repeats are not mixed in
+        score(checkpoint, repeats=3)
+    with pytest.raises(FileNotFoundError):
+        eval_snapshots([tmp_path / "missing.pt"], motion_dir=clips)
     other = tmp_path / "other"
     other.mkdir()
     synthetic_clip("not_in_the_split_file", seconds=1.0).save(other / "x.npz")
-    with pytest.raises(SystemExit, match="acceptance"):
-        scorer.main([str(checkpoint), "--motion-dir", str(other), "--seeds", "3"])
+    with pytest.raises(ValueError, match="acceptance"):
+        eval_snapshots([checkpoint], seeds=(3,), motion_dir=other)

@@ -2,9 +2,11 @@
 
 import torch
 
-from bfm.cvae import CVAEConfig
-from bfm.dagger import BFMPolicy, MaskCurriculumConfig
+from bfm.configs import RunConfig
 from bfm.evaluation import evaluate, make_eval_env
+from bfm.foundation.config import MaskCurriculumConfig
+from bfm.foundation.cvae import CVAEConfig
+from bfm.foundation.policy import BFMPolicy
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig
 from bfm.scratch import ScratchTrainConfig, ScratchTrainer
@@ -22,7 +24,7 @@ def tiny_config(**kw) -> ScratchTrainConfig:
                       max_episode_s=0.06),  # episodes of 3 steps, so the mask curriculum sees some end
         cvae=TINY, ppo=PPOConfig(num_steps_per_env=4, num_mini_batches=2, critic_hidden_dims=(16,)),
         masks=MaskCurriculumConfig(episode_length_threshold=1.0), mining=MiningConfig(enabled=False),
-        normalizer_warmup_steps=2, update_threads=1, **kw)
+        normalizer_warmup_steps=2, run=RunConfig(update_threads=1), **kw)
 
 
 def test_scratch_trains_with_the_kl_term_and_saves_a_bfm(assets, tmp_path):

@@ -1,11 +1,12 @@
 import pytest
 import torch
 
-from bfm.cvae import BFMCVAE, CVAEConfig
+from bfm.configs import RunConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig
+from bfm.foundation.latent import LatentRule, compose, latent_action, modulate
+from bfm.foundation.modes import mode_mask
 from bfm.goals import tracking_goal, velocity_goal, vr_goal
 from bfm.interface import INTERFACE
-from bfm.latent import LatentRule, compose, latent_action, modulate
-from bfm.modes import mode_mask
 from bfm.motion.library import MotionLibrary
 from bfm.robot import G1, short_body_name
 from bfm.rollout import command_goal, run_rollout
@@ -100,7 +101,8 @@ def test_rollout_records_states_actions_latents_and_metrics(model, env):
 
 
 def test_residual_policy_starts_as_the_bfm_and_trains(model, tmp_path, assets):
-    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.foundation.config import BFMTrainConfig
+    from bfm.foundation.policy import BFMPolicy
     from bfm.proxy.config import PPOConfig
     from bfm.residual import ResidualPolicy, ResidualTrainConfig, ResidualTrainer
 
@@ -110,7 +112,7 @@ def test_residual_policy_starts_as_the_bfm_and_trains(model, tmp_path, assets):
         env=EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2),
         ppo=PPOConfig(num_steps_per_env=4, num_mini_batches=2, num_learning_epochs=1, actor_hidden_dims=(16,),
                       critic_hidden_dims=(16,)),
-        save_interval=1, normalizer_warmup_steps=2, update_threads=1,
+        normalizer_warmup_steps=2, run=RunConfig(save_interval=1, update_threads=1),
     )
     trainer = ResidualTrainer(cfg, tmp_path, library=lib, bfm=bfm)
     assert trainer.env.termination.final == pytest.approx(0.3 + 0.02 * 2.0)
@@ -129,7 +131,8 @@ def test_tsne_has_one_point_per_latent_with_its_label(model, tmp_path, assets):
     import json
 
     from bfm import tsne
-    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.foundation.config import BFMTrainConfig
+    from bfm.foundation.policy import BFMPolicy
 
     policy = BFMPolicy(model, BFMTrainConfig(cvae=TINY))
     latents, labels = tsne.collect_latents(policy, seconds=0.4, stride=1)
@@ -154,7 +157,7 @@ def test_from_scratch_comparison_run_and_the_curves_figure(tmp_path, assets):
         base="none", env=EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2),
         ppo=PPOConfig(num_steps_per_env=4, num_mini_batches=2, num_learning_epochs=1, actor_hidden_dims=(16,),
                       critic_hidden_dims=(16,)),
-        save_interval=1, normalizer_warmup_steps=2, update_threads=1,
+        normalizer_warmup_steps=2, run=RunConfig(save_interval=1, update_threads=1),
     )
     trainer = ResidualTrainer(cfg, tmp_path / "scratch", library=lib)  # no BFM needed
     assert trainer.bfm is None

@@ -20,8 +20,9 @@ LONG_JOB = {"kind": "imitation", "params": {"clips": [CLIP], "steps": 100000, "b
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory, assets):
     """A checkpoint folder with one (untrained) BFM, enough to exercise the latent paths."""
-    from bfm.cvae import BFMCVAE
-    from bfm.dagger import BFMPolicy, BFMTrainConfig
+    from bfm.foundation.config import BFMTrainConfig
+    from bfm.foundation.cvae import BFMCVAE
+    from bfm.foundation.policy import BFMPolicy
     from bfm.robot import G1
     from bfm.sim import observations as obs
     from bfm.sim.env import EnvConfig

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from bfm.cvae import BFMCVAE, CVAEConfig
-from bfm.dagger import BFMPolicy, BFMTrainConfig
+from bfm.configs import RunConfig
+from bfm.foundation.config import BFMTrainConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig
+from bfm.foundation.policy import BFMPolicy
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.trainer import ProxyTrainer
@@ -33,7 +35,7 @@ def libraries(assets):
 def policy_files(libraries, tmp_path_factory):
     out = tmp_path_factory.mktemp("models")
     cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
-                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, update_threads=1)
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, run=RunConfig(update_threads=1))
     proxy = ProxyTrainer(cfg, out / "proxy_run", library=libraries["train"]).policy().save(out / "proxy.pt")
     torch.manual_seed(0)
     model = BFMCVAE(25 * 75, 1104, 23, TINY)

@@ -8,7 +8,8 @@ from typing import Literal
 import numpy as np
 from tyro.conf import Positional
 
-from bfm.motion.clip import ClipError, MotionClip, export_mjlab_clip, import_mjlab_clip, load_clip
+from bfm.motion.clip import ClipError, MotionClip, import_mjlab_clip, load_clip
+from bfm.motion.export import export_mjlab_clip
 from bfm.motion.library import load_splits
 
 

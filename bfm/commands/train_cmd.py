@@ -1,20 +1,19 @@
-"""`bfm train ...` and `bfm eval ...`."""
+"""`bfm train ...`: the trainers (proxy PPO, DAgger distillation of the BFM, residual learning, the
+from-scratch baseline) and the export of their deployable files."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
-from typing import Literal
 
 from tyro.conf import Positional
 
 from bfm.checkpoints import RUNTIME_ENV_FIELDS, resume_config, retake_fields
-from bfm.dagger import BFMTrainConfig
+from bfm.foundation.config import BFMTrainConfig
 from bfm.proxy.config import ProxyTrainConfig
 from bfm.residual import ResidualTrainConfig
 from bfm.scratch import ScratchTrainConfig
-from bfm.tables import TablesConfig
 
 
 def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: int, resume: bool, progress: bool,
@@ -139,86 +138,6 @@ def export_proxy(run: Positional[Path], output: Path = DEFAULT_TEACHER, learner:
     return 0
 
 
-def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
-               randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
-               output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234,
-               without: tuple[Literal["dynamics", "torque", "pushes"], ...] = ()) -> int:
-    """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
-
-    Args:
-        checkpoint: A proxy policy file or training checkpoint.
-        split: Which clips.
-        randomize: Domain randomisation off, on, or both (two tables).
-        repeats: Worlds per clip (with randomisation, each draws other dynamics).
-        output: Also write the results as JSON here.
-        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
-        seed: Seed of the randomised worlds (the reported tables use the default; choose snapshots with
-            another, so the choice does not pick the luck of the reported worlds).
-        without: Parts of the randomisation left out with it on (dynamics: CoM, masses, friction, gains;
-            torque: the random torque injection; pushes), to see which of them the failures come from.
-    """
-    from bfm.proxy.policy import ProxyPolicy
-
-    return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output,
-                                seed, without)
-
-
-def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
-                         output: Path | None, seed: int = 1234, without: tuple[str, ...] = ()) -> int:
-    """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
-    import torch
-
-    from bfm.evaluation import evaluate, make_eval_env
-    from bfm.motion.library import MotionLibrary
-
-    # The batch is one world per clip and repeat, so the matmuls are tiny and the physics pool owns the
-    # cores; a second torch thread only spins against it (a 4-repeat train eval beside training: 157 s
-    # with torch's default 2 threads, 31 s with 1; alone 26 s and 23 s).
-    torch.set_num_threads(1)
-    library = MotionLibrary.from_split(split, motion_dir)
-    results = {}
-    for setting in (("off", "on") if randomize == "both" else (randomize,)):
-        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed,
-                            without=without)
-        result = evaluate(policy, env, repeats=repeats)
-        env.close()
-        left_out = f" without {', '.join(without)}" if setting == "on" and without else ""
-        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}{left_out}"))
-        results[setting] = result.to_dict()
-        if left_out:
-            results[setting]["without"] = list(without)
-        groups = _by_category(result)
-        if groups:
-            print(_category_line(groups))
-            results[setting]["categories"] = {name: {"clips": len(sub.clips), "success_rate": sub.success_rate}
-                                              for name, sub in groups.items()}
-        print()
-    if output is not None:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(json.dumps(results, indent=2))
-    return 0
-
-
-def _by_category(result) -> dict:
-    """The evaluated clips of each category of motions/splits.json, and of locomotion + turning together
-    (the proxy issue's acceptance set)."""
-    from bfm.motion.library import acceptance_clips, load_splits
-
-    groups = {**load_splits()["categories"], "locomotion+turning": acceptance_clips()}
-    subsets = {name: result.subset(set(clips)) for name, clips in groups.items()}
-    return {name: sub for name, sub in subsets.items() if sub.clips}
-
-
-def _category_line(groups: dict) -> str:
-    parts = [f"{name} {sub.success_rate:.2f} ({sub.success_rate * len(sub.clips):.1f} of {len(sub.clips)})"
-             for name, sub in groups.items()]
-    return ("success by category: " + ", ".join(parts)) if parts else ""
-
-
-COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy}
-EVAL_COMMANDS = {"proxy": eval_proxy}
-
-
 def teacher_path(state: dict | None, proxy: Path | None) -> Path:
     """The teacher a DAgger run distils from: a fresh run's --proxy (default: the committed proxy); a resumed
     run's own teacher file unless --proxy names another copy (its weights must match: the trainer checks the
@@ -230,7 +149,7 @@ def teacher_path(state: dict | None, proxy: Path | None) -> Path:
 
 def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig(),
               log_dir: Path = Path("runs/bfm"), iterations: int = 1000, resume: bool = False,
-              progress: bool = True, take: tuple[str, ...] = ()) -> int:
+              init_from: Path | None = None, progress: bool = True, take: tuple[str, ...] = ()) -> int:
     """Distil the BFM (CVAE) from a proxy checkpoint with DAgger under Bernoulli masks (resumable).
 
     Args:
@@ -241,16 +160,35 @@ def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl.
         iterations: DAgger iterations in this call.
         resume: Continue from LOG_DIR/checkpoints/latest.pt with the config stored there.
+        init_from: Start a new run from a BFM policy file (e.g. checkpoints/bfm/bfm.pt), for when the run
+            folder behind it is gone: its weights and normalisers, and from its card the mask-curriculum p
+            and the counters when recorded (Adam starts fresh). The settings come from the policy's config
+            (run settings, physics threads and --take fields from this command line). Its card's teacher
+            fingerprint must match the teacher's, else the run is refused.
         progress: Show a progress bar.
-        take: With --resume, config fields or sections as dotted paths (e.g. ``dagger.prior_path_weight``)
-            taken from this command line instead of the checkpoint.
+        take: With --resume or --init-from, config fields or sections as dotted paths (e.g.
+            ``dagger.prior_path_weight``) taken from this command line instead of the checkpoint or policy.
     """
-    from bfm.dagger import DAggerTrainer
+    from bfm.foundation.dagger import DAggerTrainer
+
+    if init_from is not None:
+        if resume:
+            raise ValueError("--resume and --init-from exclude each other")
+        from bfm.foundation.policy import BFMPolicy
+
+        runtime = ("run",) + tuple(f"env.{name}" for name in RUNTIME_ENV_FIELDS)
+        config = retake_fields(BFMPolicy.load(init_from).config, config, runtime + tuple(take))
 
     def make(cfg, state):  # a resumed run keeps the teacher weights it started with
         return DAggerTrainer(cfg, teacher_path(state, proxy), log_dir)
 
-    return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress, retake=tuple(take))
+    def warm_start(trainer):
+        if init_from is not None:
+            restored = trainer.init_from_policy(init_from)
+            print(f"starting at iteration {trainer.iteration} ({trainer.env_steps} env steps): {restored}")
+
+    return _run_training(make, BFMTrainConfig, config, log_dir, iterations, resume, progress,
+                         on_fresh_start=warm_start, retake=tuple(take))
 
 
 def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None,
@@ -264,12 +202,13 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
         half: Store the network weights as fp16 (half the size; they load as fp32, results move by ~0.1 mm).
     """
     from bfm.checkpoints import load_checkpoint
-    from bfm.dagger import CHECKPOINT_KIND, BFMPolicy
+    from bfm.foundation.policy import CHECKPOINT_KIND, BFMPolicy
     from bfm.onnx_export import export_onnx
 
     state = load_checkpoint(run / "checkpoints" / "latest.pt", (CHECKPOINT_KIND + ".train",), "BFM training")
     policy = BFMPolicy.from_data(state)
-    card = {"iteration": state["iteration"], "env_steps": state["env_steps"]}
+    # What `bfm train bfm --init-from` carries on from (older checkpoints have no wall time or mask p).
+    card = {key: state[key] for key in ("iteration", "env_steps", "wall_time", "mask_p") if key in state}
     if state.get("teacher"):
         card["teacher"] = state["teacher"]
     policy.save(output, card=card, half=half)
@@ -278,33 +217,6 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
         export_onnx(policy.model, onnx)
         print(f"wrote {onnx}")
     return 0
-
-
-def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
-             randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
-             motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior") -> int:
-    """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
-
-    Args:
-        checkpoint: A BFM policy file or training checkpoint.
-        mode: Control mode: tracking, vr, locomotion, root_only, keypoints_only, joints_only.
-        split: Which clips.
-        randomize: Domain randomisation off, on, or both.
-        repeats: Worlds per clip.
-        output: Also write the results as JSON here.
-        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
-        latent: "prior" (the deployed BFM) or "posterior" (the encoder's mean on the privileged state: how
-            much of the gap to the teacher is the prior's).
-    """
-    from bfm.dagger import BFMPolicy
-
-    policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
-    return _evaluate_and_report(policy, f"BFM ({mode}, {latent})", split, motion_dir, randomize, repeats, output)
-
-
-COMMANDS["bfm"] = train_bfm
-COMMANDS["export-bfm"] = export_bfm
-EVAL_COMMANDS["bfm"] = eval_bfm
 
 
 def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/residual"), iterations: int = 500,
@@ -323,180 +235,6 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
 
     return _run_training(lambda cfg, _: ResidualTrainer(cfg, log_dir), ResidualTrainConfig, config, log_dir,
                          iterations, resume, progress, output)
-
-
-def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path("reports/tsne"),
-         seconds: float = 4.0, perplexity: float = 30.0) -> int:
-    """t-SNE of BFM latents for standing, walking forward/backward and sidesteps; writes PNG and JSON.
-
-    Args:
-        checkpoint: A BFM policy file.
-        output: Folder for tsne.png and tsne.json.
-        seconds: Seconds of tracking per behaviour.
-        perplexity: t-SNE perplexity.
-    """
-    from bfm import tsne as tsne_lib
-    from bfm.dagger import BFMPolicy
-
-    policy = BFMPolicy.load(checkpoint)
-    latents, labels = tsne_lib.collect_latents(policy, seconds=seconds)
-    points = tsne_lib.project(latents, perplexity=perplexity)
-    png, js = tsne_lib.save(points, labels, output)
-    print(f"{len(labels)} latents -> {png}, {js}")
-    return 0
-
-
-COMMANDS["residual"] = train_residual
-
-
-def curve(run: Positional[Path], output: Path = Path("reports/curve.png"), title: str = "") -> int:
-    """Plot a training run's learning curve (episode length, return, link distance, mining evals).
-
-    Args:
-        run: A run folder with progress.jsonl.
-        output: The PNG to write.
-        title: Figure title.
-    """
-    from bfm.reports import learning_curve
-
-    print(f"wrote {learning_curve(run, output, title)}")
-    return 0
-
-
-def compare(runs: Positional[list[Path]], labels: list[str] | None = None, output: Path = Path("reports/compare.png"),
-            title: str = "") -> int:
-    """Curves of several runs side by side over samples: mean keypoint deviation and episode length
-    (residual learning on the BFM versus PPO from scratch on the same clip, paper V.D); PNG and JSON.
-
-    Args:
-        runs: Run folders with progress.jsonl.
-        labels: One label per run (default: the folder names).
-        output: The PNG to write (the summary goes beside it as .json).
-        title: Figure title.
-    """
-    from bfm.reports import compare_runs
-
-    png, summary = compare_runs(runs, labels or [r.name for r in runs], output, title)
-    png.with_suffix(".json").write_text(json.dumps(summary, indent=2))
-    for label, s in summary.items():
-        print(f"{label}: {s['env_steps']} steps, deviation final {s['final_deviation_mm']:.1f} mm, "
-              f"best {s['best_deviation_mm']:.1f} mm, episode length {s['final_episode_length']:.1f}")
-    print(f"wrote {png}")
-    return 0
-
-
-def mining(runs: Positional[list[Path]], since: int = 0, until: int | None = None) -> int:
-    """Mining evaluations of proxy runs (all training clips, randomisation on) averaged over an iteration
-    window, side by side: success rate (of the clips not filtered then), MPKPE, how many acceptance clips
-    (locomotion + turning) an evaluation tracked (over the window and its two halves), and each clip's
-    share of evaluations tracked to the end (filtered clips are still evaluated).
-
-    Args:
-        runs: Proxy run folders with mining.jsonl.
-        since: Only evaluations after this iteration (e.g. where two runs forked).
-        until: Only evaluations up to this iteration (default: all).
-    """
-    from bfm.reports import mining_summary
-
-    summaries = [mining_summary(run, since, until) for run in runs]
-    names = sorted({c for s in summaries for c in s["clip_success"]})
-    width = max(len(n) for n in names)
-    print(f"{'':{width}}  " + "  ".join(f"{r.name[:14]:>14}" for r in runs))
-    print(f"{'evaluations (iterations)':{width}}  " + "  ".join(
-        f"{s['evaluations']:>3} ({s['iterations'][0]}-{s['iterations'][1]})".rjust(14) for s in summaries))
-    print(f"{'success rate':{width}}  " + "  ".join(f"{s['success_rate']:>14.3f}" for s in summaries))
-    print(f"{'MPKPE mm':{width}}  " + "  ".join(f"{s['mpkpe_mm']:>14.1f}" for s in summaries))
-    print(f"{'acceptance clips tracked':{width}}  " + "  ".join(
-        f"{s['acceptance_tracked']:.2f} of {s['acceptance_clips']}".rjust(14) for s in summaries))
-    print(f"{'  first half, second half':{width}}  " + "  ".join(
-        f"{s['acceptance_tracked_halves'][0]:.2f}, {s['acceptance_tracked_halves'][1]:.2f}".rjust(14)
-        for s in summaries))
-    for name in names:
-        cells = [s["clip_success"].get(name) for s in summaries]
-        print(f"{name:{width}}  " + "  ".join(f"{c:>14.2f}" if c is not None else f"{'-':>14}" for c in cells))
-    return 0
-
-
-def archive(run: Positional[Path], output: Path = Path("reports/proxy_run"), every: int = 10) -> int:
-    """Copy a run's logs, thinned, into a committed folder that keeps its history across sessions
-    (progress every EVERY-th iteration, every mining evaluation, filtered clips); rows the archive holds
-    from the run's first iteration on are replaced. `bfm report curve OUTPUT` draws the whole history.
-
-    Args:
-        run: The run folder (progress.jsonl, mining.jsonl).
-        output: The archive folder.
-        every: Keep every EVERY-th progress row.
-    """
-    from bfm.reports import archive_run
-
-    counts = archive_run(run, output, every)
-    print(f"archived {run} into {output}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
-    return 0
-
-
-REPORT_COMMANDS = {"curve": curve, "compare": compare, "mining": mining, "archive": archive}
-
-
-def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
-    """Write the paper's Table III (VR teleoperation, motion tracking) and Table IV (locomotion) on our data.
-
-    Rows: proxy, specialist per task, HOVER-style, BFM by RL from scratch, BFM, BFM with modulation lambda;
-    columns: train split, test split, held-out human clips. Rows whose model path is empty say "not
-    trained". Writes table3.md/.csv, table4.md/.csv and tables.json under OUTPUT.
-
-    Args:
-        config: Which policy files fill which rows (--config.models.hover PATH, ...), lambdas, sets.
-        output: Folder for the tables.
-    """
-    import shlex
-    import sys
-
-    from bfm.tables import TableBuilder, write_tables
-
-    builder = TableBuilder(config)
-    command = "bfm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    for path in write_tables(builder, output, command):
-        print(f"wrote {path}")
-    print((output / "table3.md").read_text())
-    print((output / "table4.md").read_text())
-    return 0
-
-
-def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_only", mode_b: str = "keypoints_only",
-                 steps: int = 11, seconds: float | None = None, output: Path = Path("reports/composition")) -> int:
-    """Composition sweep: alpha from 0 to 1 between two control modes on one clip; PNG and JSON.
-
-    Args:
-        checkpoint: A BFM policy file.
-        clip: A clip name of the fetched set (see `bfm motions list`).
-        mode_a: The mode at alpha = 0.
-        mode_b: The mode at alpha = 1.
-        steps: Number of alphas, evenly from 0 to 1.
-        seconds: Track only the clip's first SECONDS.
-        output: Folder for composition.png and composition.json.
-    """
-    import numpy as np
-
-    from bfm.dagger import BFMPolicy
-    from bfm.motion.library import MotionLibrary
-    from bfm.tables import composition_sweep, plot_sweep
-
-    if steps < 2:
-        raise SystemExit("--steps must be at least 2")
-    policy = BFMPolicy.load(checkpoint)
-    sweep = composition_sweep(policy, MotionLibrary.from_split("all"), clip, mode_a, mode_b,
-                              np.linspace(0.0, 1.0, steps), seconds)
-    output.mkdir(parents=True, exist_ok=True)
-    (output / "composition.json").write_text(json.dumps(sweep, indent=2))
-    png = plot_sweep(sweep, output / "composition.png")
-    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"]):
-        print(f"alpha {a:.2f}: MPKPE {e:7.1f} mm, tracked {s:.2f} of the clip")
-    print(f"wrote {png}")
-    return 0
-
-
-EVAL_COMMANDS["tables"] = eval_tables
-EVAL_COMMANDS["compose"] = eval_compose
 
 
 def train_bfm_scratch(config: ScratchTrainConfig = ScratchTrainConfig(), log_dir: Path = Path("runs/bfm_scratch"),
@@ -518,4 +256,5 @@ def train_bfm_scratch(config: ScratchTrainConfig = ScratchTrainConfig(), log_dir
                          iterations, resume, progress, output)
 
 
-COMMANDS["bfm-scratch"] = train_bfm_scratch
+COMMANDS = {"proxy": train_proxy, "export-proxy": export_proxy, "bfm": train_bfm, "export-bfm": export_bfm,
+            "residual": train_residual, "bfm-scratch": train_bfm_scratch}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bfm.robot import JOINT_NAMES, JOINT_NAMES_29
+from bfm.robot import G1, JOINT_NAMES, JOINT_NAMES_29, STAND_ROOT_HEIGHT
 
 FORMAT_VERSION = 1
 _MIN_FRAMES = 2
@@ -199,31 +199,14 @@ def import_mjlab_clip(path: str | Path, name: str | None = None) -> MotionClip:
     )
 
 
-def export_mjlab_clip(clip: MotionClip, path: str | Path) -> Path:
-    """Write a clip in the mjlab / BeyondMimic layout, with all 30 bodies by forward kinematics."""
-    from bfm.kinematics import G1Kinematics
-
-    kin = G1Kinematics.from_assets(freeze_wrists=False)
-    body_pos, body_quat = kin.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
-    body_lin_vel = finite_difference(body_pos.reshape(clip.num_frames, -1), clip.fps).reshape(body_pos.shape)
-    body_ang_vel = np.stack(
-        [quat_finite_difference(body_quat[:, b], clip.fps) for b in range(body_quat.shape[1])], axis=1
-    )
-    body_lin_vel[:, 0] = clip.root_lin_vel
-    body_ang_vel[:, 0] = clip.root_ang_vel
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        path,
-        fps=np.array([clip.fps]),
-        joint_pos=clip.joint_pos.astype(np.float32),
-        joint_vel=clip.joint_vel.astype(np.float32),
-        body_pos_w=body_pos.astype(np.float32),
-        body_quat_w=body_quat.astype(np.float32),
-        body_lin_vel_w=body_lin_vel.astype(np.float32),
-        body_ang_vel_w=body_ang_vel.astype(np.float32),
-    )
-    return path
+def standing_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
+    """Standing still in the G1's default pose at the origin (the fetched clips have no standing take)."""
+    frames = int(seconds * fps) + 1
+    joints = np.zeros((frames, 29))
+    joints[:, G1.controlled_in_29] = G1.default_joint_pos
+    return MotionClip(name="standing", fps=fps, root_pos=np.tile([0.0, 0.0, STAND_ROOT_HEIGHT], (frames, 1)),
+                      root_quat=np.tile([1.0, 0.0, 0.0, 0.0], (frames, 1)), joint_pos=joints,
+                      source="default pose")
 
 
 def finite_difference(x: np.ndarray, fps: float) -> np.ndarray:

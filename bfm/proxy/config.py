@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from bfm.configs import RunConfig
 from bfm.sim.env import EnvConfig
 
 
@@ -112,24 +113,20 @@ class ProxyTrainConfig:
     # left, a clockwise arc -> anticlockwise); the iteration-8950 policy tracked 0.29 of the mirrored train
     # clips against 0.64 of the originals (DR off), so it has not learnt the symmetry by itself.
     mirror_clips: tuple[str, ...] = ()
-    max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
-    save_interval: int = 25  # iterations between checkpoints (latest.pt and a numbered model_*.pt)
+    # While collecting, torch_threads 2 rather than the usual 1: the physics threads and torch never run at
+    # once (the env step is synchronous), so torch may have both cores between physics calls; 2 instead of 1
+    # took policy inference and the per-step bookkeeping from 0.24 to 0.16 s per iteration, 3.9k -> 4.2k
+    # steps/s alone on this machine (measured). Two runs sharing the cores want 1 each.
+    run: RunConfig = RunConfig(torch_threads=2)
     # Checkpoints kept under checkpoints/best/ by how many acceptance clips (locomotion + turning of
     # motions/splits.json) the mining evaluation tracked to their end; 0: none. The rotating checkpoints keep
     # only the last three, and the score moves by several clips between neighbouring evaluations (one
     # randomised world per clip), so the good ones were lost; re-evaluate these with more worlds before shipping.
     keep_best: int = 4
     curriculum_interval: int = 1  # iterations between penalty-curriculum updates
-    # While collecting. The physics threads and torch never run at once (the env step is synchronous), so
-    # torch may have both cores between physics calls: 2 instead of 1 took policy inference and the
-    # per-step bookkeeping from 0.24 to 0.16 s per iteration, 3.9k -> 4.2k steps/s alone on this machine
-    # (measured). Two runs sharing the cores want 1 each.
-    torch_threads: int = 2
-    update_threads: int = 2  # during the PPO update nothing else runs, so the matmuls get every core
     normalizer_warmup_steps: int = 48  # zero-action steps that seed the observation normaliser
     # With --init-from and no saved critic: PPO iterations in which the actor is frozen and only the fresh
     # critic learns (at critic_warmup_learning_rate), so the warm actor is not moved by the advantages of an
     # untrained value function. The adaptive schedule would otherwise see KL 0 and leave the rate alone.
     critic_warmup_iterations: int = 50
     critic_warmup_learning_rate: float = 1.0e-3  # rsl-rl's default rate, for the critic alone
-    seed: int = 0

@@ -34,8 +34,8 @@ class ProxyTrainer:
     checkpoint_kind = CHECKPOINT_KIND + ".train"
 
     def __init__(self, config: ProxyTrainConfig, log_dir: str | Path, library: MotionLibrary | None = None):
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(config.seed)
+        torch.set_num_threads(config.run.torch_threads)
+        torch.manual_seed(config.run.seed)
         self.config = config
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -235,7 +235,7 @@ class ProxyTrainer:
         if self.iteration == 0 and cfg.normalizer_warmup_steps > 0 and not getattr(self, "config_init_from", None):
             self.warm_normalizers()
         obs = self.vec.get_observations()
-        target = min(self.iteration + iterations, cfg.max_iterations)
+        target = min(self.iteration + iterations, cfg.run.max_iterations)
         bar = tqdm(total=target - self.iteration, desc="proxy PPO", disable=not progress, dynamic_ncols=True)
         while self.iteration < target:
             start = time.perf_counter()
@@ -245,9 +245,9 @@ class ProxyTrainer:
             self._pushes = self.env.pushes_applied - pushes_before
             episode_lengths = list(self.env.finished_episode_steps[lengths_before:])
             t_collect = time.perf_counter() - start
-            torch.set_num_threads(cfg.update_threads)
+            torch.set_num_threads(cfg.run.update_threads)
             losses = self._update()
-            torch.set_num_threads(cfg.torch_threads)
+            torch.set_num_threads(cfg.run.torch_threads)
             t_learn = time.perf_counter() - start - t_collect
             self.iteration += 1
             self.env_steps += self.env.num_envs * cfg.ppo.num_steps_per_env
@@ -262,7 +262,7 @@ class ProxyTrainer:
                             fps=f"{stats['fps']:.0f}", lr=f"{self.alg.learning_rate:.1e}")
             if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
                 self.mine()
-            if self.iteration % cfg.save_interval == 0 or self.iteration == target:
+            if self.iteration % cfg.run.save_interval == 0 or self.iteration == target:
                 self.save()
         bar.close()
 
@@ -322,7 +322,7 @@ class ProxyTrainer:
     def eval_env(self) -> TrackingEnv:
         if self._eval_env is None:
             self._eval_env = make_eval_env(self.library, self.config.env, randomize=True,
-                                           repeats=self.config.mining.eval_repeats, seed=self.config.seed + 7)
+                                           repeats=self.config.mining.eval_repeats, seed=self.config.run.seed + 7)
         return self._eval_env
 
     def mine(self) -> None:

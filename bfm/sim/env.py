@@ -225,7 +225,7 @@ class TrackingEnv:
         self.episode_steps[env_ids] = 0
         self.action[env_ids] = 0.0
         self.last_action[env_ids] = 0.0
-        self.last_target_normalized[env_ids] = (ref.joint_pos - self.default_joint_pos) / self.cfg.action_scale
+        self.last_target_normalized[env_ids] = self.target_to_action(ref.joint_pos)
         self.air_time[env_ids] = 0.0
         self.robot = self._read_robot()
         self.foot_contact[env_ids] = self.robot.foot_force[env_ids] > self.cfg.reward.contact_force
@@ -238,14 +238,22 @@ class TrackingEnv:
         return RobotState(**{f.name: getattr(self.robot, f.name)[env_ids] for f in dataclasses.fields(RobotState)})
 
     # --- stepping ---------------------------------------------------------------------------------
-    def action_to_target(self, action: torch.Tensor) -> torch.Tensor:
-        """Absolute joint targets (N, 23) for policy actions, as the simulator will receive them."""
+    def action_to_target(self, action: torch.Tensor, anchor: Literal["reference", "default"] | None = None,
+                         scale: float | None = None) -> torch.Tensor:
+        """Absolute joint targets (N, 23) for policy actions, as the simulator will receive them: the
+        action clamped to +-action_clip, times ``scale``, around ``anchor`` (the next reference frame's
+        joints or the standing pose). Both default to the env's; a model trained in another action space
+        (the BFM: around the standing pose) names its own."""
         action = action.clamp(-self.cfg.action_clip, self.cfg.action_clip)
-        if self.cfg.action_anchor == "reference":
-            anchor = self.ref_next.joint_pos
+        if (anchor or self.cfg.action_anchor) == "reference":
+            base = self.ref_next.joint_pos
         else:
-            anchor = self.default_joint_pos.expand_as(action)
-        return anchor + self.cfg.action_scale * action
+            base = self.default_joint_pos.expand_as(action)
+        return base + (self.cfg.action_scale if scale is None else scale) * action
+
+    def target_to_action(self, targets: torch.Tensor) -> torch.Tensor:
+        """Joint targets as a standing-pose-anchored action, the inverse of ``action_to_target(a, "default")``."""
+        return (targets - self.default_joint_pos) / self.cfg.action_scale
 
     def step(self, action: torch.Tensor, auto_reset: bool = True) -> StepResult:
         """One control step from policy actions (see ``action_to_target``)."""
@@ -262,7 +270,7 @@ class TrackingEnv:
         targets = torch.as_tensor(targets, dtype=torch.float32, device=self.device)
         if targets.shape != (self.num_envs, G1.num_joints):
             raise ValueError(f"targets must have shape ({self.num_envs}, {G1.num_joints}), got {tuple(targets.shape)}")
-        normalized = (targets - self.default_joint_pos) / self.cfg.action_scale
+        normalized = self.target_to_action(targets)
         if action is None:
             action = normalized
         if not torch.all(torch.isfinite(targets)):

@@ -15,215 +15,33 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import deployable, load_checkpoint, save_rotating
-from bfm.configs import from_dict, to_dict
-from bfm.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.checkpoints import load_checkpoint, save_rotating
+from bfm.configs import to_dict
 from bfm.evaluation import evaluate, make_eval_env
-from bfm.modes import mode_mask
+from bfm.foundation.config import BFMTrainConfig
+from bfm.foundation.cvae import BFMCVAE, gaussian_kl
+from bfm.foundation.masks import MaskCurriculum
+from bfm.foundation.modes import mode_mask
+from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
 from bfm.motion.library import MotionLibrary
-from bfm.proxy.config import MiningConfig, mixed_precision_enabled
+from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.robot import G1
-from bfm.sim.env import EnvConfig, TrackingEnv
-
-CHECKPOINT_KIND = "bfm.cvae"
-
-
-@dataclasses.dataclass(frozen=True)
-class MaskCurriculumConfig:
-    """How masks are drawn. ``bernoulli`` is the paper's BFM; ``fixed`` gives a specialist (one mode's mask
-    always); ``hover`` is HOVER's two-stage strategy (a mode first, then each of its elements kept with
-    probability p), the baselines of the paper's tables."""
-
-    strategy: Literal["bernoulli", "fixed", "hover"] = "bernoulli"
-    mode: str = "tracking"  # the specialist's mode (strategy "fixed")
-    hover_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "root_only", "keypoints_only", "joints_only")
-    initial_p: float = 1.0
-    final_p: float = 0.5
-    decay: float = 0.9  # p <- final + (p - final) * decay on each iteration above the threshold
-    episode_length_threshold: float = 100.0  # control steps (2 s)
-    empty_mask_prob: float = 0.05
-
-
-@dataclasses.dataclass(frozen=True)
-class DAggerConfig:
-    num_steps_per_env: int = 24
-    num_learning_epochs: int = 2
-    num_mini_batches: int = 4
-    learning_rate: float = 3.0e-4
-    kl_weight: float = 0.01  # lambda_KL
-    # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
-    # The deployed policy decodes the prior's mean, so what matters is how close rho gets to q: at
-    # lambda_KL = 0.01 the KL stayed at ~13 nats and the prior path tracked at 136 mm where the posterior
-    # path (and the teacher) tracked at 113 mm (measured at 3.3 M steps); a larger late lambda_KL pushes
-    # the encoder's residual towards zero so the prior carries the behaviour.
-    kl_weight_final: float | None = None
-    kl_ramp: tuple[int, int] = (0, 0)  # (start, end) iterations of the ramp; (0, 0): no ramp
-    # Share of worlds that act as the deployed BFM does (decoder on the prior's mean) while collecting; the
-    # rest act on z ~ q as MaskedMimic does. With posterior-only rollouts the prior path is never on-policy:
-    # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
-    # DAgger's point is to label the states the deployed policy visits, so half the worlds visit them.
-    prior_rollout_fraction: float = 0.5
-    # Weight of a second DAgger term on the deployed path (decoder on the prior's mean) beside the paper's
-    # on z ~ q; 0 is the paper's objective. With the iteration-14850 teacher the posterior path tracked the
-    # train clips at 52 mm (the teacher: 56) and the prior path at 126 mm after 9.2 M steps (session 8,
-    # randomisation off): the KL term alone did not bring the prior to the posterior's latent. Not in the
-    # paper; an option to close that gap.
-    prior_path_weight: float = 0.0
-
-    def kl_weight_at(self, iteration: int) -> float:
-        if self.kl_weight_final is None:
-            return self.kl_weight
-        start, end = self.kl_ramp
-        if iteration <= start:
-            return self.kl_weight
-        if iteration >= end:
-            return self.kl_weight_final
-        return self.kl_weight + (self.kl_weight_final - self.kl_weight) * (iteration - start) / (end - start)
-    max_grad_norm: float = 1.0
-    # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
-    mixed_precision: str = "auto"
-
-
-@dataclasses.dataclass(frozen=True)
-class BFMTrainConfig:
-    env: EnvConfig = EnvConfig(num_envs=256)
-    cvae: CVAEConfig = CVAEConfig()
-    dagger: DAggerConfig = DAggerConfig()
-    masks: MaskCurriculumConfig = MaskCurriculumConfig()
-    mining: MiningConfig = MiningConfig()
-    split: str = "train"
-    max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
-    save_interval: int = 25  # iterations between checkpoints
-    torch_threads: int = 1
-    update_threads: int = 2
-    seed: int = 0
-
-
-class MaskCurriculum:
-    def __init__(self, config: MaskCurriculumConfig):
-        self.config = config
-        self.p = config.initial_p
-
-    def update(self, mean_episode_steps: float) -> float:
-        c = self.config
-        if mean_episode_steps > c.episode_length_threshold:
-            self.p = c.final_p + (self.p - c.final_p) * c.decay
-        return self.p
-
-    def sample(self, n: int, interface, generator: torch.Generator) -> torch.Tensor:
-        c = self.config
-        if c.strategy == "fixed":
-            return torch.as_tensor(mode_mask(c.mode, interface)).expand(n, -1).clone()
-        masks = interface.sample_masks(n, self.p, generator)
-        if c.strategy == "hover":
-            modes = torch.stack([torch.as_tensor(mode_mask(m, interface)) for m in c.hover_modes])
-            chosen = torch.randint(len(c.hover_modes), (n,), generator=generator)
-            masks &= modes[chosen]
-            # never leave a world with nothing to follow: keep at least the mode's first element
-            first = modes[chosen].float().argmax(-1)
-            masks[torch.arange(n), first] |= ~masks.any(-1)
-            return masks
-        empty = torch.rand(n, generator=generator) < c.empty_mask_prob
-        masks[empty] = False
-        return masks
-
-
-def half_precision(model: torch.nn.Module) -> dict:
-    """The network weights as fp16 for the deployable file (7.9 -> 4 MB; the prior's input is 2045 wide);
-    they load back as fp32. Normaliser statistics (counts reach millions) and training checkpoints stay fp32."""
-    weights = {name for name, _ in model.named_parameters()}
-    return {k: v.half() if k in weights else v for k, v in model.state_dict().items()}
-
-
-def normalize_targets(env: TrackingEnv, targets: torch.Tensor) -> torch.Tensor:
-    return (targets - env.default_joint_pos) / env.cfg.action_scale
-
-
-def denormalize_actions(env: TrackingEnv, actions: torch.Tensor) -> torch.Tensor:
-    return env.default_joint_pos + env.cfg.action_scale * actions
-
-
-class BFMPolicy:
-    """A trained BFM driving an env in a control mode (the evaluation runner's policy signature)."""
-
-    def __init__(self, model: BFMCVAE, config: BFMTrainConfig, mask: np.ndarray | None = None, lam: float = 0.0,
-                 latent: Literal["prior", "posterior"] = "prior"):
-        if lam < 0:
-            raise ValueError(f"lambda must be >= 0, got {lam}")
-        if latent not in ("prior", "posterior"):
-            raise ValueError(f"latent must be 'prior' or 'posterior', got {latent!r}")
-        self.model = model.eval()
-        self.config = config
-        self.mask = torch.as_tensor(mode_mask("tracking") if mask is None else mask)
-        self.lam = float(lam)
-        self.latent = latent
-
-    def with_mode(self, mode) -> "BFMPolicy":
-        return BFMPolicy(self.model, self.config, mode_mask(mode), self.lam, self.latent)
-
-    def with_modulation(self, lam: float) -> "BFMPolicy":
-        """Behaviour modulation: z = (1 + lam) mu(s, g) - lam mu(s, empty) in this policy's mode."""
-        return BFMPolicy(self.model, self.config, self.mask.numpy(), lam, self.latent)
-
-    def with_latent(self, latent: Literal["prior", "posterior"]) -> "BFMPolicy":
-        """"posterior": act on the encoder's mean (privileged state), a diagnostic of the distillation gap;
-        the deployed BFM is "prior"."""
-        return BFMPolicy(self.model, self.config, self.mask.numpy(), self.lam, latent)
-
-    @torch.no_grad()
-    def __call__(self, env: TrackingEnv) -> torch.Tensor:
-        from bfm.latent import modulate
-
-        mask = self.mask.expand(env.num_envs, -1)
-        proprio, goal = env.real_proprio(), env.control_goal()
-        if self.latent == "posterior":
-            mu_p, _ = self.model.encode_prior(proprio, goal, mask)
-            mu_q, _ = self.model.encode_posterior(env.privileged_observation(), mask, mu_p)
-            return denormalize_actions(env, self.model.decode(proprio, mu_q))
-        if self.lam:
-            action = self.model.decode(proprio, modulate(self.model, proprio, goal, mask, self.lam))
-        else:
-            action = self.model.act(proprio, goal, mask)
-        return denormalize_actions(env, action)
-
-    def save(self, path: str | Path, card: dict | None = None, half: bool = False) -> Path:
-        """The deployable file: the whole CVAE's weights (small) and the config that made it."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
-                    "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
-                             "action": self.model.action_dim},
-                    "model": half_precision(self.model) if half else self.model.state_dict(), "card": card or {}}, path)
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> "BFMPolicy":
-        return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM"))
-
-    @classmethod
-    def from_data(cls, data: dict) -> "BFMPolicy":
-        """From a loaded policy file or training checkpoint (see ``load``)."""
-        config = from_dict(BFMTrainConfig, data["config"])
-        dims = data["dims"]
-        model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()})
-        return cls(model, config)
+from bfm.sim.env import TrackingEnv
 
 
 class DAggerTrainer:
     def __init__(self, config: BFMTrainConfig, proxy_checkpoint: str | Path, log_dir: str | Path,
                  library: MotionLibrary | None = None):
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(config.seed)
+        torch.set_num_threads(config.run.torch_threads)
+        torch.manual_seed(config.run.seed)
         self.config = config
         self.proxy_checkpoint = str(proxy_checkpoint)
         self.proxy = ProxyPolicy.load(proxy_checkpoint)
@@ -242,7 +60,7 @@ class DAggerTrainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate)
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
-        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.generator = torch.Generator().manual_seed(config.run.seed + 1)
         self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
@@ -265,7 +83,7 @@ class DAggerTrainer:
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
             proprio, goal, privileged = env.real_proprio(), env.control_goal(), env.privileged_observation()
-            teacher = normalize_targets(env, env.action_to_target(self.proxy.act(privileged)))
+            teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
             mu_p, _ = model.encode_prior(proprio, goal, self.masks)
             mu_q, sigma_q = model.encode_posterior(privileged, self.masks, mu_p)
             z = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
@@ -273,7 +91,7 @@ class DAggerTrainer:
             action = model.decode(proprio, z)
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher)):
                 store[key].append(value)
-            result = env.step_targets(denormalize_actions(env, action), action=action)
+            result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
                 done = torch.nonzero(result.done).squeeze(-1)
                 self.masks[done] = self.masks_curriculum.sample(len(done), env.interface, self.generator)
@@ -323,7 +141,7 @@ class DAggerTrainer:
 
     def train(self, iterations: int, progress: bool = True) -> None:
         cfg = self.config
-        target = min(self.iteration + iterations, cfg.max_iterations)
+        target = min(self.iteration + iterations, cfg.run.max_iterations)
         bar = tqdm(total=target - self.iteration, desc="BFM DAgger", disable=not progress, dynamic_ncols=True)
         while self.iteration < target:
             start = time.perf_counter()
@@ -333,9 +151,9 @@ class DAggerTrainer:
             lengths = self.env.finished_episode_steps[before:]
             t_collect = time.perf_counter() - start
             self.model.train()
-            torch.set_num_threads(cfg.update_threads)
+            torch.set_num_threads(cfg.run.update_threads)
             losses = self.update(batch)
-            torch.set_num_threads(cfg.torch_threads)
+            torch.set_num_threads(cfg.run.torch_threads)
             self.iteration += 1
             self.env_steps += batch["proprio"].shape[0]
             mean_len = float(np.mean(lengths)) if lengths else float("nan")
@@ -358,7 +176,7 @@ class DAggerTrainer:
                             len=f"{mean_len:.0f}")
             if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
                 self.mine()
-            if self.iteration % cfg.save_interval == 0 or self.iteration == target:
+            if self.iteration % cfg.run.save_interval == 0 or self.iteration == target:
                 self.save()
         bar.close()
 
@@ -368,7 +186,7 @@ class DAggerTrainer:
     @property
     def eval_env(self) -> TrackingEnv:
         if self._eval_env is None:
-            self._eval_env = make_eval_env(self.library, self.env.cfg, randomize=True, seed=self.config.seed + 7)
+            self._eval_env = make_eval_env(self.library, self.env.cfg, randomize=True, seed=self.config.run.seed + 7)
         return self._eval_env
 
     def mine(self) -> None:
@@ -401,9 +219,7 @@ class DAggerTrainer:
     def save(self) -> Path:
         state = {
             "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config),
-            "dims": {"proprio": self.model.proprio_dim, "privileged": self.model.privileged_dim,
-                     "action": self.model.action_dim},
-            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "dims": model_dims(self.model), "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "mask_p": self.masks_curriculum.p, "masks": self.masks, "miner": self.miner.state_dict(),
             "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
@@ -430,6 +246,32 @@ class DAggerTrainer:
         self.env.curriculum.scale = state["curriculum_scale"]
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
+
+    def init_from_policy(self, path: str | Path) -> str:
+        """Start from a BFM policy file (a run whose folder is gone): its weights and normalisers, and from
+        its card the mask-curriculum p and the counters when it records them; Adam starts fresh. The card's
+        teacher fingerprint must be this teacher's: DAgger labels would otherwise come from other weights."""
+        data = load_checkpoint(path, (CHECKPOINT_KIND,), "BFM policy")
+        card = data.get("card") or {}
+        teacher = card.get("teacher")
+        stored = teacher.get("fingerprint") if isinstance(teacher, dict) else None
+        if stored != self.teacher["fingerprint"]:
+            found = f"fingerprint {stored}" if stored else "no teacher fingerprint"
+            raise ValueError(f"{path} records {found} in its card, but the teacher {self.teacher['path']} has "
+                             f"fingerprint {self.teacher['fingerprint']}; start from a policy distilled from this "
+                             "teacher (or name its teacher with --proxy)")
+        self.model.load_state_dict(BFMPolicy.from_data(data).model.state_dict())
+        restored = ["weights and normalisers"]
+        if "mask_p" in card:
+            self.masks_curriculum.p = float(card["mask_p"])
+            self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
+            restored.append(f"mask p {self.masks_curriculum.p:.3f}")
+        counters = [key for key in ("iteration", "env_steps", "wall_time") if key in card]
+        for key in counters:
+            setattr(self, key, type(getattr(self, key))(card[key]))
+        if counters:
+            restored.append(", ".join(counters))
+        return "; ".join(restored)
 
     def resume_latest(self) -> bool:
         latest = self.checkpoint_dir / "latest.pt"

@@ -12,7 +12,7 @@ import dataclasses
 
 import torch
 
-from bfm.cvae import BFMCVAE
+from bfm.foundation.cvae import BFMCVAE
 
 
 def compose(model: BFMCVAE, proprio, goal, mask_a, mask_b, alpha: float | torch.Tensor) -> torch.Tensor:
@@ -27,14 +27,16 @@ def compose(model: BFMCVAE, proprio, goal, mask_a, mask_b, alpha: float | torch.
     return (1.0 - alpha_t) * mu_a + alpha_t * mu_b
 
 
-def modulate(model: BFMCVAE, proprio, goal, mask, lam: float) -> torch.Tensor:
+def modulate(model: BFMCVAE, proprio, goal, mask, lam: float, z: torch.Tensor | None = None) -> torch.Tensor:
+    """z = (1 + lam) z_0 - lam mu(s, empty), where z_0 is ``z`` (e.g. a composition) or mu(s, g masked)."""
     if lam < 0:
         raise ValueError(f"lambda must be >= 0, got {lam}")
-    mu, _ = model.encode_prior(proprio, goal, mask)
+    if z is None:
+        z, _ = model.encode_prior(proprio, goal, mask)
     if lam == 0.0:
-        return mu
+        return z
     mu_empty, _ = model.encode_prior(proprio, goal, torch.zeros_like(mask))
-    return (1.0 + lam) * mu - lam * mu_empty
+    return (1.0 + lam) * z - lam * mu_empty
 
 
 @dataclasses.dataclass
@@ -51,14 +53,9 @@ class LatentRule:
     def latent(self, model: BFMCVAE, proprio: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         n = proprio.shape[0]
         mask = self.mask.expand(n, -1)
-        if self.mask_b is not None:
-            z = compose(model, proprio, goal, mask, self.mask_b.expand(n, -1), self.alpha)
-            if self.lam:
-                # Modulation of a blend: extrapolate the blended latent away from the unconditional one.
-                mu_empty, _ = model.encode_prior(proprio, goal, torch.zeros_like(mask))
-                z = (1.0 + self.lam) * z - self.lam * mu_empty
-            return z
-        return modulate(model, proprio, goal, mask, self.lam)
+        # Modulation of a blend extrapolates the blended latent away from the unconditional one.
+        z = None if self.mask_b is None else compose(model, proprio, goal, mask, self.mask_b.expand(n, -1), self.alpha)
+        return modulate(model, proprio, goal, mask, self.lam, z)
 
 
 @torch.no_grad()

@@ -34,3 +34,11 @@ def mode_mask(mode: str | list[str] | tuple[str, ...], interface: ControlInterfa
             raise MaskError(f"unknown control mode '{mode}'; modes are {sorted(MODES)} (or give element names)")
         return interface.select(MODES[mode])
     return interface.select(list(mode))
+
+
+def mode_of(mask: np.ndarray, interface: ControlInterface = INTERFACE) -> str:
+    """The named mode whose mask ``mask`` is, else "custom"."""
+    for name in MODES:
+        if np.array_equal(mode_mask(name, interface), mask):
+            return name
+    return "custom"

@@ -1,0 +1,241 @@
+"""`bfm eval ...`: the paper's metrics for the proxy and the BFM, its tables, the composition sweep."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from tyro.conf import Positional
+
+from bfm.tables import TablesConfig
+
+
+def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
+               randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
+               output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234,
+               without: tuple[Literal["dynamics", "torque", "pushes"], ...] = ()) -> int:
+    """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
+
+    Args:
+        checkpoint: A proxy policy file or training checkpoint.
+        split: Which clips.
+        randomize: Domain randomisation off, on, or both (two tables).
+        repeats: Worlds per clip (with randomisation, each draws other dynamics).
+        output: Also write the results as JSON here.
+        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
+        seed: Seed of the randomised worlds (the reported tables use the default; choose snapshots with
+            another, so the choice does not pick the luck of the reported worlds).
+        without: Parts of the randomisation left out with it on (dynamics: CoM, masses, friction, gains;
+            torque: the random torque injection; pushes), to see which of them the failures come from.
+    """
+    from bfm.proxy.policy import ProxyPolicy
+
+    return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output,
+                                seed, without)
+
+
+def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
+                         output: Path | None, seed: int = 1234, without: tuple[str, ...] = ()) -> int:
+    """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
+    import torch
+
+    from bfm.evaluation import evaluate, make_eval_env
+    from bfm.motion.library import MotionLibrary
+
+    # The batch is one world per clip and repeat, so the matmuls are tiny and the physics pool owns the
+    # cores; a second torch thread only spins against it (a 4-repeat train eval beside training: 157 s
+    # with torch's default 2 threads, 31 s with 1; alone 26 s and 23 s).
+    torch.set_num_threads(1)
+    library = MotionLibrary.from_split(split, motion_dir)
+    results = {}
+    for setting in (("off", "on") if randomize == "both" else (randomize,)):
+        env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed,
+                            without=without)
+        result = evaluate(policy, env, repeats=repeats)
+        env.close()
+        left_out = f" without {', '.join(without)}" if setting == "on" and without else ""
+        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}{left_out}"))
+        results[setting] = result.to_dict()
+        if left_out:
+            results[setting]["without"] = list(without)
+        groups = _by_category(result)
+        if groups:
+            print(_category_line(groups))
+            results[setting]["categories"] = {name: {"clips": len(sub.clips), "success_rate": sub.success_rate}
+                                              for name, sub in groups.items()}
+        print()
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def _by_category(result) -> dict:
+    """The evaluated clips of each category of motions/splits.json, and of locomotion + turning together
+    (the proxy's acceptance set)."""
+    from bfm.motion.library import acceptance_clips, load_splits
+
+    groups = {**load_splits()["categories"], "locomotion+turning": acceptance_clips()}
+    subsets = {name: result.subset(set(clips)) for name, clips in groups.items()}
+    return {name: sub for name, sub in subsets.items() if sub.clips}
+
+
+def _category_line(groups: dict) -> str:
+    parts = [f"{name} {sub.success_rate:.2f} ({sub.success_rate * len(sub.clips):.1f} of {len(sub.clips)})"
+             for name, sub in groups.items()]
+    return ("success by category: " + ", ".join(parts)) if parts else ""
+
+
+def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
+             randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
+             motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior") -> int:
+    """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
+
+    Args:
+        checkpoint: A BFM policy file or training checkpoint.
+        mode: Control mode: tracking, vr, locomotion, root_only, keypoints_only, joints_only.
+        split: Which clips.
+        randomize: Domain randomisation off, on, or both.
+        repeats: Worlds per clip.
+        output: Also write the results as JSON here.
+        motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
+        latent: "prior" (the deployed BFM) or "posterior" (the encoder's mean on the privileged state: how
+            much of the gap to the teacher is the prior's).
+    """
+    from bfm.foundation.policy import BFMPolicy
+
+    policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
+    return _evaluate_and_report(policy, f"BFM ({mode}, {latent})", split, motion_dir, randomize, repeats, output)
+
+
+def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
+    """Write the paper's Table III (VR teleoperation, motion tracking) and Table IV (locomotion) on our data.
+
+    Rows: proxy, specialist per task, HOVER-style, BFM by RL from scratch, BFM, BFM with modulation lambda;
+    columns: train split, test split, held-out human clips. Rows whose model path is empty say "not
+    trained". Writes table3.md/.csv, table4.md/.csv and tables.json under OUTPUT.
+
+    Args:
+        config: Which policy files fill which rows (--config.models.hover PATH, ...), lambdas, sets.
+        output: Folder for the tables.
+    """
+    import shlex
+    import sys
+
+    from bfm.tables import TableBuilder, write_tables
+
+    builder = TableBuilder(config)
+    command = "bfm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for path in write_tables(builder, output, command):
+        print(f"wrote {path}")
+    print((output / "table3.md").read_text())
+    print((output / "table4.md").read_text())
+    return 0
+
+
+def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_only", mode_b: str = "keypoints_only",
+                 steps: int = 11, seconds: float | None = None, output: Path = Path("reports/composition")) -> int:
+    """Composition sweep: alpha from 0 to 1 between two control modes on one clip; PNG and JSON.
+
+    Args:
+        checkpoint: A BFM policy file.
+        clip: A clip name of the fetched set (see `bfm motions list`).
+        mode_a: The mode at alpha = 0.
+        mode_b: The mode at alpha = 1.
+        steps: Number of alphas, evenly from 0 to 1.
+        seconds: Track only the clip's first SECONDS.
+        output: Folder for composition.png and composition.json.
+    """
+    import numpy as np
+
+    from bfm.foundation.policy import BFMPolicy
+    from bfm.motion.library import MotionLibrary
+    from bfm.tables import composition_sweep, plot_sweep
+
+    if steps < 2:
+        raise SystemExit("--steps must be at least 2")
+    policy = BFMPolicy.load(checkpoint)
+    sweep = composition_sweep(policy, MotionLibrary.from_split("all"), clip, mode_a, mode_b,
+                              np.linspace(0.0, 1.0, steps), seconds)
+    output.mkdir(parents=True, exist_ok=True)
+    (output / "composition.json").write_text(json.dumps(sweep, indent=2))
+    png = plot_sweep(sweep, output / "composition.png")
+    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"]):
+        print(f"alpha {a:.2f}: MPKPE {e:7.1f} mm, tracked {s:.2f} of the clip")
+    print(f"wrote {png}")
+    return 0
+
+
+def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float = 20.0,
+                  randomize: Literal["off", "on", "both"] = "both", seed: int = 1234, output: Path | None = None) -> int:
+    """The BFM following velocity commands from a standing start (the studio's locomotion mode): stand still,
+    0.5 and 1.0 m/s forward, 0.3 m/s backward, left and right, +-0.5 rad/s turning on the spot, 0.5 m/s
+    forward turning at 0.3 rad/s. Per command: falls per world-minute (a fallen world is reset to standing
+    and goes on), mean |v_xy - command| and |yaw rate - command| over the time upright; the last line,
+    ``commands: falls_per_min=F speed_err=E yaw_err=Y``, pools every command.
+
+    Args:
+        checkpoint: A BFM policy file or training checkpoint.
+        worlds: Worlds per command (all commands' worlds run as one batch).
+        seconds: Seconds each world is driven.
+        randomize: Domain randomisation off, on (Table II, pushes included), or both (two tables).
+        seed: Seed of the randomised worlds.
+        output: Also write the results as JSON here.
+    """
+    import torch
+
+    from bfm.foundation.policy import BFMPolicy
+    from bfm.velocity_eval import follow_commands, table, to_dict
+
+    torch.set_num_threads(1)  # as for _evaluate_and_report: small matmuls, the physics pool owns the cores
+    policy = BFMPolicy.load(checkpoint)
+    results = {}
+    for setting in (("off", "on") if randomize == "both" else (randomize,)):
+        per_command, overall = follow_commands(policy, policy.config.env, worlds, seconds, setting == "on", seed)
+        print(table(per_command, overall, f"BFM velocity commands, randomisation {setting} "
+                                          f"({worlds} worlds x {seconds:g} s each)"))
+        print()
+        results[setting] = to_dict(per_command, overall)
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def eval_snapshots(checkpoints: Positional[list[Path]], seeds: tuple[int, ...] = (), repeats: int = 4,
+                   motion_dir: Path | None = None, output_dir: Path | None = None) -> int:
+    """Score proxy snapshots side by side on the acceptance clips (locomotion + turning) over many seeds of
+    randomised worlds, each after the first also against the first, seed by seed (mean difference and
+    standard error): how the shipped snapshots are chosen. Each cell is one ``bfm eval proxy CKPT --split
+    train --randomize on --repeats R --seed S``, the acceptance clips tracked (3 of 4 worlds count 0.75).
+
+    Args:
+        checkpoints: Proxy policy files or training checkpoints.
+        seeds: Seeds of the randomised worlds (default: twenty fixed ones; one seed moves by about a clip).
+        repeats: Randomised worlds per clip and seed.
+        motion_dir: Clips from this folder instead of the training split.
+        output_dir: Write one JSON per checkpoint and seed (NAME_sSEED.json), and read those already
+            there instead of evaluating again, so an interrupted scoring resumes.
+    """
+    import torch
+
+    from bfm.motion.library import MotionLibrary, acceptance_clips
+    from bfm.proxy.snapshots import DEFAULT_SEEDS, score_snapshots
+
+    if repeats < 1:
+        raise ValueError("--repeats must be at least 1")
+    missing = [str(c) for c in checkpoints if not c.is_file()]
+    if missing:
+        raise FileNotFoundError(f"no such checkpoint: {', '.join(missing)}")
+    torch.set_num_threads(1)  # as for _evaluate_and_report: small matmuls, the physics pool owns the cores
+    library = MotionLibrary.from_split("train", motion_dir)
+    accepted = acceptance_clips() & set(library.names)
+    if not accepted:
+        raise ValueError("none of the acceptance clips of motions/splits.json is in this library")
+    score_snapshots(checkpoints, library, accepted, seeds or DEFAULT_SEEDS, repeats, output_dir)
+    return 0
+
+
+COMMANDS = {"proxy": eval_proxy, "snapshots": eval_snapshots, "bfm": eval_bfm, "commands": eval_commands,
+            "tables": eval_tables, "compose": eval_compose}

@@ -1,0 +1,78 @@
+"""Typed configuration of the BFM's distillation: the DAgger update, the mask curriculum, the whole run."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from bfm.configs import RunConfig
+from bfm.foundation.cvae import CVAEConfig
+from bfm.proxy.config import MiningConfig
+from bfm.sim.env import EnvConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskCurriculumConfig:
+    """How masks are drawn. ``bernoulli`` is the paper's BFM; ``fixed`` gives a specialist (one mode's mask
+    always); ``hover`` is HOVER's two-stage strategy (a mode first, then each of its elements kept with
+    probability p), the baselines of the paper's tables."""
+
+    strategy: Literal["bernoulli", "fixed", "hover"] = "bernoulli"
+    mode: str = "tracking"  # the specialist's mode (strategy "fixed")
+    hover_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "root_only", "keypoints_only", "joints_only")
+    initial_p: float = 1.0
+    final_p: float = 0.5
+    decay: float = 0.9  # p <- final + (p - final) * decay on each iteration above the threshold
+    episode_length_threshold: float = 100.0  # control steps (2 s)
+    empty_mask_prob: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class DAggerConfig:
+    num_steps_per_env: int = 24
+    num_learning_epochs: int = 2
+    num_mini_batches: int = 4
+    learning_rate: float = 3.0e-4
+    kl_weight: float = 0.01  # lambda_KL
+    # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
+    # The deployed policy decodes the prior's mean, so what matters is how close rho gets to q: at
+    # lambda_KL = 0.01 the KL stayed at ~13 nats and the prior path tracked at 136 mm where the posterior
+    # path (and the teacher) tracked at 113 mm (measured at 3.3 M steps); a larger late lambda_KL pushes
+    # the encoder's residual towards zero so the prior carries the behaviour.
+    kl_weight_final: float | None = None
+    kl_ramp: tuple[int, int] = (0, 0)  # (start, end) iterations of the ramp; (0, 0): no ramp
+    # Share of worlds that act as the deployed BFM does (decoder on the prior's mean) while collecting; the
+    # rest act on z ~ q as MaskedMimic does. With posterior-only rollouts the prior path is never on-policy:
+    # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
+    # DAgger's point is to label the states the deployed policy visits, so half the worlds visit them.
+    prior_rollout_fraction: float = 0.5
+    # Weight of a second DAgger term on the deployed path (decoder on the prior's mean) beside the paper's
+    # on z ~ q; 0 is the paper's objective. With the iteration-14850 teacher the posterior path tracked the
+    # train clips at 52 mm (the teacher: 56) and the prior path at 126 mm after 9.2 M steps (randomisation
+    # off): the KL term alone did not bring the prior to the posterior's latent. Not in the
+    # paper; an option to close that gap.
+    prior_path_weight: float = 0.0
+    max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
+    # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
+    mixed_precision: str = "auto"
+
+    def kl_weight_at(self, iteration: int) -> float:
+        if self.kl_weight_final is None:
+            return self.kl_weight
+        start, end = self.kl_ramp
+        if iteration <= start:
+            return self.kl_weight
+        if iteration >= end:
+            return self.kl_weight_final
+        return self.kl_weight + (self.kl_weight_final - self.kl_weight) * (iteration - start) / (end - start)
+
+
+@dataclasses.dataclass(frozen=True)
+class BFMTrainConfig:
+    env: EnvConfig = EnvConfig(num_envs=256)
+    cvae: CVAEConfig = CVAEConfig()
+    dagger: DAggerConfig = DAggerConfig()
+    masks: MaskCurriculumConfig = MaskCurriculumConfig()
+    mining: MiningConfig = MiningConfig()
+    split: str = "train"
+    run: RunConfig = RunConfig()

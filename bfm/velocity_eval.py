@@ -1,0 +1,121 @@
+"""Velocity commands followed from a standing start: the studio's locomotion mode, measured.
+
+Every command drives its own worlds of one batched env, all for the same time: the BFM in locomotion mode
+with the goal of ``bfm.goals.velocity_goal``, the reference a clip of standing still. A world that falls
+(``bfm.evaluation.fallen``) or goes unstable is counted and reset to standing at the origin, and goes on,
+so falls are a rate per world-minute. Speed and yaw-rate errors (``bfm.metrics.command_errors``) are
+averaged over the frames the robot is upright.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from bfm.evaluation import fallen, make_eval_env
+from bfm.goals import velocity_goal
+from bfm.metrics import command_errors
+from bfm.motion.clip import standing_clip
+from bfm.motion.library import MotionLibrary
+from bfm.sim.env import EnvConfig
+
+# name: (vx m/s, vy m/s, yaw rate rad/s), in the heading frame (x forward, y left)
+COMMANDS: dict[str, tuple[float, float, float]] = {
+    "stand still": (0.0, 0.0, 0.0),
+    "forward 0.5": (0.5, 0.0, 0.0),
+    "forward 1.0": (1.0, 0.0, 0.0),
+    "backward 0.3": (-0.3, 0.0, 0.0),
+    "left 0.3": (0.0, 0.3, 0.0),
+    "right 0.3": (0.0, -0.3, 0.0),
+    "turn left 0.5": (0.0, 0.0, 0.5),
+    "turn right 0.5": (0.0, 0.0, -0.5),
+    "forward 0.5 turning 0.3": (0.5, 0.0, 0.3),
+}
+
+
+@dataclasses.dataclass
+class CommandResult:
+    name: str
+    command: tuple[float, float, float]
+    falls: int
+    world_minutes: float
+    speed_error: float  # mean |v_xy - command| over upright frames, m/s
+    yaw_error: float  # mean |yaw rate - command| over upright frames, rad/s
+
+    @property
+    def falls_per_minute(self) -> float:
+        return self.falls / self.world_minutes
+
+    def rates(self) -> dict[str, float]:
+        return {"falls": self.falls, "world_minutes": self.world_minutes, "falls_per_min": self.falls_per_minute,
+                "speed_err": self.speed_error, "yaw_err": self.yaw_error}
+
+
+def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> CommandResult:
+    """Several commands' results as one: falls over all world-minutes, errors over all upright frames."""
+    total = max(sum(frames), 1.0)
+    return CommandResult(name, (float("nan"),) * 3, sum(r.falls for r in results), sum(r.world_minutes for r in results),
+                         sum(r.speed_error * f for r, f in zip(results, frames)) / total,
+                         sum(r.yaw_error * f for r, f in zip(results, frames)) / total)
+
+
+@torch.no_grad()
+def follow_commands(policy, env_config: EnvConfig, worlds: int = 4, seconds: float = 20.0, randomize: bool = False,
+                    seed: int = 1234, commands: dict[str, tuple[float, float, float]] = COMMANDS
+                    ) -> tuple[list[CommandResult], CommandResult]:
+    """Each command's result, and all commands pooled. ``policy`` is a BFM policy (``act(env, goal)``),
+    put into locomotion mode here."""
+    if worlds < 1 or seconds <= 0:
+        raise ValueError("worlds must be at least 1 and seconds positive")
+    policy = policy.with_mode("locomotion")
+    library = MotionLibrary([standing_clip(seconds + 1.0)])
+    n = len(commands) * worlds
+    env = make_eval_env(library, env_config, randomize=randomize, repeats=n, seed=seed,
+                        success_distance=float("inf"))
+    command = torch.tensor(list(commands.values()), dtype=torch.float32).repeat_interleave(worlds, 0)
+    goal = torch.cat([velocity_goal(worlds, *c)[0] for c in commands.values()])
+    falls = torch.zeros(n, dtype=torch.long)
+    upright = torch.zeros(n, dtype=torch.float64)
+    sums = {"speed": torch.zeros(n, dtype=torch.float64), "yaw_rate": torch.zeros(n, dtype=torch.float64)}
+    standing = torch.zeros(n, dtype=torch.long)
+    env.reset_to(torch.arange(n), standing, torch.zeros(n))
+    try:
+        for _ in range(int(round(seconds / env.dt))):
+            result = env.step_targets(policy.act(env, goal), auto_reset=False, with_reward=False)
+            down = fallen(result) | result.unstable
+            weight = (~down).double()
+            for key, error in command_errors(result.robot, command).items():
+                sums[key] += torch.nan_to_num(error.double(), nan=0.0) * weight
+            upright += weight
+            falls += down.long()
+            if down.any():
+                idx = torch.nonzero(down).squeeze(-1)
+                env.reset_to(idx, standing[idx], torch.zeros(len(idx)))
+    finally:
+        env.close()
+    results, frames = [], []
+    for k, (name, values) in enumerate(commands.items()):
+        part = slice(k * worlds, (k + 1) * worlds)
+        count = float(upright[part].sum())
+        results.append(CommandResult(name, values, int(falls[part].sum()), worlds * seconds / 60.0,
+                                     float(sums["speed"][part].sum()) / max(count, 1.0),
+                                     float(sums["yaw_rate"][part].sum()) / max(count, 1.0)))
+        frames.append(count)
+    return results, _pooled("commands", results, frames)
+
+
+def table(results: list[CommandResult], overall: CommandResult, title: str = "") -> str:
+    head = f"{'command':26s} {'vx':>5s} {'vy':>5s} {'yaw':>5s} {'falls/min':>9s} {'speed_err':>9s} {'yaw_err':>8s}"
+    rows = [title, head] if title else [head]
+    for r in results:
+        vx, vy, yaw = r.command
+        rows.append(f"{r.name:26s} {vx:5.2f} {vy:5.2f} {yaw:5.2f} {r.falls_per_minute:9.2f} {r.speed_error:9.3f} "
+                    f"{r.yaw_error:8.3f}")
+    rows.append(f"commands: falls_per_min={overall.falls_per_minute:.3f} speed_err={overall.speed_error:.3f} "
+                f"yaw_err={overall.yaw_error:.3f}")
+    return "\n".join(rows)
+
+
+def to_dict(results: list[CommandResult], overall: CommandResult) -> dict:
+    return {"commands": {r.name: {"command": list(r.command), **r.rates()} for r in results}, "all": overall.rates()}
