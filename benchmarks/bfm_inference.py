@@ -8,13 +8,13 @@ Prints median and p99 for batch 1 and batch 256, beside the ONNX Runtime export 
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 from bfm.foundation.cvae import BFMCVAE, CVAEConfig
 from bfm.interface import INTERFACE
@@ -33,17 +33,19 @@ def timings(fn, repeats: int) -> np.ndarray:
     return out * 1000.0
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", type=Path, default=None)
-    parser.add_argument("--repeats", type=int, default=500)
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    if args.checkpoint is not None:
+def main(checkpoint: Path | None = None, repeats: int = 500, threads: int = 1) -> None:
+    """Median and p99 latency of the BFM's act() for batch 1 and 256, in torch and in ONNX Runtime.
+
+    Args:
+        checkpoint: A BFM policy file (default: a fresh model of the default config, same cost).
+        repeats: Timed calls per measurement.
+        threads: Torch and ONNX Runtime intra-op threads.
+    """
+    torch.set_num_threads(threads)
+    if checkpoint is not None:
         from bfm.foundation.policy import BFMPolicy
 
-        model, label = BFMPolicy.load(args.checkpoint).model, str(args.checkpoint)
+        model, label = BFMPolicy.load(checkpoint).model, str(checkpoint)
     else:
         nb, nj = len(G1.tracked_bodies), G1.num_joints
         model = BFMCVAE(25 * obs.real_proprio_frame_dim(nj),
@@ -57,20 +59,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = export_onnx(model, Path(tmp) / "bfm.onnx")
         options = ort.SessionOptions()
-        options.intra_op_num_threads = args.threads
+        options.intra_op_num_threads = threads
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        print(f"BFM act() latency, {label}, {args.threads} thread(s), {args.repeats} calls")
+        print(f"BFM act() latency, {label}, {threads} thread(s), {repeats} calls")
         print(f"{'batch':>5s} {'torch p50 ms':>13s} {'torch p99 ms':>13s} {'onnx p50 ms':>12s} {'onnx p99 ms':>12s}")
         for batch in (1, 256):
             proprio = torch.randn(batch, model.proprio_dim)
             goal = torch.randn(batch, INTERFACE.goal_dim)
             mask = torch.rand(batch, INTERFACE.num_elements) < 0.5
-            t = timings(lambda: model.act(proprio, goal, mask), args.repeats)
+            t = timings(lambda: model.act(proprio, goal, mask), repeats)
             feeds = {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()}
-            o = timings(lambda: session.run(None, feeds), args.repeats)
+            o = timings(lambda: session.run(None, feeds), repeats)
             print(f"{batch:5d} {np.median(t):13.3f} {np.percentile(t, 99):13.3f} {np.median(o):12.3f} "
                   f"{np.percentile(o, 99):12.3f}")
 
 
 if __name__ == "__main__":
-    main()
+    tyro.cli(main)

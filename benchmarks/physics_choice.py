@@ -11,11 +11,11 @@ backend (N worlds, 2 threads) on the same states.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
+import tyro
 
 from bfm.motion.library import MotionLibrary
 from bfm.robot import G1
@@ -71,20 +71,22 @@ def play(config: PhysicsConfig, lib, ids, times, qpos, qvel, window_s: float):
     return np.stack(bodies, 1), np.stack(contacts, 1), steps * len(ids) / elapsed
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--num-envs", type=int, default=128)
-    parser.add_argument("--window-s", type=float, default=0.5)
-    args = parser.parse_args()
+def main(num_envs: int = 128, window_s: float = 0.5) -> None:
+    """Speed and fidelity of each candidate physics setting against a high-fidelity simulation.
+
+    Args:
+        num_envs: Reference states (worlds) played per candidate.
+        window_s: Seconds each state is played.
+    """
     lib = MotionLibrary.from_split("train")
-    ids, times, qpos, qvel = reference_states(lib, args.num_envs, args.window_s)
-    steps = int(round(args.window_s / 0.02))
+    ids, times, qpos, qvel = reference_states(lib, num_envs, window_s)
+    steps = int(round(window_s / 0.02))
     ref_bodies = torch.stack(
         [lib.state(ids, times + (k + 1) * 0.02).body_pos for k in range(steps)], 1).numpy()
-    results = {name: play(cfg, lib, ids, times, qpos, qvel, args.window_s) for name, cfg in CANDIDATES.items()}
+    results = {name: play(cfg, lib, ids, times, qpos, qvel, window_s) for name, cfg in CANDIDATES.items()}
     truth_bodies, truth_contacts, _ = results[next(iter(CANDIDATES))]
     _, _, baseline_speed = results["shipped (full feet, 200 Hz, 10 it, self-coll)"]
-    print(f"N={args.num_envs} windows of {args.window_s} s from reference states, PD on the reference joints; "
+    print(f"N={num_envs} windows of {window_s} s from reference states, PD on the reference joints; "
           f"{len(G1.tracked_bodies)} tracked bodies")
     print(f"{'candidate':48s} {'steps/s':>8s} {'x shipped':>9s} {'vs truth mm':>11s} {'vs ref mm':>9s} "
           f"{'contact agree':>13s}")
@@ -96,4 +98,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    tyro.cli(main)

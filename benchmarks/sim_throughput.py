@@ -13,7 +13,6 @@ not timed). Raw physics replays the eager env's calls.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import time
@@ -21,6 +20,7 @@ import time
 import mujoco
 import numpy as np
 import torch
+import tyro
 from mujoco import rollout
 
 from bfm.motion.library import MotionLibrary
@@ -72,35 +72,38 @@ def env_steps(env: TrackingEnv, steps: int) -> float:
     return env.num_envs * steps / elapsed
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[64, 256])
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--randomize", action="store_true", help="domain randomisation on in the env")
-    parser.add_argument("--no-compile", action="store_true", help="measure the eager env only")
-    args = parser.parse_args()
+def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, randomize: bool = False,
+         no_compile: bool = False) -> None:
+    """Control steps per second of the env against raw mujoco.rollout, for each world count.
+
+    Args:
+        num_envs: World counts to measure.
+        steps: Control steps per run.
+        randomize: Domain randomisation on in the env.
+        no_compile: Measure the eager env only.
+    """
     torch.set_num_threads(1)  # the physics threads own the cores; tensor ops are small
     lib = MotionLibrary.from_split("train")
-    print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {args.steps} steps per run")
+    print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {steps} steps per run")
     print(f"{'N':>5s} {'raw rollout steps/s':>20s} {'env steps/s':>12s} {'ratio':>6s} "
           f"{'compiled env steps/s':>21s} {'ratio':>6s}")
-    for n in args.num_envs:
-        cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=args.randomize))
+    for n in num_envs:
+        cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=randomize))
         env = TrackingEnv(cfg, lib)
         recorder = RecordingBackend(env)
         env.backend.step = recorder
-        full = env_steps(env, args.steps)
+        full = env_steps(env, steps)
         raw = raw_rollout(env, recorder.records)
         env.close()
         line = f"{n:5d} {raw:20.0f} {full:12.0f} {full / raw:6.2f}"
-        if not args.no_compile:
+        if not no_compile:
             compiled_env = TrackingEnv(dataclasses.replace(cfg, compile_tensor_ops=True), lib)
             env_steps(compiled_env, 20)  # compilation (and its cache) happens here, untimed
-            compiled = env_steps(compiled_env, args.steps)
+            compiled = env_steps(compiled_env, steps)
             compiled_env.close()
             line += f" {compiled:21.0f} {compiled / raw:6.2f}"
         print(line, flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    tyro.cli(main)

@@ -15,7 +15,6 @@ BFM's (three prior passes with blend and λ on), whatever checkpoint the reposit
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import random
@@ -24,8 +23,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -61,38 +62,43 @@ def open_browser(url: str):
     return p, browser
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=30.0)
-    parser.add_argument("--no-browser", action="store_true")
-    parser.add_argument("--model", choices=("untrained-bfm", "none", "auto"), default="untrained-bfm")
-    parser.add_argument("--mesh-faces", type=int, default=1500, help="triangles per body in the 3D view")
-    parser.add_argument("--lite-render", action="store_true", help="the studio's --lite-render (no shadows, no IBL)")
-    parser.add_argument("--changes-per-s", type=float, default=4.0)
-    parser.add_argument("--output", type=Path, default=Path("runs/benchmarks/studio_loop.json"))
-    args = parser.parse_args()
+def main(seconds: float = 30.0, no_browser: bool = False,
+         model: Literal["untrained-bfm", "none", "auto"] = "untrained-bfm", mesh_faces: int = 1500,
+         lite_render: bool = False, changes_per_s: float = 4.0,
+         output: Path = Path("runs/benchmarks/studio_loop.json")) -> int:
+    """The studio's tick time and change-to-action latency, with a browser connected and controls changing.
+
+    Args:
+        seconds: How long to measure.
+        no_browser: Measure without a headless browser on the 3D view.
+        model: The model the studio runs: an untrained BFM, none, or what it finds.
+        mesh_faces: Triangles per body in the 3D view.
+        lite_render: The studio's --lite-render (no shadows, no IBL).
+        changes_per_s: Mean rate of random control changes through the API.
+        output: Where the JSON result goes.
+    """
 
     work = Path(tempfile.mkdtemp(prefix="studio-bench-"))
-    extra, checkpoints = ["--mesh-faces", str(args.mesh_faces)] + (["--lite-render"] if args.lite_render else []), None
-    if args.model == "untrained-bfm":
+    extra, checkpoints = ["--mesh-faces", str(mesh_faces)] + (["--lite-render"] if lite_render else []), None
+    if model == "untrained-bfm":
         checkpoints = work / "checkpoints"
         untrained_bfm(checkpoints)
-    elif args.model == "none":
+    elif model == "none":
         extra += ["--checkpoint", "none"]
-    browser_on = not args.no_browser and Path(CHROMIUM).exists()
+    browser_on = not no_browser and Path(CHROMIUM).exists()
     pw = browser = None
     with StudioProcess(work / "state", *extra, viewer=True, checkpoints=checkpoints, clips=None) as studio, \
             studio.client() as api:
         if browser_on:
             pw, browser = open_browser(studio.urls["viewer"])
-        api.put("/api/blend", json={"enabled": args.model != "none", "alpha": 0.5})
+        api.put("/api/blend", json={"enabled": model != "none", "alpha": 0.5})
         api.put("/api/guidance", json={"lam": 0.5})
         time.sleep(2.0)
         api.post("/api/session/stats/clear")
         rng = random.Random(0)
         names = [e["name"] for e in api.get("/api/interface").json()["elements"]]
         request_ms, start = [], time.time()
-        while time.time() - start < args.seconds:
+        while time.time() - start < seconds:
             kind = rng.choice(("mask", "vr", "velocity"))
             t0 = time.perf_counter()
             if kind == "mask":
@@ -102,26 +108,26 @@ def main() -> int:
             else:
                 api.put("/api/goals/velocity", json={"enabled": True, "vx": rng.uniform(-1, 1)})
             request_ms.append((time.perf_counter() - t0) * 1000.0)
-            time.sleep(rng.expovariate(args.changes_per_s))
+            time.sleep(rng.expovariate(changes_per_s))
         stats = api.get("/api/session/stats").json()
-        model = api.get("/api/session").json()["policy"]["label"]
+        label = api.get("/api/session").json()["policy"]["label"]
         if browser is not None:
             browser.close()
             pw.stop()
     shutil.rmtree(work, ignore_errors=True)
 
-    result = {"seconds": args.seconds, "browser": browser_on, "lite_render": args.lite_render,
-              "load_average": os.getloadavg()[0], "model": model, "changes": len(request_ms),
+    result = {"seconds": seconds, "browser": browser_on, "lite_render": lite_render,
+              "load_average": os.getloadavg()[0], "model": label, "changes": len(request_ms),
               **{k: stats[k] for k in ("tick_ms", "tick_cpu_ms", "period_ms", "overruns", "scheduling")},
               "change_to_action_ms": stats["change_to_action_ms"],
               "change_to_action_ticks": stats["change_to_action_ticks"],
               "request_ms": {"p50": round(float(np.percentile(request_ms, 50)), 2),
                              "p99": round(float(np.percentile(request_ms, 99)), 2)}}
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(result, indent=2))
     t, c = result["tick_ms"], result["change_to_action_ms"]
-    print(f"studio loop, {args.seconds:.0f} s, model {model}, browser {'on' if browser_on else 'off'}"
-          f"{' (lite render)' if args.lite_render else ''}, load average {os.getloadavg()[0]:.1f}")
+    print(f"studio loop, {seconds:.0f} s, model {label}, browser {'on' if browser_on else 'off'}"
+          f"{' (lite render)' if lite_render else ''}, load average {os.getloadavg()[0]:.1f}")
     print(f"  tick time         p50 {t['p50']:.2f} ms   p99 {t['p99']:.2f} ms   max {t['max']:.2f} ms   "
           f"({t['n']} ticks; goal p99 < 20 ms: {'met' if t['p99'] < 20 else 'NOT met'})")
     print(f"  tick CPU time     p50 {result['tick_cpu_ms']['p50']:.2f} ms   p99 {result['tick_cpu_ms']['p99']:.2f} ms "
@@ -132,9 +138,9 @@ def main() -> int:
           f"ticks: max {result['change_to_action_ticks']['max']} (goal: the next tick, 1)")
     print(f"  API request       p50 {result['request_ms']['p50']:.2f} ms   p99 {result['request_ms']['p99']:.2f} ms")
     print(f"  loop scheduling   {stats['scheduling']}")
-    print(f"  written to {args.output}")
+    print(f"  written to {output}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(tyro.cli(main))

@@ -14,12 +14,13 @@ throughput beside the first's (a larger N amortises the per-step tensor work ove
 
 from __future__ import annotations
 
-import argparse
 import collections
 import tempfile
 import time
+from typing import Literal
 
 import torch
+import tyro
 
 import dataclasses
 
@@ -48,29 +49,30 @@ class Timers:
         setattr(owner, name, timed)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[256],
-                        help="world counts to measure, in this order (each with every precision)")
-    parser.add_argument("--iterations", type=int, default=5)
-    parser.add_argument("--precision", nargs="+", default=["off", "on"], choices=["off", "on", "auto"],
-                        help="PPO update precision(s) to measure, in this order")
-    args = parser.parse_args()
-    if "on" in args.precision and not mixed_precision_enabled("auto"):
+def main(num_envs: tuple[int, ...] = (256,), iterations: int = 5,
+         precision: tuple[Literal["off", "on", "auto"], ...] = ("off", "on")) -> None:
+    """PPO samples per second and where an iteration's time goes, per world count and update precision.
+
+    Args:
+        num_envs: World counts to measure, in this order (each with every precision).
+        iterations: PPO iterations timed per measurement.
+        precision: PPO update precision(s) to measure, in this order.
+    """
+    if "on" in precision and not mixed_precision_enabled("auto"):
         print("this CPU reports no bf16 support: measuring fp32 only")
-        args.precision = ["off"]
+        precision = ("off",)
     fps = {}
-    for num_envs in args.num_envs:
-        for precision in args.precision:
-            fps[num_envs, precision] = measure(num_envs, args.iterations, precision)
-    for num_envs in args.num_envs:
+    for num_envs in num_envs:
+        for precision in precision:
+            fps[num_envs, precision] = measure(num_envs, iterations, precision)
+    for num_envs in num_envs:
         if (num_envs, "off") in fps and (num_envs, "on") in fps:
             on, off = fps[num_envs, "on"], fps[num_envs, "off"]
             print(f"\nN={num_envs}: bf16 update vs fp32: training throughput x{on / off:.2f} "
                   f"({on:.0f} vs {off:.0f} env steps/s)")
-    first = args.num_envs[0]
-    for num_envs in args.num_envs[1:]:
-        for precision in args.precision:
+    first = num_envs[0]
+    for num_envs in num_envs[1:]:
+        for precision in precision:
             a, b = fps[num_envs, precision], fps[first, precision]
             print(f"\nupdate precision {precision}: N={num_envs} vs N={first}: training throughput "
                   f"x{a / b:.2f} ({a:.0f} vs {b:.0f} env steps/s)")
@@ -126,4 +128,4 @@ def measure(num_envs: int, iterations: int, precision: str) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    tyro.cli(main)

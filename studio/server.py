@@ -7,7 +7,7 @@ prints the URLs it actually got (a taken port moves on to the next free one).
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -17,32 +17,33 @@ import threading
 import time
 from pathlib import Path
 
+import tyro
+
 _REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="bfm-studio", description=__doc__)
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (0.0.0.0 to serve other machines)")
-    p.add_argument("--port", type=int, default=8000, help="REST API and web pages (next free one if taken)")
-    p.add_argument("--viser-port", type=int, default=8080, help="viser 3D view (next free one if taken)")
-    p.add_argument("--state-dir", type=Path, default=_REPO_ROOT / "runs" / "studio",
-                   help="job store, job folders, uploaded clips, saved evaluations")
-    p.add_argument("--checkpoints", type=Path, default=_REPO_ROOT / "checkpoints",
-                   help="folder with <kind>/*.pt checkpoints")
-    p.add_argument("--checkpoint", default="auto",
-                   help="'auto' (newest BFM, else proxy), 'none', or a checkpoint id from GET /api/checkpoints")
-    p.add_argument("--clips", default=None, help="comma-separated clip names (default: every fetched clip)")
-    p.add_argument("--clip", default=None, help="clip to start on")
-    p.add_argument("--workers", type=int, default=1, help="jobs running at once")
-    p.add_argument("--no-viewer", action="store_true", help="API only, no viser (headless use and tests)")
-    p.add_argument("--paused", action="store_true", help="start with the loop paused")
-    p.add_argument("--mesh-faces", type=int, default=1500,
-                   help="triangles per G1 body in the 3D view (fewer draw faster in software WebGL)")
-    p.add_argument("--no-realtime", action="store_true",
-                   help="do not ask for real-time scheduling of the control loop (it then runs at nice -10)")
-    p.add_argument("--lite-render", action="store_true",
-                   help="no environment lighting and no shadows: for browsers without a GPU")
-    return p.parse_args(argv)
+@dataclasses.dataclass(frozen=True)
+class ServerConfig:
+    """Where the studio serves, what it loads first and how it runs."""
+
+    host: str = "127.0.0.1"  # address to bind (0.0.0.0 to serve other machines)
+    port: int = 8000  # REST API and web pages (next free one if taken)
+    viser_port: int = 8080  # viser 3D view (next free one if taken)
+    state_dir: Path = _REPO_ROOT / "runs" / "studio"  # job store, job folders, uploaded clips, saved evaluations
+    checkpoints: Path = _REPO_ROOT / "checkpoints"  # folder with <kind>/*.pt checkpoints
+    checkpoint: str = "auto"  # 'auto' (newest BFM, else proxy), 'none', or a checkpoint id from GET /api/checkpoints
+    clips: str | None = None  # comma-separated clip names (default: every fetched clip)
+    clip: str | None = None  # clip to start on
+    workers: int = 1  # jobs running at once
+    no_viewer: bool = False  # API only, no viser (headless use and tests)
+    paused: bool = False  # start with the loop paused
+    mesh_faces: int = 1500  # triangles per G1 body in the 3D view (fewer draw faster in software WebGL)
+    no_realtime: bool = False  # do not ask for real-time scheduling of the control loop (it then runs at nice -10)
+    lite_render: bool = False  # no environment lighting and no shadows: for browsers without a GPU
+
+
+def parse_args(argv: list[str] | None) -> ServerConfig:
+    return tyro.cli(ServerConfig, args=argv, prog="bfm-studio", description=__doc__)
 
 
 def bind_socket(host: str, port: int, tries: int = 50) -> socket.socket:

@@ -38,7 +38,8 @@ def tiny_lib(assets):
 @pytest.fixture(scope="module")
 def proxy_checkpoint(tiny_lib, tmp_path_factory):
     cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
-                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, run=RunConfig(update_threads=1))
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2,
+                           run=RunConfig(update_threads=1))
     out = tmp_path_factory.mktemp("proxy")
     trainer = ProxyTrainer(cfg, out, library=tiny_lib)
     trainer.train(1, progress=False)

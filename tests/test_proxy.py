@@ -525,7 +525,8 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
     threads = torch.get_num_threads()
     try:
         table = score(checkpoint)
-        assert eval_snapshots([checkpoint], seeds=(3,), repeats=2, motion_dir=clips, output_dir=tmp_path / "scores") == 0
+        assert eval_snapshots([checkpoint], seeds=(3,), repeats=2, motion_dir=clips,
+                              output_dir=tmp_path / "scores") == 0
     finally:
         torch.set_num_threads(threads)
     row = table["run_latest"]

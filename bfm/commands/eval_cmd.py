@@ -168,7 +168,8 @@ def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_on
 
 
 def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float = 20.0,
-                  randomize: Literal["off", "on", "both"] = "both", seed: int = 1234, output: Path | None = None) -> int:
+                  randomize: Literal["off", "on", "both"] = "both", seed: int = 1234,
+                  output: Path | None = None) -> int:
     """The BFM following velocity commands from a standing start (the studio's locomotion mode): stand still,
     0.5 and 1.0 m/s forward, 0.3 m/s backward, left and right, +-0.5 rad/s turning on the spot, 0.5 m/s
     forward turning at 0.3 rad/s. Per command: falls per world-minute (a fallen world is reset to standing
