@@ -19,6 +19,27 @@ def save_rotating(state: dict, directory: Path, iteration: int, keep: int = 3) -
     return path
 
 
+class RunFolder:
+    """A trainer's run folder: checkpoints under ``log_dir/checkpoints``, resumed from ``latest.pt`` by the
+    trainer's own ``load``."""
+
+    log_dir: Path
+
+    def load(self, path: str | Path) -> None:
+        raise NotImplementedError
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.log_dir / "checkpoints"
+
+    def resume_latest(self) -> bool:
+        latest = self.checkpoint_dir / "latest.pt"
+        if latest.exists():
+            self.load(latest)
+            return True
+        return False
+
+
 def _score_text(score: float) -> str:
     return f"{round(score):02d}" if abs(score - round(score)) < 1e-9 else f"{score:05.2f}"
 

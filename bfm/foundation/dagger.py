@@ -21,7 +21,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import load_checkpoint, save_rotating
+from bfm.checkpoints import RunFolder, load_checkpoint, save_rotating
 from bfm.configs import to_dict
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.foundation.config import BFMTrainConfig
@@ -37,7 +37,7 @@ from bfm.robot import G1
 from bfm.sim.env import TrackingEnv
 
 
-class DAggerTrainer:
+class DAggerTrainer(RunFolder):
     def __init__(self, config: BFMTrainConfig, proxy_checkpoint: str | Path, log_dir: str | Path,
                  library: MotionLibrary | None = None):
         torch.set_num_threads(config.run.torch_threads)
@@ -212,10 +212,6 @@ class DAggerTrainer:
                    f"MPKPE {posterior.mean('mpkpe'):.1f} mm")
 
     # --- checkpoints ------------------------------------------------------------------------------
-    @property
-    def checkpoint_dir(self) -> Path:
-        return self.log_dir / "checkpoints"
-
     def save(self) -> Path:
         state = {
             "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config),
@@ -273,9 +269,3 @@ class DAggerTrainer:
             restored.append(", ".join(counters))
         return "; ".join(restored)
 
-    def resume_latest(self) -> bool:
-        latest = self.checkpoint_dir / "latest.pt"
-        if latest.exists():
-            self.load(latest)
-            return True
-        return False

@@ -14,7 +14,7 @@ from rsl_rl.storage import RolloutStorage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from bfm.checkpoints import keep_best, load_checkpoint, save_rotating
+from bfm.checkpoints import RunFolder, keep_best, load_checkpoint, save_rotating
 from bfm.configs import from_dict, to_dict
 from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary, acceptance_clips
@@ -27,7 +27,7 @@ from bfm.robot import G1
 from bfm.sim.env import TrackingEnv, mean_link_distance
 
 
-class ProxyTrainer:
+class ProxyTrainer(RunFolder):
     """PPO over a tracking env. Subclasses (residual learning) change the env view and the networks
     through ``build_vec_env`` / ``build_models`` and reuse the loop, logging and checkpoints."""
 
@@ -77,10 +77,6 @@ class ProxyTrainer:
         return build_actor(self.obs_dim, self.config.ppo), build_critic(self.obs_dim, self.config.ppo)
 
     # --- checkpoints ------------------------------------------------------------------------------
-    @property
-    def checkpoint_dir(self) -> Path:
-        return self.log_dir / "checkpoints"
-
     def save(self) -> Path:
         return save_rotating(self.checkpoint_state(), self.checkpoint_dir, self.iteration)
 
@@ -182,13 +178,6 @@ class ProxyTrainer:
         self.env_steps = int(card.get("env_steps", 0))
         self.wall_time = float(card.get("wall_time", 0.0))
         return restored
-
-    def resume_latest(self) -> bool:
-        latest = self.checkpoint_dir / "latest.pt"
-        if latest.exists():
-            self.load(latest)
-            return True
-        return False
 
     def policy(self) -> ProxyPolicy:
         actor = build_actor(self.obs_dim, self.config.ppo)
