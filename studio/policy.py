@@ -69,8 +69,7 @@ class LoadedPolicy:
 
 NONE = LoadedPolicy("none", HoldReference())
 
-# kind -> "module:callable" taking a path and returning a Tracker or a LatentModel. The BFM and the
-# residual-tuned BFM register here when their modules land (one line each).
+# kind -> "module:callable" taking a path and returning a Tracker or a LatentModel; a new kind is one line.
 LOADERS: dict[str, str] = {
     "bfm": "studio.policy:load_bfm",
     "proxy": "bfm.proxy.policy:ProxyPolicy.load",
@@ -124,7 +123,7 @@ def load_policy(kind: str, path: str | Path) -> LoadedPolicy:
     try:
         loader = resolve(LOADERS[kind])
     except (ImportError, AttributeError) as exc:
-        raise CheckpointError(f"the {kind} loader ({LOADERS[kind]}) is not available yet: {exc}") from exc
+        raise CheckpointError(f"the {kind} loader ({LOADERS[kind]}) cannot be imported: {exc}") from exc
     try:
         model = loader(path)
     except Exception as exc:  # a bad file must not take the studio down

@@ -7,13 +7,13 @@ Single-threaded (torch and BLAS), on a slice of a fetched human capture. Figures
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import pinocchio as pin
 import scipy.optimize
 import torch
+import tyro
 from threadpoolctl import threadpool_limits
 
 from bfm.robot import BODY_NAMES
@@ -186,21 +186,23 @@ def _deadline(when: float):
     return callback
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=300, help="frames of the capture for the solver comparison")
-    parser.add_argument("--kinematics-frames", type=int, default=2000)
-    args = parser.parse_args(argv)
+def main(frames: int = 300, kinematics_frames: int = 2000) -> None:
+    """Kinematics speed per frame and the stage 2 solvers compared on a fetched human capture.
+
+    Args:
+        frames: Frames of the capture for the solver comparison.
+        kinematics_frames: Frames timed per kinematics implementation.
+    """
     torch.set_num_threads(1)
     with threadpool_limits(limits=1, user_api="blas"):
-        print(f"kinematics, microseconds per frame ({args.kinematics_frames} frames, {len(BODY_NAMES)} bodies):")
-        for name, us in kinematics(args.kinematics_frames).items():
+        print(f"kinematics, microseconds per frame ({kinematics_frames} frames, {len(BODY_NAMES)} bodies):")
+        for name, us in kinematics(kinematics_frames).items():
             print(f"  {name:52s} {us:8.1f}")
-        print(f"stage 2 solvers on {args.frames} frames of a fetched human capture:")
-        for name, row in solvers(args.frames).items():
+        print(f"stage 2 solvers on {frames} frames of a fetched human capture:")
+        for name, row in solvers(frames).items():
             print(f"  {name:36s} {row['seconds']:7.2f} s  {row['iterations']:5d} it  cost {row['cost']:.4f}  "
                   f"mean link error {row['mean_link_error_m'] * 100:.2f} cm")
 
 
 if __name__ == "__main__":
-    main()
+    tyro.cli(main)
