@@ -11,9 +11,8 @@ from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.mining import FilteredClip, HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
-from bfm.sim.env import EnvConfig, TrackingEnv
+from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
-from bfm.sim.rewards import TerminationCurriculumConfig
 
 from conftest import synthetic_clip
 
