@@ -9,52 +9,63 @@ Adding a kind is one entry here with a pydantic model of its parameters.
 from __future__ import annotations
 
 import dataclasses
-from typing import Type
+from typing import Annotated, Type
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 
 class JobKindError(ValueError):
     """Unknown job kind or invalid parameters; the message says which."""
 
 
+def integral(value):
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+# A JSON integer: 3 or 3.0 (JSON Schema counts both), never true or "3" (the models are strict).
+Int = Annotated[int, BeforeValidator(integral)]
+Seed = Annotated[Int, Field(ge=0, le=2**31 - 1, description="random seed")]
+
+
 class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Strict: a string is not read as a list of clips, nor false as a number.
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class ImitationParams(_Params):
     clips: list[str] = Field(min_length=1, max_length=64, description="clip names to learn from")
-    steps: int = Field(200, ge=1, le=100_000, description="gradient steps")
-    batch: int = Field(64, ge=4, le=1024, description="reference states per step")
+    steps: Int = Field(200, ge=1, le=100_000, description="gradient steps")
+    batch: Int = Field(64, ge=4, le=1024, description="reference states per step")
     learning_rate: float = Field(1e-3, gt=0.0, le=0.1)
-    hidden: int = Field(128, ge=8, le=1024)
-    save_every: int = Field(20, ge=1, le=10_000, description="steps between resumable checkpoints")
-    seed: int = 0
+    hidden: Int = Field(128, ge=8, le=1024)
+    save_every: Int = Field(20, ge=1, le=10_000, description="steps between resumable checkpoints")
+    seed: Seed = 0
 
 
 class ProxyParams(_Params):
     clips: list[str] = Field(min_length=1, max_length=64)
-    iterations: int = Field(10, ge=1, le=100_000, description="PPO iterations")
-    num_envs: int = Field(32, ge=2, le=1024)
-    seed: int = 0
+    iterations: Int = Field(10, ge=1, le=100_000, description="PPO iterations")
+    num_envs: Int = Field(32, ge=2, le=1024)
+    seed: Seed = 0
 
 
 class ResidualParams(_Params):
     clips: list[str] = Field(min_length=1, max_length=16, description="the new behaviour's clips")
-    bfm_checkpoint: str | None = Field(None, description="the frozen BFM (default: the session's, or the newest)")
-    iterations: int = Field(10, ge=1, le=100_000, description="PPO iterations")
-    num_envs: int = Field(32, ge=2, le=1024)
-    seed: int = 0
+    bfm_checkpoint: str | None = Field(None, max_length=500, description="the frozen BFM, an id of GET "
+                                       "/api/checkpoints (default: the session's, or the newest)")
+    iterations: Int = Field(10, ge=1, le=100_000, description="PPO iterations")
+    num_envs: Int = Field(32, ge=2, le=1024)
+    seed: Seed = 0
 
 
 class TsneParams(_Params):
     clips: list[str] = Field(min_length=1, max_length=16)
     checkpoint_kind: str | None = Field(None, description="a latent model's kind (bfm) or null: goal space")
-    checkpoint_path: str | None = None
+    checkpoint_path: str | None = Field(None, max_length=500, description="a BFM: an id of GET /api/checkpoints")
     seconds: float = Field(4.0, gt=0.0, le=30.0, description="seconds of each clip to sample")
-    stride: int = Field(2, ge=1, le=50, description="control steps between samples")
+    stride: Int = Field(2, ge=1, le=50, description="control steps between samples")
     perplexity: float = Field(30.0, gt=1.0, le=100.0)
-    seed: int = 0
+    seed: Seed = 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -143,7 +143,7 @@ class JobManager:
     def __init__(self, state_dir: Path, max_workers: int = 1, upload_dir: Path | None = None,
                  poll_s: float = 0.25, stop_grace_s: float = 5.0):
         self.store = JobStore(state_dir)
-        self.max_workers = max(1, int(max_workers))
+        self.max_workers = max(0, int(max_workers))  # 0: jobs wait queued (API tests)
         self.upload_dir = upload_dir
         self.poll_s = poll_s
         self.stop_grace_s = stop_grace_s

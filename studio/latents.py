@@ -145,8 +145,7 @@ def live_view(jobs, session) -> dict:
     if result["space"] == "latent":
         feature = None if snap["latent"] is None else np.array(snap["latent"], dtype=np.float32)
     else:
-        with session.lock:
-            feature = session.last_goal.numpy().copy()
+        feature = session.read(lambda s: s.last_goal.numpy().copy())
     message = ("BFM prior latents" if result["space"] == "latent"
                else "reference goals: no BFM was loaded when this was computed, so this is goal space")
     return {"available": True, "job": job["id"], "space": result["space"], "clips": result["clips"],

@@ -34,7 +34,7 @@ class ServerConfig:
     checkpoint: str = "auto"  # 'auto' (newest BFM, else proxy), 'none', or a checkpoint id from GET /api/checkpoints
     clips: str | None = None  # comma-separated clip names (default: every fetched clip)
     clip: str | None = None  # clip to start on
-    workers: int = 1  # jobs running at once
+    workers: int = 1  # jobs running at once (0: queue jobs, run none)
     no_viewer: bool = False  # API only, no viser (headless use and tests)
     paused: bool = False  # start with the loop paused
     mesh_faces: int = 1500  # triangles per G1 body in the 3D view (fewer draw faster in software WebGL)
@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from studio.api import create_app
     from studio.jobs import JobManager
     from studio.policy import CheckpointError, NO_CHECKPOINT, preferred, scan_checkpoints
+    from studio.routes.guard import access_token, served_hosts
     from studio.session import Session, SessionConfig, SessionError
 
     torch.set_num_threads(1)  # the loop's tensors are tiny; threads would only fight the physics
@@ -143,8 +144,10 @@ def main(argv: list[str] | None = None) -> int:
         urls["viewer"] = f"http://{host_for_urls}:{viser_server.get_port()}"
         view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces, args.lite_render)
 
+    token = access_token(args.host)
     app = create_app(session, jobs, args.checkpoints.resolve(), upload_dir,
-                     [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls)
+                     [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls,
+                     hosts=served_hosts(args.host, api_port), token=token)
     api = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off"))
     api_thread = threading.Thread(target=api.run, kwargs={"sockets": [api_sock]}, name="api", daemon=True)
     api_thread.start()
@@ -164,6 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  model:              {policy}")
     print(f"  control loop:       {session.config.rate_hz:.0f} Hz, scheduling {session.scheduling}")
     print(f"  job store:          {jobs.store.path}")
+    if token is not None:
+        print(f"  access token:       {token}   (changes need 'Authorization: Bearer <token>'; "
+              f"or open {urls['pages']}?token=<token> once)")
+    if "viewer" in urls and args.host not in ("127.0.0.1", "localhost", "::1"):
+        print("  warning: the 3D view has no authentication: whoever reaches its port can watch and steer "
+              "the robot", file=sys.stderr)
     print("STUDIO_URLS " + json.dumps(urls), flush=True)
 
     stop = threading.Event()

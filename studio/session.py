@@ -402,6 +402,11 @@ class Session:
                 deadline = time.perf_counter()  # never try to catch up with a burst of ticks
 
     # --- reading ----------------------------------------------------------------------------------
+    def read(self, fn):
+        """``fn(session)`` under the lock: the one way an adapter reads several fields consistently."""
+        with self.lock:
+            return fn(self)
+
     def render_state(self) -> dict:
         """What the 3D view draws: robot and reference qpos, VR targets."""
         with self.lock:

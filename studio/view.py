@@ -422,8 +422,7 @@ class StudioView:
         self._push("lam", self.lam, snap["lambda"]["value"])
         self.latent_note.content = (f"*{snap['latent_note']}.*" if snap["latent_note"]
                                     else "Composition and modulation act on the BFM's latent.")
-        with self.session.lock:
-            history = list(self.session.metrics)[-250:]
+        history = self.session.read(lambda s: list(s.metrics)[-250:])
         if len(history) > 1:
             self.plot.data = (np.array([m["session_t"] for m in history]),
                               np.array([m["keypoint_error_mm"] for m in history]),
@@ -434,8 +433,7 @@ class StudioView:
 
     def _notify_events(self) -> None:
         """Unstable physics, errors and model changes as pop-ups (falls are on the status line)."""
-        with self.session.lock:
-            fresh = [e for e in self.session.events if e["time"] > self._seen_event]
+        fresh = self.session.read(lambda s: [e for e in s.events if e["time"] > self._seen_event])
         if fresh:
             self._seen_event = fresh[-1]["time"]
             shown = [e for e in fresh if e["kind"] in ("unstable", "error", "checkpoint")][-1:]

@@ -88,7 +88,7 @@ def test_pause_step_speed_and_reset(api):
     ok(api.put("/api/session/speed", json={"speed": 1.0}))
     state = ok(api.post("/api/session/reset", json={"clip": TEST_CLIPS[1], "time": 1.0}))
     assert state["clip"] == TEST_CLIPS[1] and abs(state["time"] - 1.0) < 0.2
-    refused(api.post("/api/session/reset", json={"clip": "no_such_clip"}), 400)
+    refused(api.post("/api/session/reset", json={"clip": "no_such_clip"}), 404)
     refused(api.post("/api/session/reset", json={"clip": CLIP, "extra": 1}), 422)
     ok(api.put("/api/goals/clip", json={"clip": CLIP, "time": 0.0}))
     stats = ok(api.get("/api/session/stats"))
@@ -132,7 +132,7 @@ def test_goals(api):
     ok(api.put("/api/goals/vr", json={"enabled": False}))
     assert abs(ok(api.put("/api/goals/time", json={"time": 2.0}))["time"] - 2.0) < 0.2
     refused(api.put("/api/goals/time", json={"time": -1.0}), 422)
-    refused(api.put("/api/goals/clip", json={"clip": "nope"}), 400)
+    refused(api.put("/api/goals/clip", json={"clip": "nope"}), 404)
 
 
 def test_blend_and_lambda_without_a_bfm(api):
@@ -155,7 +155,7 @@ def test_rollouts_and_evaluations(api):
     row = result["clips"][0]
     assert row["steps"] == 25 and np.isfinite(row["mpkpe_mm"]) and row["mpkpe_mm"] > 0
     assert result["policy"] == "no checkpoint loaded"
-    refused(api.post("/api/rollouts", json={"clips": ["nope"]}), 400)
+    refused(api.post("/api/rollouts", json={"clips": ["nope"]}), 404)
     refused(api.post("/api/rollouts", json={"clips": [CLIP], "seconds": 100}), 422)
     refused(api.post("/api/rollouts", json={"clips": [CLIP], "mask": ["bogus"]}), 422)
     refused(api.post("/api/rollouts", json={"clips": []}), 422)
@@ -248,7 +248,7 @@ def test_tsne_compute_and_fetch(api):
 def test_job_submitted_progresses_finishes_and_loads(api):
     refused(api.post("/api/jobs", json={"kind": "dance", "params": {}}), 422)
     refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": -1}}), 422)
-    refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": ["nope"]}}), 400)
+    refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": ["nope"]}}), 404)
     refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "bogus": 1}}), 422)
     assert {k["kind"] for k in ok(api.get("/api/jobs/kinds"))} >= {"imitation", "tsne"}
     job = ok(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": 40,
@@ -270,7 +270,8 @@ def test_job_submitted_progresses_finishes_and_loads(api):
     assert f"job/{job['id']}" in ids
     state = ok(api.post(f"/api/jobs/{job['id']}/load"))
     assert state["policy"]["kind"] == "imitation" and state["notice"] == ""
-    refused(api.get("/api/jobs/nope"), 404)
+    refused(api.get("/api/jobs/20990101-000000-abcdef"), 404)
+    refused(api.get("/api/jobs/nope"), 422)  # not a job id at all
     ok(api.post("/api/checkpoints/unload"))
 
 
