@@ -219,6 +219,18 @@ def test_baseline_mask_strategies():
     assert hover.float().mean() < 0.5  # sparser than a full mode
 
 
+def test_named_mode_masks_beside_bernoulli_ones():
+    gen = torch.Generator().manual_seed(0)
+    cfg = MaskCurriculumConfig(initial_p=0.5, empty_mask_prob=0.0, named_mode_prob=1.0,
+                               named_modes=("vr", "locomotion"), named_mode_weights=(1.0, 1.0))
+    masks = MaskCurriculum(cfg).sample(200, INTERFACE, gen)
+    vr, locomotion = (torch.as_tensor(mode_mask(m)) for m in ("vr", "locomotion"))
+    assert all(torch.equal(row, vr) or torch.equal(row, locomotion) for row in masks)
+    assert 50 < sum(torch.equal(row, vr) for row in masks) < 150
+    with pytest.raises(ValueError, match="same length"):
+        MaskCurriculum(dataclasses.replace(cfg, named_mode_weights=(1.0,))).sample(4, INTERFACE, gen)
+
+
 def test_kl_weight_ramp():
     constant = DAggerConfig(kl_weight=0.01)
     assert constant.kl_weight_at(0) == constant.kl_weight_at(10_000) == 0.01

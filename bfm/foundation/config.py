@@ -25,6 +25,14 @@ class MaskCurriculumConfig:
     decay: float = 0.9  # p <- final + (p - final) * decay on each iteration above the threshold
     episode_length_threshold: float = 100.0  # control steps (2 s)
     empty_mask_prob: float = 0.05
+    # Share of "bernoulli" episodes that get a named mode's whole mask instead of a Bernoulli draw, the mode
+    # chosen by ``named_mode_weights``. At p = 0.5 a Bernoulli mask over the interface's elements is almost
+    # never a mode the studio deploys (full tracking, three-point VR, a velocity command), so those inputs
+    # would stay off the training distribution; MaskedMimic likewise samples structured masks beside random
+    # ones. 0 is the paper's pure Bernoulli masks.
+    named_mode_prob: float = 0.0
+    named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")
+    named_mode_weights: tuple[float, ...] = (2.0, 1.0, 1.0, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)

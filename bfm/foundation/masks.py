@@ -37,4 +37,12 @@ class MaskCurriculum:
             return masks
         empty = torch.rand(n, generator=generator) < c.empty_mask_prob
         masks[empty] = False
+        if c.named_mode_prob > 0:
+            if len(c.named_modes) != len(c.named_mode_weights):
+                raise ValueError("named_modes and named_mode_weights must have the same length")
+            named = torch.rand(n, generator=generator) < c.named_mode_prob
+            modes = torch.stack([torch.as_tensor(mode_mask(m, interface)) for m in c.named_modes])
+            chosen = torch.multinomial(torch.as_tensor(c.named_mode_weights, dtype=torch.float), n, replacement=True,
+                                       generator=generator)
+            masks = torch.where(named[:, None], modes[chosen], masks)
         return masks
