@@ -153,6 +153,12 @@ def test_checkpoint_round_trip_and_resume(tiny_lib, proxy_checkpoint, tmp_path):
     assert other.resume_latest() and other.iteration == 2
     for a, b in zip(trainer.model.state_dict().values(), other.model.state_dict().values()):
         assert torch.equal(a, b)
+    # the learning rate is the config's on resume, not the one stored with Adam's moments
+    faster = tiny_config()
+    faster = dataclasses.replace(faster, dagger=dataclasses.replace(faster.dagger, learning_rate=1e-3))
+    retuned = DAggerTrainer(faster, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert retuned.resume_latest() and retuned.optimizer.param_groups[0]["lr"] == 1e-3
+    assert retuned.optimizer.state_dict()["state"], "Adam's moments are restored"
     path = trainer.policy().save(tmp_path / "bfm.pt")
     loaded = BFMPolicy.load(path)
     env = trainer.env

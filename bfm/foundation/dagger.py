@@ -235,6 +235,10 @@ class DAggerTrainer(RunFolder):
                              f"({self.teacher['fingerprint']}); resume with the original teacher file (--proxy FILE names a copy)")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        # Adam's state carries the rate it ran at; the config's is the one to use (a --take of
+        # dagger.learning_rate changes it mid-run, a plain resume keeps the stored value).
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.dagger.learning_rate
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
