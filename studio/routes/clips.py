@@ -1,19 +1,19 @@
 """The motion library: list and inspect clips, upload one (an npz in the project's or mjlab's layout, or
-a BVH capture that is retargeted to the G1)."""
+a BVH capture that is retargeted to the G1; ``studio.uploads`` prepares it off the control loop), delete
+an uploaded one."""
 
 from __future__ import annotations
 
-import asyncio
 import re
-import tempfile
 from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, File, HTTPException, Path as PathParam, UploadFile
+from pydantic import Field
 
-from bfm.motion.clip import ClipError, load_clip
-from studio.routes.clip_checks import MAX_UPLOAD_BYTES, check_bvh, check_clip, check_npz
-from studio.routes.common import CLIP_NAME, READ, WRITE, NotFoundError, StudioDep, answers
+from bfm.motion.clip import ClipError
+from studio.routes.clip_checks import MAX_UPLOAD_BYTES
+from studio.routes.common import CLIP_NAME, READ, WRITE, Answer, NotFoundError, StudioDep, answers
 from studio.session import ConflictError
 
 router = APIRouter(tags=["clips"], responses=READ)
@@ -21,12 +21,22 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 TOO_LARGE = f"clip files are limited to {MAX_UPLOAD_BYTES // 2**20} MB"
 
 
+class ClipInfo(Answer):
+    name: str
+    frames: int
+    fps: float
+    duration: float
+    source: str
+    uploaded: bool = Field(description="an uploaded clip, which DELETE /api/clips/{name} removes")
+
+
 def clip_info(session, c: int) -> dict:
     """A clip's summary; call it under the session's lock (``session.read``)."""
     lib = session.library
     clip = lib.clips[c]
     return {"name": lib.names[c], "frames": clip.num_frames, "fps": clip.fps,
-            "duration": round(float(lib.duration[c]), 3), "source": clip.source}
+            "duration": round(float(lib.duration[c]), 3), "source": clip.source,
+            "uploaded": lib.names[c] in session.uploaded}
 
 
 def _details(session, name: str) -> dict | None:
@@ -39,12 +49,12 @@ def _details(session, name: str) -> dict | None:
             "distance_m": round(float(((clip.root_pos[-1, :2] - clip.root_pos[0, :2]) ** 2).sum() ** 0.5), 3)}
 
 
-@router.get("/api/clips")
+@router.get("/api/clips", response_model=list[ClipInfo])
 def clips(studio: StudioDep):
     return studio.session.read(lambda s: [clip_info(s, c) for c in range(s.library.num_clips)])
 
 
-@router.get("/api/clips/{name}", responses=answers(404, 422))
+@router.get("/api/clips/{name}", response_model=ClipInfo, responses=answers(404, 422))
 def clip(name: Annotated[str, PathParam(pattern=CLIP_NAME)], studio: StudioDep):
     info = studio.session.read(lambda s: _details(s, name))
     if info is None:
@@ -66,46 +76,33 @@ def _stem(filename: str | None) -> str:
     return stem
 
 
-def _parse(data: bytes, stem: str, is_bvh: bool, folder: Path):
-    """The clip and, for a BVH capture, its retargeting report; ClipError for anything unusable."""
-    if is_bvh:
-        from bfm.retarget.pipeline import RetargetConfig, retarget_bvh
-
-        check_bvh(data)
-        clip, report = retarget_bvh(data, RetargetConfig(name=stem))
-    else:
-        with tempfile.TemporaryDirectory(dir=folder, prefix=".upload-") as tmp:
-            path = Path(tmp) / f"{stem}.npz"  # named as uploaded: load_clip's messages name the clip by it
-            path.write_bytes(data)
-            check_npz(path)
-            try:
-                clip, report = load_clip(path), None
-            except ClipError as exc:
-                raise ClipError(str(exc).replace(f"file {path}", f"'{stem}'")) from None
-    check_clip(clip)
-    clip.name = stem
-    return clip, report
-
-
-@router.post("/api/clips", status_code=201, responses={**WRITE, **answers(409, 413)})
+@router.post("/api/clips", status_code=201, response_model=ClipInfo,
+             responses={**WRITE, **answers(409, 413, 429)})
 async def upload_clip(file: Annotated[UploadFile, File(description="an .npz clip or a .bvh capture")],
                       studio: StudioDep):
+    """Prepared in a worker process, so the control loop keeps its rate; at most a few at once (429
+    beyond), and the library's uploads are bounded in number and frames (409 when full)."""
     stem = _stem(file.filename)
-    data = await _read_upload(file)
-    is_bvh = Path(file.filename or "").suffix.lower() == ".bvh"
-    if stem in studio.session.read(lambda s: s.library.names):
-        raise ConflictError(f"a clip named '{stem}' already exists")
-    clip, report = await asyncio.to_thread(_parse, data, stem, is_bvh, studio.upload_dir)
-    target = studio.upload_dir / f"{stem}.npz"
-    if target.exists():
-        raise ConflictError(f"a clip named '{stem}' already exists")
-    clip.save(target)
-    try:
-        name = await asyncio.to_thread(studio.session.add_clip, target)
-    except BaseException:
-        target.unlink(missing_ok=True)
-        raise
+    with studio.uploads.slot():
+        data = await _read_upload(file)
+        is_bvh = Path(file.filename or "").suffix.lower() == ".bvh"
+        if stem in studio.session.read(lambda s: s.library.names):
+            raise ConflictError(f"a clip named '{stem}' already exists")
+        name, report = await studio.uploads.run(data, stem, is_bvh)
     info = studio.session.read(lambda s: clip_info(s, s.library.clip_index(name)))
     if report is not None:
-        info["retarget_report"] = report.to_dict()
+        info["retarget_report"] = report
     return info
+
+
+class Deleted(Answer):
+    deleted: str
+
+
+@router.delete("/api/clips/{name}", response_model=Deleted, responses={**WRITE, **answers(404, 409)})
+def delete_clip(name: Annotated[str, PathParam(pattern=CLIP_NAME)], studio: StudioDep):
+    """Only an uploaded clip (409 for a fetched one); the session moves to the first clip if it played it."""
+    if name not in studio.session.read(lambda s: s.library.names):
+        raise NotFoundError(f"no clip '{name}'")
+    studio.uploads.delete(name)
+    return {"deleted": name}

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import Depends, Request
 from pydantic import BaseModel, ConfigDict, Field
@@ -14,6 +14,7 @@ from studio.job_kinds import Int
 from studio.jobs import JobManager
 from studio.policy import CheckpointEntry, scan_checkpoints
 from studio.session import Session
+from studio.uploads import Uploads
 
 __all__ = ["Int"]
 CLIP_NAME = r"^[A-Za-z0-9_.-]{1,80}$"
@@ -34,6 +35,7 @@ class Studio:
     upload_dir: Path
     eval_dirs: list[Path]
     urls: dict
+    uploads: Uploads
 
     def checkpoints(self) -> list[CheckpointEntry]:
         return scan_checkpoints(self.checkpoint_root, self.jobs.checkpoints())
@@ -57,6 +59,46 @@ class Strict(BaseModel):
     due), and only finite numbers."""
 
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+
+class Answer(BaseModel):
+    model_config = ConfigDict(extra="allow")  # the schema names what a client relies on; more may come
+
+
+class PolicyState(Answer):
+    kind: str
+    path: str | None
+    label: str
+    latent: bool
+
+
+class Snapshot(Answer):
+    """The session as every command leaves it (``Session.snapshot``)."""
+
+    paused: bool
+    speed: float
+    ticks: int
+    version: int
+    clip: str
+    time: float
+    duration: float
+    policy: PolicyState
+    notice: str
+    mode: str
+    mode_label: str = Field(description="the mode, or the composition of two while composing")
+    on_clip: bool = Field(description="whether a clip plays underneath (not in modes driven by commands alone)")
+    on_fall: Literal["clip", "stand", "pause"]
+    mask: list[str]
+    vr: dict
+    velocity: dict
+    blend: dict
+    # "lambda" is a Python keyword: the field keeps the name by its alias.
+    lam: dict = Field(alias="lambda")
+    latent_note: str
+    latent: list[float | None] | None
+    metrics: dict
+    last_event: dict | None
+    falls: int
 
 
 class FieldProblem(BaseModel):
@@ -89,6 +131,7 @@ _MEANING = {
     400: "a malformed request", 401: "a state-changing request without the studio's token",
     403: "a Host or Origin that is not this server's", 404: "no such clip, job or checkpoint",
     409: "valid, but not in the current state", 413: "the upload is too large",
+    429: "too many uploads at once: try again shortly",
     422: "a field is missing, of the wrong type or out of its range", 500: "a server fault, logged under error_id",
 }
 READ = answers(403, 500)  # any operation
@@ -107,4 +150,5 @@ def command(router, method: str, path: str, name: str, act, body=None, errors: t
             act(studio, req)
             return studio.session.snapshot()
         endpoint.__annotations__ = {"req": body, "studio": StudioDep}
-    router.add_api_route(path, endpoint, methods=[method], name=name, responses={**WRITE, **answers(*errors)})
+    router.add_api_route(path, endpoint, methods=[method], name=name, response_model=Snapshot,
+                         response_model_by_alias=True, responses={**WRITE, **answers(*errors)})

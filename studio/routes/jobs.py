@@ -15,7 +15,7 @@ from studio.job_kinds import JOB_KINDS, JobKindError, describe
 from studio.jobs import ACTIVE, FINAL, JobError
 from studio.policy import bfm_for_jobs
 from studio.routes.checkpoints import find
-from studio.routes.common import READ, WRITE, Strict, Studio, StudioDep, answers
+from studio.routes.common import READ, WRITE, Answer, Snapshot, Strict, Studio, StudioDep, answers
 
 router = APIRouter(tags=["jobs"], responses=READ)
 MAX_ACTIVE = 8  # queued or running at once: a bound on what a client can pile up
@@ -26,6 +26,24 @@ _EXAMPLE = {"kind": "imitation", "params": {"clips": ["<clip>"], "steps": 40, "b
 JobRequest = Annotated[Union[tuple(
     create_model(f"{kind.title()}Job", __base__=Strict, kind=(Literal[kind], ...), params=(spec.params, ...))
     for kind, spec in JOB_KINDS.items())], Field(discriminator="kind")]
+
+
+class Job(Answer):
+    """A job as the store holds it."""
+
+    id: str
+    kind: str
+    params: dict
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
+    created: float
+    started: float | None
+    finished: float | None
+    progress: float
+    message: str
+    attempts: int
+    resume: bool
+    result: dict | None
+    error: str | None
 
 
 def _checkpoint_path(studio: Studio, ref: str, field: str) -> str:
@@ -59,18 +77,18 @@ def job_kinds():
     return describe()
 
 
-@router.get("/api/jobs")
+@router.get("/api/jobs", response_model=list[Job])
 def list_jobs(studio: StudioDep):
     return studio.jobs.list()
 
 
-@router.post("/api/jobs", status_code=201, responses={**WRITE, **answers(404, 409)})
+@router.post("/api/jobs", status_code=201, response_model=Job, responses={**WRITE, **answers(404, 409)})
 def submit_job(req: Annotated[JobRequest, Body(openapi_examples={"imitation": {"value": _EXAMPLE}})],
                studio: StudioDep):
     return submit(studio, req.kind, req.params.model_dump())
 
 
-@router.get("/api/jobs/{job_id}", responses=answers(404, 422))
+@router.get("/api/jobs/{job_id}", response_model=Job, responses=answers(404, 422))
 def get_job(job_id: JobId, studio: StudioDep):
     return studio.jobs.get(job_id)
 
@@ -85,12 +103,12 @@ def job_curve(job_id: JobId, studio: StudioDep):
     return studio.jobs.curve(job_id)
 
 
-@router.post("/api/jobs/{job_id}/cancel", responses={**WRITE, **answers(404, 409)})
+@router.post("/api/jobs/{job_id}/cancel", response_model=Job, responses={**WRITE, **answers(404, 409)})
 def cancel_job(job_id: JobId, studio: StudioDep):
     return studio.jobs.cancel(job_id)
 
 
-@router.post("/api/jobs/{job_id}/load", responses={**WRITE, **answers(404, 409)})
+@router.post("/api/jobs/{job_id}/load", response_model=Snapshot, responses={**WRITE, **answers(404, 409)})
 def load_job_result(job_id: JobId, studio: StudioDep):
     job = studio.jobs.get(job_id)
     rows = [c for c in studio.jobs.checkpoints() if c["job_id"] == job_id]

@@ -1,18 +1,20 @@
-"""The live session (pause, speed, stepping, reset, its timers, events and metrics) and headless
-rollouts with their saved evaluations."""
+"""The live session (pause, speed, stepping, reset onto the clip or standing where the robot is, what a
+fall does, its timers, events and metrics) and headless rollouts with their saved evaluations."""
 
 from __future__ import annotations
 
 import json
 import time
+from typing import Literal
 
 from fastapi import APIRouter, Query
 from pydantic import Field
 
 from bfm.interface import INTERFACE
 from studio.control import MODE_PATTERNS, VR_TARGETS
-from studio.routes.common import READ, WRITE, ClipName, Int, Strict, StudioDep, answers, command
+from studio.routes.common import READ, WRITE, ClipName, Int, Snapshot, Strict, StudioDep, answers, command
 from studio.routes.control import BlendRequest, MaskName, ModeName, Seconds
+from studio.session import FALL_ACTIONS
 
 router = APIRouter(tags=["session"], responses=READ)
 
@@ -28,6 +30,11 @@ class PauseRequest(Strict):
 
 class SpeedRequest(Strict):
     speed: float = Field(ge=0.0, le=4.0, description="simulated seconds per second", examples=[1.0])
+
+
+class FallRequest(Strict):
+    on_fall: Literal[FALL_ACTIONS] = Field(description="after a fall: reset onto the clip (with no clip "
+                                           "underneath: stand where it is), stand up where it is, or pause")
 
 
 class StepRequest(Strict):
@@ -46,7 +53,7 @@ class RolloutRequest(Strict):
     model_config = {"json_schema_extra": {"examples": [{"clips": ["<clip>"], "seconds": 1.0, "mode": "tracking"}]}}
 
 
-@router.get("/api/health", tags=["studio"])
+@router.get("/api/health", tags=["studio"], response_model=dict[str, bool])
 def health():
     return {"ok": True}
 
@@ -56,7 +63,7 @@ def info(studio: StudioDep):
     return {"urls": studio.urls, "modes": MODE_PATTERNS, "vr_targets": list(VR_TARGETS)}
 
 
-@router.get("/api/session")
+@router.get("/api/session", response_model=Snapshot)
 def get_session(studio: StudioDep):
     return studio.session.snapshot()
 
@@ -70,9 +77,11 @@ def _reset(studio, req: ResetRequest) -> None:
 command(router, "POST", "/api/session/reset", "reset", _reset, ResetRequest, errors=(404,))
 command(router, "POST", "/api/session/pause", "pause", lambda st, r: st.session.set_paused(r.paused), PauseRequest)
 command(router, "PUT", "/api/session/speed", "speed", lambda st, r: st.session.set_speed(r.speed), SpeedRequest)
+command(router, "POST", "/api/session/stand", "stand", lambda st, _: st.session.stand())
+command(router, "PUT", "/api/session/on_fall", "on_fall", lambda st, r: st.session.set_on_fall(r.on_fall), FallRequest)
 
 
-@router.post("/api/session/step", responses={**WRITE, **answers(409)})
+@router.post("/api/session/step", response_model=Snapshot, responses={**WRITE, **answers(409)})
 def step(req: StepRequest, studio: StudioDep):
     return studio.session.step(req.steps)
 

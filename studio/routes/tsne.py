@@ -11,7 +11,7 @@ from pydantic import Field
 
 from studio import latents
 from studio.routes.common import READ, WRITE, ClipName, Int, NotFoundError, Strict, StudioDep, answers
-from studio.routes.jobs import submit
+from studio.routes.jobs import Job, submit
 
 router = APIRouter(tags=["t-SNE"], responses=READ)
 
@@ -26,7 +26,7 @@ class TsneRequest(Strict):
     model_config = {"json_schema_extra": {"examples": [{"clips": ["<clip>"], "seconds": 1.0, "stride": 2}]}}
 
 
-@router.post("/api/tsne", status_code=202, responses={**WRITE, **answers(404, 409)})
+@router.post("/api/tsne", status_code=202, response_model=Job, responses={**WRITE, **answers(404, 409)})
 def tsne(req: TsneRequest, studio: StudioDep):
     params = req.model_dump()
     params["clips"] = req.clips or studio.session.read(lambda s: s.library.names[:5])
