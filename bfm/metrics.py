@@ -3,6 +3,7 @@
 - MPJPE (rad): mean absolute joint-angle error over the 23 controlled joints.
 - MPKPE (mm): mean per-keypoint position error over the tracked links, in the world frame.
 - E_lin (m/s), E_ang (rad/s): norm of the root linear / angular velocity error (world frame).
+- MPKPE_VR (mm): the same over the three VR bodies only (head and hands), three-point teleoperation's error.
 - E_lin,xy (m/s), E_ang,z (rad/s): the locomotion metrics: planar root velocity error in the heading frame
   and yaw-rate error (``command_errors``: the same against a velocity command instead of a reference).
 Each is averaged over the frames a world was alive (up to and including its termination).
@@ -15,10 +16,13 @@ import dataclasses
 import torch
 
 from bfm.motion.library import ReferenceState
+from bfm.robot import G1
 from bfm.rotations import quat_rotate_inverse, yaw_quat
 from bfm.sim.rewards import RobotState
 
-METRIC_NAMES = ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")
+# the VR bodies' places among the tracked links
+VR_LINKS = [int(i) for i in G1.tracked_index(G1.vr_bodies)]
+METRIC_NAMES = ("mpjpe", "mpkpe", "mpkpe_vr", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")
 
 
 def planar_velocity(root_quat: torch.Tensor, root_lin_vel: torch.Tensor) -> torch.Tensor:
@@ -27,11 +31,13 @@ def planar_velocity(root_quat: torch.Tensor, root_lin_vel: torch.Tensor) -> torc
 
 
 def frame_errors(robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
+    link_error = (robot.body_pos - ref.body_pos).norm(dim=-1)
     vel_xy = planar_velocity(robot.root_quat, robot.root_lin_vel)
     ref_vel_xy = planar_velocity(ref.root_quat, ref.root_lin_vel)
     return {
         "mpjpe": (robot.joint_pos - ref.joint_pos).abs().mean(-1),
-        "mpkpe": (robot.body_pos - ref.body_pos).norm(dim=-1).mean(-1) * 1000.0,
+        "mpkpe": link_error.mean(-1) * 1000.0,
+        "mpkpe_vr": link_error[:, VR_LINKS].mean(-1) * 1000.0,
         "e_lin": (robot.root_lin_vel - ref.root_lin_vel).norm(dim=-1),
         "e_ang": (robot.root_ang_vel - ref.root_ang_vel).norm(dim=-1),
         "e_lin_xy": (vel_xy - ref_vel_xy).norm(dim=-1),

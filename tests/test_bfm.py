@@ -267,8 +267,6 @@ def test_half_precision_policy_file(tiny_lib, proxy_checkpoint, tmp_path):
 
 
 def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoint, tmp_path):
-    import json
-
     from bfm.reports import learning_curve
 
     cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2))
@@ -361,3 +359,18 @@ def test_velocity_commands_from_a_standing_start(tiny_lib, proxy_checkpoint, tmp
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("commands: falls_per_min=") and " speed_err=" in last and " yaw_err=" in last
     assert set(json.loads((tmp_path / "c.json").read_text())["on"]["commands"]) == set(COMMANDS)
+
+
+def test_eval_bfm_judges_vr_and_locomotion_by_falling(tiny_lib, proxy_checkpoint, tmp_path, capsys):
+    from bfm.commands.eval_cmd import eval_bfm
+
+    clips = tmp_path / "clips"
+    for clip in tiny_lib.clips:
+        clip.save(clips / f"{clip.name}.npz")
+    path = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib).policy().save(tmp_path / "b.pt")
+    for mode, by_falling in (("vr", True), ("locomotion", True), ("tracking", False)):
+        out = tmp_path / f"{mode}.json"
+        assert eval_bfm(path, mode=mode, split="all", motion_dir=clips, output=out) == 0
+        assert ("judged by falling" in capsys.readouterr().out) == by_falling
+        mean = json.loads(out.read_text())["off"]["mean"]
+        assert 0 < mean["mpkpe_vr"] < 1e4 and np.isfinite(mean["mpkpe"])

@@ -6,6 +6,7 @@ import torch
 
 from bfm.configs import RunConfig
 from bfm.evaluation import ClipResult, EvalResult, evaluate, make_eval_env
+from bfm.metrics import METRIC_NAMES
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.mining import FilteredClip, HardNegativeMiner
@@ -94,7 +95,7 @@ def test_no_filtering_while_the_policy_is_still_learning(tiny_lib):
 
 
 def _result(names, successes):
-    return EvalResult([ClipResult(n, s, 10, {m: 1.0 for m in ("mpjpe", "mpkpe", "e_lin", "e_ang", "e_lin_xy", "e_ang_z")})
+    return EvalResult([ClipResult(n, s, 10, {m: 1.0 for m in METRIC_NAMES})
                        for n, s in zip(names, successes)])
 
 

@@ -36,11 +36,12 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
 
 
 def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
-                         output: Path | None, seed: int = 1234, without: tuple[str, ...] = ()) -> int:
+                         output: Path | None, seed: int = 1234, without: tuple[str, ...] = (),
+                         by_falling: bool = False) -> int:
     """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
     import torch
 
-    from bfm.evaluation import evaluate, make_eval_env
+    from bfm.evaluation import evaluate, fallen, make_eval_env
     from bfm.motion.library import MotionLibrary
 
     # The batch is one world per clip and repeat, so the matmuls are tiny and the physics pool owns the
@@ -51,8 +52,8 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed,
-                            without=without)
-        result = evaluate(policy, env, repeats=repeats)
+                            without=without, **({"success_distance": float("inf")} if by_falling else {}))
+        result = evaluate(policy, env, repeats=repeats, failure=fallen if by_falling else None)
         env.close()
         left_out = f" without {', '.join(without)}" if setting == "on" and without else ""
         print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}{left_out}"))
@@ -89,7 +90,8 @@ def _category_line(groups: dict) -> str:
 
 def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
              randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
-             motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior") -> int:
+             motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior",
+             judge: Literal["auto", "distance", "falling"] = "auto") -> int:
     """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
 
     Args:
@@ -102,11 +104,17 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
         motion_dir: Clips from this folder instead of the fetched ones (e.g. .cache/motions/human).
         latent: "prior" (the deployed BFM) or "posterior" (the encoder's mean on the privileged state: how
             much of the gap to the teacher is the prior's).
+        judge: What ends a world and so what "success" counts: "distance" (mean link distance to the
+            reference over 0.5 m), "falling" (the root below 60% of the reference's height: success is
+            not falling), or "auto": falling for vr and locomotion, whose goals leave most of the body or
+            the place free, distance otherwise.
     """
     from bfm.foundation.policy import BFMPolicy
 
+    by_falling = judge == "falling" or (judge == "auto" and mode in ("vr", "locomotion"))
     policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
-    return _evaluate_and_report(policy, f"BFM ({mode}, {latent})", split, motion_dir, randomize, repeats, output)
+    label = f"BFM ({mode}, {latent}{', judged by falling' if by_falling else ''})"
+    return _evaluate_and_report(policy, label, split, motion_dir, randomize, repeats, output, by_falling=by_falling)
 
 
 def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:
