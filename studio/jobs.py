@@ -243,9 +243,12 @@ class JobManager:
 
     def _poll(self) -> None:
         with self._lock:
+            # A worker that wrote its own final status is no longer 'running' in the store: wait for it
+            # here, or it stays a zombie until the server exits.
+            codes = {job_id: self._reap(job_id) for job_id in list(self._procs)}
             for row in self.store.execute("SELECT id, pid, cancel_requested FROM jobs WHERE status = 'running'"):
                 job_id = row["id"]
-                rc = self._reap(job_id)
+                rc = codes.get(job_id)
                 alive = job_id in self._procs or _worker_alive(row["pid"], job_id)
                 if alive:
                     if job_id in self._kill_at and time.time() > self._kill_at[job_id]:

@@ -12,14 +12,17 @@ Two kinds of model slot in:
 With neither, ``HoldReference`` holds PD targets at the reference's joints (reference-anchored zero
 action) and everything says "no checkpoint loaded".
 
-Checkpoints are torch files with the config inside, under ``checkpoints/<kind>/*.pt`` or registered by a
-finished job. Each kind's loader is one dotted path in ``LOADERS``.
+Checkpoints are torch files with their kind and config inside, under ``checkpoints/<folder>/*.pt`` or
+registered by a finished job; a file is listed by the kind it stores (``STORED_KINDS``), never by its name
+or its time. Each kind's loader is one dotted path in ``LOADERS``. The last model loaded is remembered
+in the studio's state folder (``remember``, ``recalled``) so a restart loads it again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
@@ -134,6 +137,11 @@ def load_policy(kind: str, path: str | Path) -> LoadedPolicy:
     return LoadedPolicy(kind, model, str(path))
 
 
+# The kind a file says it is (the "kind" its saver wrote) -> the studio's kind; anything else (a trainer's
+# resumable state, a learner file, a teacher's critic) is not a model to drive the robot and is not listed.
+STORED_KINDS = {"bfm.cvae": "bfm", "bfm.proxy": "proxy", "bfm.residual": "residual", "studio.imitation": "imitation"}
+
+
 @dataclasses.dataclass(frozen=True)
 class CheckpointEntry:
     id: str
@@ -144,16 +152,38 @@ class CheckpointEntry:
     modified: float
 
 
+_KIND_CACHE: dict[tuple[str, int, int], str | None] = {}
+
+
+def stored_kind(path: Path) -> str | None:
+    """The studio kind of a checkpoint file, read from the file itself (cached by path, size and time);
+    None for a file that is not a model the studio loads."""
+    stat = path.stat()
+    key = (str(path), stat.st_size, stat.st_mtime_ns)
+    if key not in _KIND_CACHE:
+        try:  # weights_only and mmap: reads the small header dict, runs no pickled code
+            data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            found = data.get("kind") if isinstance(data, dict) else None
+        except Exception:
+            found = None
+        if len(_KIND_CACHE) > 1000:
+            _KIND_CACHE.clear()
+        _KIND_CACHE[key] = STORED_KINDS.get(found) if isinstance(found, str) else None
+    return _KIND_CACHE[key]
+
+
 def scan_checkpoints(root: Path, registered: list[dict] = ()) -> list[CheckpointEntry]:
-    """Files under ``root/<kind>/`` for every known kind, then those that finished jobs registered."""
+    """Model files under ``root`` (one folder deep), each with the kind stored in it, then those that
+    finished jobs registered. Ids are the path under ``root`` without ``.pt`` (``bfm/bfm``)."""
     found: dict[str, CheckpointEntry] = {}
-    for kind in LOADERS:
-        folder = root / kind
-        for path in sorted(folder.glob("*.pt")) if folder.is_dir() else []:
-            stat = path.stat()
-            entry = CheckpointEntry(f"{kind}/{path.stem}", kind, str(path.resolve()), "folder", stat.st_size,
-                                    stat.st_mtime)
-            found[entry.id] = entry
+    paths = sorted(root.glob("*/*.pt")) + sorted(root.glob("*.pt")) if root.is_dir() else []
+    for path in paths:
+        kind = stored_kind(path)
+        if kind is None:
+            continue
+        stat = path.stat()
+        entry_id = path.relative_to(root).with_suffix("").as_posix()
+        found[entry_id] = CheckpointEntry(entry_id, kind, str(path.resolve()), "folder", stat.st_size, stat.st_mtime)
     for row in registered:
         path = Path(row["path"])
         if path.is_file() and row["kind"] in LOADERS:
@@ -164,18 +194,50 @@ def scan_checkpoints(root: Path, registered: list[dict] = ()) -> list[Checkpoint
     return list(found.values())
 
 
+def _canonical_first(entry: CheckpointEntry) -> tuple:
+    """Within a kind: the file named for its folder (``bfm/bfm.pt``, ``proxy/proxy.pt``), then by id."""
+    folder, _, stem = entry.id.rpartition("/")
+    return (stem != folder, entry.id)
+
+
+def preferred(entries: list[CheckpointEntry], remembered: str | None = None) -> CheckpointEntry | None:
+    """The checkpoint to start with: the one last loaded (``remembered``, an id or a path) while it is still
+    listed, else the most capable kind present (BFM, proxy, imitation), its canonical file first. Never
+    by modification time: after a clone every file has the time of the checkout."""
+    if remembered:
+        again = next((e for e in entries if remembered in (e.id, e.path)), None)
+        if again is not None:
+            return again
+    for kind in PREFERENCE:
+        of_kind = sorted((e for e in entries if e.kind == kind and e.source == "folder"), key=_canonical_first)
+        if of_kind:
+            return of_kind[0]
+    return None
+
+
 def bfm_for_jobs(loaded: LoadedPolicy, entries: list[CheckpointEntry]) -> str | None:
-    """The BFM a residual job builds on: the one loaded in the session, else the newest BFM found."""
+    """The BFM a residual job builds on: the one loaded in the session, else the preferred BFM found."""
     if loaded.kind == "bfm":
         return loaded.path
-    bfms = [e for e in entries if e.kind == "bfm"]
-    return max(bfms, key=lambda e: e.modified).path if bfms else None
+    best = preferred([e for e in entries if e.kind == "bfm"])
+    return best.path if best else None
 
 
-def preferred(entries: list[CheckpointEntry]) -> CheckpointEntry | None:
-    """The newest checkpoint of the most capable kind present (BFM, then proxy, then imitation)."""
-    for kind in PREFERENCE:
-        of_kind = [e for e in entries if e.kind == kind and e.source == "folder"]
-        if of_kind:
-            return max(of_kind, key=lambda e: e.modified)
-    return None
+LAST_LOADED = "last_checkpoint.json"
+
+
+def remember(state_dir: Path, loaded: LoadedPolicy) -> None:
+    """Write which model is loaded (or that none is) where the next start reads it."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    tmp = state_dir / f".{LAST_LOADED}.tmp"
+    tmp.write_text(json.dumps({"kind": loaded.kind, "path": loaded.path}))
+    tmp.replace(state_dir / LAST_LOADED)
+
+
+def recalled(state_dir: Path) -> dict | None:
+    """What ``remember`` wrote: {"kind", "path"} (path None: no model), or None when nothing usable."""
+    try:
+        data = json.loads((state_dir / LAST_LOADED).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("kind"), str) else None

@@ -77,7 +77,11 @@ UNKNOWN_NAMES = [
 def studio(tmp_path_factory, assets):
     root = tmp_path_factory.mktemp("hostile")
     (root / "checkpoints" / "proxy").mkdir(parents=True)
-    (root / "checkpoints" / "proxy" / "not_a_bfm.pt").write_bytes(b"not a checkpoint")
+    import torch
+
+    # listed by the kind stored in it (a proxy), so naming it as a residual job's BFM is refused as such
+    torch.save({"kind": "bfm.proxy"}, root / "checkpoints" / "proxy" / "not_a_bfm.pt")
+    (root / "checkpoints" / "proxy" / "junk.pt").write_bytes(b"not a checkpoint")  # not listed at all
     with StudioProcess(root / "state", "--checkpoint", "none", "--workers", "0",
                        checkpoints=root / "checkpoints") as proc:
         yield proc
