@@ -3,12 +3,15 @@ real ``bfm-studio`` process with a browser connected to its 3D view, while mask 
 through the REST API.
 
     .venv/bin/python benchmarks/studio_loop.py [--seconds 30] [--no-browser] [--model untrained-bfm|none|auto]
+        [--uploads N] [--upload-frames F]
 
 - tick time: compute of one control step (policy or BFM with blend and λ, physics, checks, metrics),
   from the session's own timer; goal p99 < 20 ms.
 - change to action: from a command changing the session (mask, VR target, velocity) to the first action
   computed with it, in ms and in ticks (goal: the next tick, i.e. 1).
 - request time: the HTTP round trip of those commands, seen by this client.
+- with ``--uploads N``: N clip uploads (a fetched clip repeated to ``--upload-frames`` frames) spread over
+  the window, each prepared off the loop while the robot runs; their answer times are reported too.
 ``--model untrained-bfm`` (the default) writes a freshly initialised BFM so that the measured path is the
 BFM's (three prior passes with blend and λ on), whatever checkpoint the repository has.
 """
@@ -49,6 +52,33 @@ def untrained_bfm(folder: Path) -> Path:
     return BFMPolicy(model, cfg).save(folder / "bfm" / "untrained.pt")
 
 
+def upload_file(frames: int) -> bytes:
+    """A fetched clip repeated end to end to ``frames`` frames, as an npz upload."""
+    import io
+
+    from bfm.motion.clip import load_clip
+    from bfm.motion.library import split_paths
+
+    clip = load_clip(next(p for p in split_paths("all") if p.stem.startswith("walk_forward")))
+    reps = -(-frames // clip.num_frames)
+    fields = ("root_pos", "root_quat", "joint_pos", "joint_vel", "root_lin_vel", "root_ang_vel")
+    arrays = {k: np.concatenate([getattr(clip, k)] * reps)[:frames] for k in fields}
+    for k in range(1, reps):  # each repeat carries on from where the last ended
+        arrays["root_pos"][k * clip.num_frames:(k + 1) * clip.num_frames, :2] += k * (clip.root_pos[-1, :2] - clip.root_pos[0, :2])
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, fps=np.float64(clip.fps), **arrays)
+    return buffer.getvalue()
+
+
+def _upload_all(api, count: int, frames: int, seconds: float, times: list) -> None:
+    data = upload_file(frames)
+    for k in range(count):
+        t0 = time.perf_counter()
+        response = api.post("/api/clips", files={"file": (f"bench_upload_{k}.npz", data)}, timeout=300.0)
+        times.append({"status": response.status_code, "s": round(time.perf_counter() - t0, 3)})
+        time.sleep(max(0.0, seconds / max(count, 1) - (time.perf_counter() - t0)))
+
+
 def open_browser(url: str):
     from playwright.sync_api import sync_playwright
 
@@ -64,7 +94,7 @@ def open_browser(url: str):
 
 def main(seconds: float = 30.0, no_browser: bool = False,
          model: Literal["untrained-bfm", "none", "auto"] = "untrained-bfm", mesh_faces: int = 1500,
-         lite_render: bool = False, changes_per_s: float = 4.0,
+         lite_render: bool = False, changes_per_s: float = 4.0, uploads: int = 0, upload_frames: int = 455,
          output: Path = Path("runs/benchmarks/studio_loop.json")) -> int:
     """The studio's tick time and change-to-action latency, with a browser connected and controls changing.
 
@@ -75,6 +105,8 @@ def main(seconds: float = 30.0, no_browser: bool = False,
         mesh_faces: Triangles per body in the 3D view.
         lite_render: The studio's --lite-render (no shadows, no IBL).
         changes_per_s: Mean rate of random control changes through the API.
+        uploads: Clip uploads spread over the window (0: none).
+        upload_frames: Frames of each uploaded clip.
         output: Where the JSON result goes.
     """
 
@@ -97,7 +129,14 @@ def main(seconds: float = 30.0, no_browser: bool = False,
         api.post("/api/session/stats/clear")
         rng = random.Random(0)
         names = [e["name"] for e in api.get("/api/interface").json()["elements"]]
-        request_ms, start = [], time.time()
+        request_ms, start, upload_times = [], time.time(), []
+        uploader = None
+        if uploads:
+            import threading
+
+            uploader = threading.Thread(target=_upload_all, args=(studio.client(), uploads, upload_frames, seconds,
+                                                                  upload_times), daemon=True)
+            uploader.start()
         while time.time() - start < seconds:
             kind = rng.choice(("mask", "vr", "velocity"))
             t0 = time.perf_counter()
@@ -109,6 +148,8 @@ def main(seconds: float = 30.0, no_browser: bool = False,
                 api.put("/api/goals/velocity", json={"enabled": True, "vx": rng.uniform(-1, 1)})
             request_ms.append((time.perf_counter() - t0) * 1000.0)
             time.sleep(rng.expovariate(changes_per_s))
+        if uploader is not None:
+            uploader.join()
         stats = api.get("/api/session/stats").json()
         label = api.get("/api/session").json()["policy"]["label"]
         if browser is not None:
@@ -122,7 +163,8 @@ def main(seconds: float = 30.0, no_browser: bool = False,
               "change_to_action_ms": stats["change_to_action_ms"],
               "change_to_action_ticks": stats["change_to_action_ticks"],
               "request_ms": {"p50": round(float(np.percentile(request_ms, 50)), 2),
-                             "p99": round(float(np.percentile(request_ms, 99)), 2)}}
+                             "p99": round(float(np.percentile(request_ms, 99)), 2)},
+              "uploads": upload_times, "upload_frames": upload_frames if uploads else 0}
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2))
     t, c = result["tick_ms"], result["change_to_action_ms"]
@@ -138,6 +180,9 @@ def main(seconds: float = 30.0, no_browser: bool = False,
           f"ticks: max {result['change_to_action_ticks']['max']} (goal: the next tick, 1)")
     print(f"  API request       p50 {result['request_ms']['p50']:.2f} ms   p99 {result['request_ms']['p99']:.2f} ms")
     print(f"  loop scheduling   {stats['scheduling']}")
+    if upload_times:
+        print(f"  uploads           {len(upload_times)} of {upload_frames} frames: answered in "
+              + ", ".join(f"{u['s']:.1f} s ({u['status']})" for u in upload_times))
     print(f"  written to {output}")
     return 0
 

@@ -26,6 +26,7 @@ from studio.routes.clip_checks import MAX_UPLOAD_BYTES
 from studio.routes.common import Studio, problem_schemas
 from studio.routes.guard import Guard
 from studio.session import Session
+from studio.uploads import Uploads
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "studio_web"
 ROUTERS = (session.router, control.router, clips.router, checkpoints.router, tsne.router, jobs.router)
@@ -96,7 +97,8 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
                   description="Steer the G1 Behavior Foundation Model: session, control, goals, blend and λ, "
                               "rollouts, clips, checkpoints, t-SNE and jobs.")
     upload_dir.mkdir(parents=True, exist_ok=True)
-    app.state.studio = Studio(session, jobs, checkpoint_root, upload_dir, eval_dirs, urls if urls is not None else {})
+    app.state.studio = Studio(session, jobs, checkpoint_root, upload_dir, eval_dirs, urls if urls is not None else {},
+                              Uploads(session, upload_dir))
     for router in ROUTERS:
         app.include_router(router)
     errors.install(app)

@@ -30,6 +30,9 @@ from studio.policy import LoadedPolicy
 
 MODES: dict[str, np.ndarray] = {name: mode_mask(name) for name in MODE_PATTERNS}
 VR_TARGETS = ("head", "left_hand", "right_hand")
+# The G1's head is part of its torso link, whose origin sits at the waist: the head target a person drags
+# is this far above the torso keypoint the model tracks (heading frame; the head mesh's centre).
+HEAD_OFFSET = np.array([0.0, 0.0, 0.39])
 
 
 @dataclasses.dataclass
@@ -69,12 +72,80 @@ def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> 
         return goal
     robot = env.robot
     if controls.vr_enabled:
-        vr, _ = vr_goal(robot.root_pos, robot.root_quat, *controls.vr_targets)
+        vr, _ = vr_goal(robot.root_pos, robot.root_quat, *tracked_vr_points(controls.vr_targets, robot.root_quat[0]))
         goal[:, _VR_DIMS] = vr[:, _VR_DIMS]
     if controls.velocity_enabled:
         vel, _ = velocity_goal(goal.shape[0], *map(float, controls.velocity))
         goal[:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
     return goal
+
+
+def _heading_rotation(root_quat) -> np.ndarray:
+    w, x, y, z = (float(v) for v in root_quat)
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def tracked_vr_points(targets: np.ndarray, root_quat) -> np.ndarray:
+    """VR targets as people place them (head, hands) -> the bodies the model tracks (torso, wrists)."""
+    out = np.array(targets, dtype=np.float64)
+    out[0] -= _heading_rotation(root_quat) @ HEAD_OFFSET
+    return out
+
+
+def vr_targets_on_robot(body_pos: np.ndarray, root_quat) -> np.ndarray:
+    """Targets where the robot's head and hands are now (the inverse of ``tracked_vr_points``)."""
+    out = np.array(body_pos, dtype=np.float64)
+    out[0] += _heading_rotation(root_quat) @ HEAD_OFFSET
+    return out
+
+
+def carry_vr_targets(targets: np.ndarray, old_root: np.ndarray, new_root: np.ndarray) -> np.ndarray:
+    """Targets moved with the robot from one root pose (x, y, z, qw, qx, qy, qz) to another: the same
+    place relative to its feet and heading (a reset must not leave them where the robot was)."""
+    r_old, r_new = _heading_rotation(old_root[3:7]), _heading_rotation(new_root[3:7])
+    local = (np.asarray(targets) - [old_root[0], old_root[1], 0.0]) @ r_old  # rows: R_old^T (t - p)
+    return local @ r_new.T + [new_root[0], new_root[1], 0.0]
+
+
+def uses_clip(controls: Controls) -> bool:
+    """Does the goal a latent model sees take anything from the reference clip? Not when every element in
+    use (the mask, or both composed modes) comes from a live override: VR targets, the velocity command."""
+    supplied = np.zeros(INTERFACE.num_elements, dtype=bool)
+    if controls.vr_enabled:
+        supplied |= MODES["vr"]
+    if controls.velocity_enabled:
+        supplied |= MODES["locomotion"]
+    masks = [mode_mask(controls.blend_a), mode_mask(controls.blend_b)] if controls.blend_enabled else [controls.mask]
+    return any(bool((m & ~supplied).any()) for m in masks)
+
+
+def mode_label(controls: Controls) -> str:
+    """What the session is doing, in a few words: the mode, or the composition while composing."""
+    if controls.blend_enabled:
+        return f"compose {controls.blend_a} → {controls.blend_b} (α {controls.alpha:.2f})"
+    return controls.mode
+
+
+def standing_height(model) -> float:
+    """Root height at which the standing pose's feet just touch the floor."""
+    import mujoco
+
+    data = mujoco.MjData(model)
+    probe = 0.6  # low enough that the feet are in the floor, so contacts report how deep
+    data.qpos[:3], data.qpos[3:7], data.qpos[7:] = (0.0, 0.0, probe), (1.0, 0.0, 0.0, 0.0), G1.default_joint_pos
+    mujoco.mj_forward(model, data)
+    depth = min((data.contact[i].dist for i in range(data.ncon)), default=0.0)
+    return probe - depth + 1e-3
+
+
+def standing_qpos(root: np.ndarray, height: float) -> np.ndarray:
+    """The standing pose at a root's place and heading (x, y from ``root``, yaw of its quaternion)."""
+    w, x, y, z = root[3:7]
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.concatenate(([root[0], root[1], height, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)],
+                           G1.default_joint_pos))
 
 
 @dataclasses.dataclass
@@ -127,17 +198,20 @@ def fallen(env: TrackingEnv) -> torch.Tensor:
 _VR_BODIES = G1.tracked_index(G1.vr_bodies)
 
 
-def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Controls) -> dict[str, float]:
-    """Keypoint error to the reference, velocity error to the goal in effect, VR error when on (env 0)."""
+def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Controls,
+                 on_clip: bool = True) -> dict[str, float]:
+    """Keypoint error to the reference (NaN with no clip underneath), velocity error to the goal in
+    effect, VR error when on (env 0)."""
     robot = result.robot
     to_command = command_errors(robot, goal[:, _VEL])
     out = {
-        "keypoint_error_mm": float(frame_errors(robot, result.ref)["mpkpe"][0]),
+        "keypoint_error_mm": float(frame_errors(robot, result.ref)["mpkpe"][0]) if on_clip else float("nan"),
         "velocity_error_mps": float(to_command["speed"][0]),
         "yaw_rate_error": float(to_command["yaw_rate"][0]),
     }
     if controls.vr_enabled:
-        targets = torch.as_tensor(controls.vr_targets, dtype=robot.body_pos.dtype)
+        tracked = tracked_vr_points(controls.vr_targets, robot.root_quat[0])
+        targets = torch.as_tensor(tracked, dtype=robot.body_pos.dtype)
         out["vr_error_mm"] = float((robot.body_pos[0, _VR_BODIES] - targets).norm(dim=-1).mean() * 1000.0)
     return out
 

@@ -31,9 +31,10 @@ class ServerConfig:
     viser_port: int = 8080  # viser 3D view (next free one if taken)
     state_dir: Path = _REPO_ROOT / "runs" / "studio"  # job store, job folders, uploaded clips, saved evaluations
     checkpoints: Path = _REPO_ROOT / "checkpoints"  # folder with <kind>/*.pt checkpoints
-    checkpoint: str = "auto"  # 'auto' (newest BFM, else proxy), 'none', or a checkpoint id from GET /api/checkpoints
+    checkpoint: str = "auto"  # 'auto' (the last one loaded, else the BFM, else a proxy), 'none', or an id of GET /api/checkpoints
     clips: str | None = None  # comma-separated clip names (default: every fetched clip)
     clip: str | None = None  # clip to start on
+    on_fall: str = "clip"  # after a fall: 'clip' (reset onto it), 'stand' (stand up where it is) or 'pause'
     workers: int = 1  # jobs running at once (0: queue jobs, run none)
     no_viewer: bool = False  # API only, no viser (headless use and tests)
     paused: bool = False  # start with the loop paused
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from bfm.assets import AssetError, require_assets
     from studio.api import create_app
     from studio.jobs import JobManager
-    from studio.policy import CheckpointError, NO_CHECKPOINT, preferred, scan_checkpoints
+    from studio.policy import CheckpointError, NO_CHECKPOINT, preferred, recalled, scan_checkpoints
     from studio.routes.guard import access_token, served_hosts
     from studio.session import Session, SessionConfig, SessionError
 
@@ -103,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     upload_dir = state_dir / "clips"
     clips = tuple(c for c in args.clips.split(",") if c) if args.clips else None
     try:
-        session = Session(SessionConfig(clips=clips, clip=args.clip, upload_dir=upload_dir,
-                                        realtime=not args.no_realtime))
+        session = Session(SessionConfig(clips=clips, clip=args.clip, upload_dir=upload_dir, state_dir=state_dir,
+                                        on_fall=args.on_fall, realtime=not args.no_realtime))
     except (SessionError, KeyError) as exc:
         print(f"bfm-studio: {exc}", file=sys.stderr)
         return 1
@@ -115,17 +116,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint == "none":
         choice = None
     elif args.checkpoint == "auto":
-        choice = preferred(entries)
+        choice = preferred(entries, (recalled(state_dir) or {}).get("path"))
     else:
         choice = next((e for e in entries if e.id == args.checkpoint), None)
     if args.checkpoint not in ("auto", "none") and choice is None:
         print(f"bfm-studio: no checkpoint '{args.checkpoint}'; found {[e.id for e in entries]}", file=sys.stderr)
         return 1
-    if choice is not None:
+    fallback = preferred(entries) if args.checkpoint == "auto" else None  # when the remembered one fails
+    for candidate in dict.fromkeys(c for c in (choice, fallback) if c is not None):
         try:
-            session.load_checkpoint(choice.kind, choice.path)
+            session.load_checkpoint(candidate.kind, candidate.path)
+            break
         except CheckpointError as exc:
-            print(f"bfm-studio: {exc}; running with {NO_CHECKPOINT}", file=sys.stderr)
+            print(f"bfm-studio: {exc}", file=sys.stderr)
+    else:
+        if choice is not None:
+            print(f"bfm-studio: running with {NO_CHECKPOINT}", file=sys.stderr)
 
     api_sock = bind_socket(args.host, args.port)
     api_port = api_sock.getsockname()[1]
@@ -186,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     if view is not None:
         view.stop()
     session.stop()
+    app.state.studio.uploads.close()
     jobs.shutdown(stop_workers=True)
     api.should_exit = True
     api_thread.join(timeout=5.0)

@@ -3,7 +3,11 @@
 The viser view and the REST API both call these methods and read ``snapshot()``; neither keeps state of
 its own. A lock serialises commands and ticks, so a change made between two ticks is used by the next one
 (``latency`` records that). The simulation never takes the process down: a fall, an unstable or
-non-finite state, or a model that raises resets the robot onto the clip and is reported as an event.
+non-finite state, or a model that raises resets the robot onto the clip and is reported as an event;
+after a fall the ``on_fall`` setting chooses between the clip, standing up where the robot is, or pausing.
+
+Modes whose goals all come from live commands (VR, locomotion) run with no clip underneath: the reference
+clock stands still, so a clip's end never resets the robot, and a reset leaves it where it is.
 """
 
 from __future__ import annotations
@@ -20,16 +24,21 @@ import torch
 
 from bfm.foundation.modes import mode_mask
 from bfm.interface import INTERFACE, MaskError
-from bfm.motion.clip import ClipError, load_clip
+from bfm.motion.clip import ClipError
 from bfm.motion.library import MotionLibrary, split_paths
 from bfm.robot import G1
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
 from studio import control
 from studio.control import MODES, Controls, VR_TARGETS
-from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy
+from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy, remember
 
 _VR_BODIES = G1.tracked_index(G1.vr_bodies)
+
+
+# After a fall: back onto the clip (in a mode with no clip: standing where the robot is), standing up
+# where it is, or pausing with the robot where it lies.
+FALL_ACTIONS = ("clip", "stand", "pause")
 
 
 class SessionError(ValueError):
@@ -45,6 +54,8 @@ class SessionConfig:
     clips: tuple[str, ...] | None = None  # None: every fetched clip
     clip: str | None = None  # the clip to start on (default: the first)
     upload_dir: Path | None = None  # uploaded clips join the library
+    state_dir: Path | None = None  # where the last loaded checkpoint is remembered (None: nowhere)
+    on_fall: str = "clip"  # after a fall: one of FALL_ACTIONS
     rate_hz: float = 50.0
     loop_clip: bool = True
     history_s: float = 10.0  # live metrics kept for the plot
@@ -93,7 +104,13 @@ class Session:
     def __init__(self, config: SessionConfig = SessionConfig(), library: MotionLibrary | None = None):
         self.config = config
         self.library = library if library is not None else load_library(config.clips, config.upload_dir)
+        upload_dir = config.upload_dir
+        self.uploaded = {n for n in self.library.names if upload_dir and (upload_dir / f"{n}.npz").is_file()}
         self.env = TrackingEnv(_env_config(), self.library)
+        self.stand_height = control.standing_height(self.env.backend.model)
+        if config.on_fall not in FALL_ACTIONS:
+            raise SessionError(f"on_fall must be one of {FALL_ACTIONS}")
+        self.on_fall = config.on_fall
         self.dt = self.env.dt
         self.lock = threading.RLock()
         self.controls = Controls()
@@ -138,11 +155,34 @@ class Session:
         self.version += 1
         self._pending = self._pending[-999:] + [(self.version, time.perf_counter(), self.ticks)]
 
+    @property
+    def on_clip(self) -> bool:
+        """Whether a clip plays underneath: a tracker always tracks one; a latent model (or none) only
+        while some goal element in use comes from the reference."""
+        tracker = self.policy.kind != "none" and not self.policy.is_latent
+        return tracker or control.uses_clip(self.controls)
+
     def _reset_on_clip(self, t: float, kind: str, message: str) -> None:
         t = float(np.clip(t, 0.0, float(self.library.duration[self.clip_id])))
+        before = self.env.backend.qpos[0, :7].copy()
         self.env.reset_to(torch.tensor([0]), torch.tensor([self.clip_id]), torch.tensor([t]))
         ref = self.env.reference()
         self.ref_qpos = torch.cat((ref.root_pos[0], ref.root_quat[0], ref.joint_pos[0])).numpy()
+        self._moved(before, kind, message)
+
+    def _stand(self, kind: str, message: str) -> None:
+        """The standing pose at the robot's place and heading, at rest (the clip's clock is not moved)."""
+        before = self.env.backend.qpos[0, :7].copy()
+        root = before if np.all(np.isfinite(before)) else self.ref_qpos[:7]
+        qpos = control.standing_qpos(root, self.stand_height)
+        self.env.place(torch.tensor([0]), qpos[None], np.zeros((1, self.env.backend.model.nv)))
+        self._moved(before, kind, message)
+
+    def _moved(self, before: np.ndarray, kind: str, message: str) -> None:
+        """After the robot was put somewhere else: VR targets go with it, and the change is an event."""
+        after = self.env.backend.qpos[0, :7]
+        if np.all(np.isfinite(before)):
+            self.controls.vr_targets = control.carry_vr_targets(self.controls.vr_targets, before, after)
         self._event(kind, message)
 
     # --- commands: the only way state changes -----------------------------------------------------
@@ -194,7 +234,9 @@ class Session:
     def snap_vr(self) -> None:
         """VR targets onto the robot's current head and hands."""
         with self.lock:
-            self.controls.vr_targets = self.env.robot.body_pos[0, _VR_BODIES].double().numpy().copy()
+            robot = self.env.robot
+            self.controls.vr_targets = control.vr_targets_on_robot(robot.body_pos[0, _VR_BODIES].double().numpy(),
+                                                                   robot.root_quat[0].double().numpy())
             self._changed()
 
     def set_velocity(self, enabled: bool | None = None, vx: float | None = None, vy: float | None = None,
@@ -247,6 +289,19 @@ class Session:
             else:
                 self._reset_on_clip(self.time if t is None else t, "reset", "reset onto the clip")
 
+    def stand(self) -> None:
+        """A standing pose where the robot is now, facing where it faces."""
+        with self.lock:
+            self._stand("stand", "standing where the robot was")
+            self._changed()
+
+    def set_on_fall(self, action: str) -> None:
+        with self.lock:
+            if action not in FALL_ACTIONS:
+                raise SessionError(f"on_fall must be one of {FALL_ACTIONS}")
+            self.on_fall = action
+            self._changed()
+
     def set_paused(self, paused: bool) -> None:
         with self.lock:
             self.paused = bool(paused)
@@ -270,6 +325,11 @@ class Session:
             self.policy = loaded
             self._event("checkpoint", f"loaded {loaded.label}")
             self._changed()
+        if self.config.state_dir is not None:
+            try:
+                remember(self.config.state_dir, loaded)
+            except OSError as exc:  # a read-only state folder costs the memory, not the model
+                self._event("checkpoint", f"could not remember the model: {exc}")
         return loaded
 
     def unload_checkpoint(self) -> None:
@@ -279,21 +339,48 @@ class Session:
             self._event("checkpoint", NO_CHECKPOINT)
             self._changed()
 
-    def add_clip(self, path: Path) -> str:
-        """Add a validated clip file to the library (the env keeps its state)."""
-        clip = load_clip(path)  # raises ClipError
+    def add_clip(self, clip, frames: dict | None = None) -> str:
+        """Add a validated clip to the library (the env keeps its state). Only the new clip's kinematics
+        are computed (or ``frames``, computed elsewhere: ``reference_frames``), outside the lock."""
         with self.lock:
             if clip.name in self.library.names:
                 raise ConflictError(f"a clip named '{clip.name}' is already in the library")
-            clips = list(self.library.clips) + [clip]
-        library = MotionLibrary(clips)  # forward kinematics of every clip: seconds, so outside the lock
+            library = self.library
+        grown = library.appended(clip, frames)  # copies the tables: outside the lock, torch drops the GIL
         with self.lock:
-            if [c.name for c in library.clips[:-1]] != self.library.names:
+            if self.library is not library:
                 raise ConflictError("the library changed meanwhile; upload again")
-            self.library = library
-            self.env.set_library(library)
+            self.library = grown
+            self.env.set_library(grown)
+            self.uploaded.add(clip.name)
             self._event("clip", f"added clip '{clip.name}'")
+            self._changed()
         return clip.name
+
+    def remove_clip(self, name: str) -> None:
+        """Drop an uploaded clip from the library; the session moves to the first clip if it played it."""
+        with self.lock:
+            if name not in self.library.names:
+                raise SessionError(f"unknown clip '{name}'")
+            if name not in self.uploaded:
+                raise ConflictError(f"'{name}' is a fetched clip: only uploaded clips can be deleted")
+            library = self.library
+        smaller = library.without(name)
+        with self.lock:
+            if self.library is not library:
+                raise ConflictError("the library changed meanwhile; try again")
+            playing = self.clip_name
+            self.library = smaller
+            self.uploaded.discard(name)
+            if playing == name:
+                self.clip_id = 0
+                self.env.set_library(smaller, torch.zeros(1, dtype=torch.long))
+                self._reset_on_clip(0.0, "clip", f"deleted clip '{name}'; switched to '{self.clip_name}'")
+            else:
+                self.clip_id = smaller.clip_index(playing)
+                self.env.set_library(smaller, torch.tensor([self.clip_id]))
+                self._event("clip", f"deleted clip '{name}'")
+            self._changed()
 
     def rollout(self, clips: list[str], seconds: float, mode: str | None = None, mask=None,
                 blend: dict | None = None, lam: float | None = None) -> dict:
@@ -348,7 +435,10 @@ class Session:
             if v <= version:
                 self.latency.append(((applied - t_change) * 1000.0, self.ticks - tick_change))
         self._pending = [p for p in self._pending if p[0] > version]
-        if self.speed != 1.0:
+        on_clip = self.on_clip
+        if not on_clip:
+            env.advance_time(-self.dt)  # no clip underneath: its clock stands still
+        elif self.speed != 1.0:
             env.advance_time((self.speed - 1.0) * self.dt)
         self.z = None if decision.z is None else decision.z[0].numpy().copy()
         self.last_goal = decision.goal[0]
@@ -358,18 +448,28 @@ class Session:
             self._reset_on_clip(self.time, "unstable", "the physics became unstable; reset onto the clip")
         elif bool(control.fallen(env)[0]):
             self.falls += 1
-            self._reset_on_clip(self.time, "fall", f"the robot fell at {self.time:.2f} s; reset onto the clip")
-        elif self.time >= float(self.library.duration[self.clip_id]) - 1e-6:
+            self._after_fall(on_clip)
+        elif on_clip and self.time >= float(self.library.duration[self.clip_id]) - 1e-6:
             if self.config.loop_clip:
                 self._reset_on_clip(0.0, "clip_end", f"'{self.clip_name}' ended; restarted it")
             else:
                 self.paused = True
                 self._event("clip_end", f"'{self.clip_name}' ended; paused")
         else:
-            metrics = control.live_metrics(env, result, decision.goal, self.controls)
+            metrics = control.live_metrics(env, result, decision.goal, self.controls, on_clip)
             self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **metrics})
         self.tick_ms.append((time.perf_counter() - start) * 1000.0)
         self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
+
+    def _after_fall(self, on_clip: bool) -> None:
+        fell = f"the robot fell ({self.falls} so far)"
+        if self.on_fall == "pause":
+            self.paused = True
+            self._event("fall", f"{fell}; paused where it lies (reset or stand to go on)")
+        elif self.on_fall == "clip" and on_clip:
+            self._reset_on_clip(self.time, "fall", f"{fell}; reset onto the clip")
+        else:
+            self._stand("fall", f"{fell}; standing up where it was")
 
     def start(self) -> None:
         if self._thread is None:
@@ -411,7 +511,7 @@ class Session:
         """What the 3D view draws: robot and reference qpos, VR targets."""
         with self.lock:
             return {"robot_qpos": self.env.backend.qpos[0].copy(), "ref_qpos": self.ref_qpos.copy(),
-                    "vr_targets": self.controls.vr_targets.copy(), "ticks": self.ticks}
+                    "vr_targets": self.controls.vr_targets.copy(), "ticks": self.ticks, "on_clip": self.on_clip}
 
     def snapshot(self) -> dict:
         with self.lock:
@@ -423,7 +523,8 @@ class Session:
                 "duration": float(self.library.duration[self.clip_id]),
                 "policy": {"kind": p.kind, "path": p.path, "label": p.label, "latent": p.is_latent},
                 "notice": NO_CHECKPOINT if p.kind == "none" else "",
-                "mode": c.mode, "mask": INTERFACE.names_of(c.mask),
+                "mode": c.mode, "mode_label": control.mode_label(c), "mask": INTERFACE.names_of(c.mask),
+                "on_clip": self.on_clip, "on_fall": self.on_fall,
                 "vr": {"enabled": c.vr_enabled,
                        "targets": {n: c.vr_targets[k].round(4).tolist() for k, n in enumerate(VR_TARGETS)}},
                 "velocity": {"enabled": c.velocity_enabled, "vx": float(c.velocity[0]),

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import os
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,7 +195,57 @@ def test_clips_list_inspect_and_upload(api, studio):
     refused(api.post("/api/clips", files={"file": ("big.npz", b"\0" * (21 * 1024 * 1024))}), 413)
     assert sorted(p.name for p in (studio.state_dir / "clips").iterdir()) == ["wave_up.npz"]  # no leftovers
     ok(api.put("/api/goals/clip", json={"clip": "wave_up"}))
-    ok(api.put("/api/goals/clip", json={"clip": CLIP}))
+    assert [c["uploaded"] for c in ok(api.get("/api/clips"))] == [False, False, True]
+    refused(api.delete(f"/api/clips/{CLIP}"), 409)  # fetched clips stay
+    refused(api.delete("/api/clips/nope"), 404)
+    assert ok(api.delete("/api/clips/wave_up")) == {"deleted": "wave_up"}
+    assert ok(api.get("/api/session"))["clip"] == CLIP  # it played the deleted clip: back to the first
+    assert not list((studio.state_dir / "clips").glob("*.npz"))
+    ok(api.post("/api/clips", files={"file": ("wave up.npz", _clip_file())}), 201)  # the name is free again
+
+
+def test_parallel_uploads_are_all_answered(api, studio):
+    import concurrent.futures
+
+    def upload(k: int) -> int:
+        with studio.client(timeout=120.0) as client:
+            return client.post("/api/clips", files={"file": (f"burst_{k}.npz", _clip_file())}).status_code
+
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        statuses = list(pool.map(upload, range(8)))
+    assert set(statuses) <= {201, 429} and statuses.count(201) >= 4, statuses
+    added = [c["name"] for c in ok(api.get("/api/clips")) if c["name"].startswith("burst_")]
+    assert len(added) == statuses.count(201)
+    for name in added:
+        ok(api.delete(f"/api/clips/{name}"))
+
+
+def test_uploading_while_the_robot_runs_keeps_the_loop_in_time(api):
+    """A fetched clip uploaded again is prepared in the upload worker: the 50 Hz loop keeps tick p99
+    within 20 ms meanwhile."""
+    from bfm.motion.library import split_paths
+
+    data = next(p for p in split_paths("all") if p.stem == TEST_CLIPS[1]).read_bytes()
+    ok(api.post("/api/session/pause", json={"paused": False}))
+    ok(api.post("/api/session/stats/clear"))
+    for k in range(2):  # the first also starts the worker process
+        added = ok(api.post("/api/clips", files={"file": (f"loop_check_{k}.npz", data)}), 201)
+        assert added["frames"] > 100
+    stats = ok(api.get("/api/session/stats"))
+    assert stats["tick_ms"]["n"] > 25 and stats["tick_ms"]["p99"] <= 20.0, stats
+    for k in range(2):
+        ok(api.delete(f"/api/clips/loop_check_{k}"))
+
+
+def test_stand_and_what_a_fall_does(api):
+    refused(api.put("/api/session/on_fall", json={"on_fall": "dance"}), 422)
+    state = ok(api.put("/api/session/on_fall", json={"on_fall": "stand"}))
+    assert state["on_fall"] == "stand"
+    assert ok(api.post("/api/session/stand"))["last_event"]["kind"] == "stand"
+    state = ok(api.put("/api/control/mode", json={"mode": "locomotion"}))
+    assert not state["on_clip"] and state["mode_label"] == "locomotion"
+    ok(api.put("/api/control/mode", json={"mode": "tracking"}))
+    ok(api.put("/api/session/on_fall", json={"on_fall": "clip"}))
 
 
 def test_bvh_upload_is_retargeted(api, studio):
@@ -245,7 +296,20 @@ def test_tsne_compute_and_fetch(api):
     ok(api.post("/api/checkpoints/unload"))
 
 
-def test_job_submitted_progresses_finishes_and_loads(api):
+def _zombies(pid: int) -> list[int]:
+    """Child processes of ``pid`` that exited and were never waited for."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] == "Z" and int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_job_submitted_progresses_finishes_and_loads(api, studio):
     refused(api.post("/api/jobs", json={"kind": "dance", "params": {}}), 422)
     refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": [CLIP], "steps": -1}}), 422)
     refused(api.post("/api/jobs", json={"kind": "imitation", "params": {"clips": ["nope"]}}), 404)
@@ -270,6 +334,7 @@ def test_job_submitted_progresses_finishes_and_loads(api):
     assert f"job/{job['id']}" in ids
     state = ok(api.post(f"/api/jobs/{job['id']}/load"))
     assert state["policy"]["kind"] == "imitation" and state["notice"] == ""
+    wait_for(lambda: not _zombies(studio.proc.pid), 5, what="the finished worker reaped")
     refused(api.get("/api/jobs/20990101-000000-abcdef"), 404)
     refused(api.get("/api/jobs/nope"), 422)  # not a job id at all
     ok(api.post("/api/checkpoints/unload"))

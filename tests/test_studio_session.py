@@ -3,6 +3,8 @@ changes reaching the next tick, and the simulation never taking the session down
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 
 import numpy as np
@@ -15,7 +17,7 @@ from bfm.rotations import quat_rotate_inverse, yaw_quat
 from studio import control
 from studio.control import MODES, Controls
 from studio.job_kinds import JobKindError, validate_params
-from studio.policy import CheckpointError, LoadedPolicy, preferred, scan_checkpoints
+from studio.policy import CheckpointError, LoadedPolicy, bfm_for_jobs, preferred, recalled, scan_checkpoints
 from studio.session import Session, SessionConfig, SessionError
 from studio.testing import TEST_CLIPS
 
@@ -81,8 +83,9 @@ def test_vr_and_velocity_overrides_replace_their_goal_elements(session):
     goal = control.build_goal(env, c)
     plain = env.control_goal()
     robot = env.robot
-    expected = quat_rotate_inverse(yaw_quat(robot.root_quat), torch.tensor(targets[:1], dtype=torch.float32)
-                                   - robot.root_pos)
+    # the head target is at the head: the torso keypoint the model tracks is HEAD_OFFSET below it
+    expected = quat_rotate_inverse(yaw_quat(robot.root_quat), torch.tensor(targets[:1] - control.HEAD_OFFSET,
+                                                                           dtype=torch.float32) - robot.root_pos)
     torso = next(e for e in INTERFACE.elements if e.name == "keypoints.torso").slice
     torch.testing.assert_close(goal[:, torso], expected)
     names = [e.name for e in INTERFACE.elements]
@@ -169,19 +172,41 @@ def test_the_loop_holds_its_rate(session):
     assert 35 <= stats["ticks"] <= 60 and stats["period_ms"]["p50"] == pytest.approx(20.0, abs=3.0)
 
 
-def test_checkpoints_found_in_folders_and_bad_files_refused(tmp_path, session):
+def test_checkpoints_are_listed_by_the_kind_stored_in_them(tmp_path, session):
     (tmp_path / "proxy").mkdir()
-    (tmp_path / "proxy" / "old.pt").write_bytes(b"x")
     (tmp_path / "bfm").mkdir()
-    (tmp_path / "bfm" / "broken.pt").write_bytes(b"not a torch file")
+    torch.save({"kind": "bfm.cvae"}, tmp_path / "bfm" / "bfm.pt")
+    torch.save({"kind": "bfm.cvae"}, tmp_path / "bfm" / "another.pt")
+    torch.save({"kind": "bfm.proxy"}, tmp_path / "bfm" / "teacher.pt")  # a proxy, whatever its folder
+    torch.save({"kind": "bfm.proxy.learner"}, tmp_path / "proxy" / "proxy_learner.pt")  # not a model
+    torch.save({"kind": "bfm.cvae.train"}, tmp_path / "bfm" / "run_state.pt")  # a trainer's state
+    (tmp_path / "proxy" / "junk.pt").write_bytes(b"not a torch file")
+    os.utime(tmp_path / "bfm" / "teacher.pt", (time.time() + 60, time.time() + 60))  # newest: no matter
     entries = scan_checkpoints(tmp_path)
-    assert {e.id for e in entries} == {"proxy/old", "bfm/broken"}
-    assert preferred(entries).id == "bfm/broken"  # a BFM is preferred over a proxy
+    assert {(e.id, e.kind) for e in entries} == {("bfm/bfm", "bfm"), ("bfm/another", "bfm"), ("bfm/teacher", "proxy")}
+    assert preferred(entries).id == "bfm/bfm"  # the BFM named for its folder, not the newest file
+    assert preferred(entries, str(tmp_path / "bfm" / "teacher.pt")).id == "bfm/teacher"  # remembered
+    assert preferred(entries, "gone/away").id == "bfm/bfm"
+    assert bfm_for_jobs(session.policy, entries) == str((tmp_path / "bfm" / "bfm.pt").resolve())
     with pytest.raises(CheckpointError, match="could not load bfm"):
-        session.load_checkpoint("bfm", str(tmp_path / "bfm" / "broken.pt"))
+        session.load_checkpoint("bfm", str(tmp_path / "proxy" / "junk.pt"))
     with pytest.raises(CheckpointError, match="unknown checkpoint kind"):
-        session.load_checkpoint("dance", str(tmp_path / "bfm" / "broken.pt"))
+        session.load_checkpoint("dance", str(tmp_path / "proxy" / "junk.pt"))
     assert session.snapshot()["policy"]["kind"] == "none"
+
+
+def test_the_last_loaded_checkpoint_is_remembered(tmp_path, library):
+    from bfm.proxy.config import ProxyTrainConfig
+    from bfm.proxy.policy import ProxyPolicy, build_actor
+
+    session = Session(SessionConfig(state_dir=tmp_path / "state"), library=library)
+    assert recalled(tmp_path / "state") is None
+    config = ProxyTrainConfig()
+    dim = session.env.privileged_dim
+    path = ProxyPolicy(build_actor(dim, config.ppo), config, dim).save(tmp_path / "proxy" / "p.pt")
+    session.load_checkpoint("proxy", str(path))
+    session.unload_checkpoint()  # unloading keeps the memory of the last model loaded
+    assert recalled(tmp_path / "state") == {"kind": "proxy", "path": str(path)}
 
 
 def test_a_proxy_checkpoint_loads_and_drives_the_session(tmp_path, session):
@@ -206,3 +231,92 @@ def test_job_parameters_are_validated():
         validate_params("imitation", {"clips": ["a"], "steps": 0})
     with pytest.raises(JobKindError, match="clips"):
         validate_params("imitation", {"clips": []})
+
+
+def _heading(quat) -> float:
+    w, x, y, z = (float(v) for v in quat)
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def test_modes_without_a_clip_run_with_no_clip_underneath(session):
+    session.set_mode("vr")
+    assert not session.snapshot()["on_clip"] and session.snapshot()["mode_label"] == "vr"
+    start = session.time
+    duration = float(session.library.duration[session.clip_id])
+    for _ in range(int(duration / session.dt) + 20):  # longer than the clip
+        session.tick()
+    kinds = {e["kind"] for e in session.events}
+    assert session.time == pytest.approx(start) and "clip_end" not in kinds
+    assert all(np.isnan(m["keypoint_error_mm"]) for m in list(session.metrics)[-5:])  # no reference to compare
+    session.set_mode("locomotion")
+    assert not session.on_clip
+    session.set_blend(True, mode_a="vr", mode_b="locomotion")
+    session.set_vr(True)
+    assert not session.on_clip and session.snapshot()["mode_label"].startswith("compose vr → locomotion")
+    session.set_blend(False)
+    session.set_mode("tracking")
+    assert session.on_clip
+
+
+def test_stand_where_the_robot_is_and_vr_targets_follow_it(session):
+    session.set_mode("vr")
+    session.snap_vr()
+    head = session.snapshot()["vr"]["targets"]["head"]
+    assert head[2] > session.env.robot.body_pos[0, G1.tracked_index(G1.vr_bodies)[0], 2] + 0.3  # at the head
+    for _ in range(30):
+        session.tick()
+    root = session.env.backend.qpos[0, :7].copy()
+    targets = session.controls.vr_targets.copy()
+    local = quat_rotate_inverse(yaw_quat(torch.as_tensor(root[3:7])[None]),
+                                torch.as_tensor(targets - [root[0], root[1], 0.0]))
+    session.stand()
+    after = session.env.backend.qpos[0]
+    assert after[:2] == pytest.approx(root[:2]) and _heading(after[3:7]) == pytest.approx(_heading(root[3:7]), abs=1e-6)
+    assert after[7:] == pytest.approx(G1.default_joint_pos) and session.events[-1]["kind"] == "stand"
+    session.reset()  # onto the clip: elsewhere, and the targets go along, the same relative to the robot
+    moved = session.env.backend.qpos[0, :7]
+    local_after = quat_rotate_inverse(yaw_quat(torch.as_tensor(moved[3:7])[None]),
+                                      torch.as_tensor(session.controls.vr_targets - [moved[0], moved[1], 0.0]))
+    assert torch.allclose(local, local_after, atol=1e-6)
+    session.set_mode("tracking")
+
+
+def test_after_a_fall_the_setting_decides(session):
+    with pytest.raises(SessionError):
+        session.set_on_fall("dance")
+    for action, kind in (("stand", "stand"), ("pause", "pause")):
+        session.reset()
+        session.set_paused(False)
+        session.set_on_fall(action)
+        before = session.falls
+        for _ in range(300):  # no model: the robot goes down within seconds
+            session.tick()
+            if session.falls > before:
+                break
+        assert session.falls > before
+        if kind == "pause":
+            assert session.paused and "paused" in session.events[-1]["message"]
+        else:
+            assert session.env.backend.qpos[0, 7:] == pytest.approx(G1.default_joint_pos, abs=0.3)
+            assert "standing up" in [e for e in session.events if e["kind"] == "fall"][-1]["message"]
+    session.set_paused(False)
+    session.set_on_fall("clip")
+
+
+def test_clips_are_added_and_removed_incrementally(session):
+    from bfm.motion.library import FrameTables
+
+    clip = dataclasses.replace(session.library.clips[0], name="added_here")
+    frames = FrameTables.of_clip(clip)
+    session.set_clip(session.library.names[1])
+    session.add_clip(clip, frames)
+    assert session.library.names[-1] == "added_here" and session.clip_name == session.library.names[1]
+    a = session.library.state(torch.tensor([2]), torch.tensor([0.4]))
+    b = session.library.state(torch.tensor([0]), torch.tensor([0.4]))
+    assert torch.allclose(a.body_pos, b.body_pos)
+    with pytest.raises(SessionError):
+        session.remove_clip(session.library.names[0])  # a fetched clip stays
+    session.set_clip("added_here")
+    session.remove_clip("added_here")
+    assert "added_here" not in session.library.names and session.clip_id == 0
+    session.tick()

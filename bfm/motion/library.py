@@ -47,6 +47,12 @@ _LINEAR_FIELDS = ("root_pos", "root_lin_vel", "root_ang_vel", "joint_pos", "join
 _ROTATION_FIELDS = ("root_quat", "body_quat")
 
 
+def g1_kinematics():
+    from bfm.kinematics import G1Kinematics
+
+    return G1Kinematics.from_assets(freeze_wrists=True)
+
+
 def reference_frames(clip: MotionClip, kinematics) -> dict[str, np.ndarray]:
     """Per-frame arrays of one clip (numpy, float64) for the library."""
     body_pos, body_quat = kinematics.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)
@@ -67,37 +73,90 @@ def reference_frames(clip: MotionClip, kinematics) -> dict[str, np.ndarray]:
     }
 
 
+@dataclasses.dataclass
+class FrameTables:
+    """The library's frames packed for sampling: one table of linear fields, one of rotations."""
+
+    linear: torch.Tensor  # (frames, sum of linear sizes)
+    rot: torch.Tensor  # (frames, rotations, 4)
+    shapes: dict[str, tuple[int, ...]]
+
+    @classmethod
+    def pack(cls, frames: dict[str, np.ndarray], device: torch.device) -> "FrameTables":
+        total = frames["root_pos"].shape[0]
+        linear = np.concatenate([frames[key].reshape(total, -1) for key in _LINEAR_FIELDS], 1)
+        rot = np.concatenate([frames[key].reshape(total, -1, 4) for key in _ROTATION_FIELDS], 1)
+        return cls(torch.as_tensor(linear, dtype=torch.float32, device=device),
+                   torch.as_tensor(rot, dtype=torch.float32, device=device),
+                   {key: frames[key].shape[1:] for key in frames})
+
+    @classmethod
+    def of_clip(cls, clip: MotionClip, kinematics=None, device: str | torch.device = "cpu") -> "FrameTables":
+        """One clip's tables (its forward kinematics): what an upload worker hands back."""
+        return cls.pack(reference_frames(clip, kinematics or g1_kinematics()), torch.device(device))
+
+    @property
+    def linear_sizes(self) -> list[int]:
+        return [int(np.prod(self.shapes[key])) for key in _LINEAR_FIELDS]
+
+    @property
+    def rot_sizes(self) -> list[int]:
+        return [int(np.prod(self.shapes[key])) // 4 for key in _ROTATION_FIELDS]
+
+
 class MotionLibrary:
-    def __init__(self, clips: list[MotionClip], kinematics=None, device: str | torch.device = "cpu"):
+    def __init__(self, clips: list[MotionClip], kinematics=None, device: str | torch.device = "cpu",
+                 tables: FrameTables | None = None):
         if not clips:
             raise ClipError("a motion library needs at least one clip")
         names = [c.name for c in clips]
         if len(set(names)) != len(names):
             raise ClipError(f"clip names must be unique, got repeats in {names}")
-        if kinematics is None:
-            from bfm.kinematics import G1Kinematics
-
-            kinematics = G1Kinematics.from_assets(freeze_wrists=True)
         self.device = torch.device(device)
         self.clips = clips
         self.names = names
-        per_clip = [reference_frames(c, kinematics) for c in clips]
-        frames = {key: np.concatenate([p[key] for p in per_clip]) for key in per_clip[0]}
-        total = frames["root_pos"].shape[0]
+        if tables is None:
+            kinematics = kinematics or g1_kinematics()
+            per_clip = [reference_frames(c, kinematics) for c in clips]
+            tables = FrameTables.pack({key: np.concatenate([p[key] for p in per_clip]) for key in per_clip[0]},
+                                  self.device)
         # Two packed tables so that sampling is one gather and one interpolation for each kind.
-        self._shapes = {key: frames[key].shape[1:] for key in frames}
-        linear = [frames[key].reshape(total, -1) for key in _LINEAR_FIELDS]
-        self._linear_sizes = [a.shape[1] for a in linear]
-        self._linear = torch.as_tensor(np.concatenate(linear, 1), dtype=torch.float32, device=self.device)
-        rot = [frames[key].reshape(total, -1, 4) for key in _ROTATION_FIELDS]
-        self._rot_sizes = [a.shape[1] for a in rot]
-        self._rot = torch.as_tensor(np.concatenate(rot, 1), dtype=torch.float32, device=self.device)
+        self._tables = tables
+        self._shapes = tables.shapes
+        self._linear, self._rot = tables.linear, tables.rot
+        self._linear_sizes, self._rot_sizes = tables.linear_sizes, tables.rot_sizes
         counts = np.array([c.num_frames for c in clips])
         self.num_frames = torch.as_tensor(counts, device=self.device)
         self.start = torch.as_tensor(np.concatenate([[0], np.cumsum(counts)[:-1]]), device=self.device)
         self.fps = torch.as_tensor([c.fps for c in clips], dtype=torch.float32, device=self.device)
         self.duration = torch.as_tensor([c.duration for c in clips], dtype=torch.float32, device=self.device)
         self.weights = torch.ones(len(clips), dtype=torch.float32, device=self.device)
+
+    # --- growing and shrinking (an interactive library: only the changed clip costs anything) -------
+    def appended(self, clip: MotionClip, frames: "FrameTables | None" = None, kinematics=None) -> "MotionLibrary":
+        """This library with one more clip at the end; only that clip's kinematics are computed (or come
+        as ``frames``, packed elsewhere with ``FrameTables.of_clip``). Weights carry over."""
+        if clip.name in self.names:
+            raise ClipError(f"a clip named '{clip.name}' is already in the library")
+        new = frames if frames is not None else FrameTables.of_clip(clip, kinematics, self.device)
+        if new.shapes != self._shapes or len(new.linear) != clip.num_frames:
+            raise ClipError(f"clip '{clip.name}': its frames do not match the library's layout")
+        tables = FrameTables(torch.cat((self._linear, new.linear)), torch.cat((self._rot, new.rot)), self._shapes)
+        library = MotionLibrary(self.clips + [clip], device=self.device, tables=tables)
+        library.weights[:-1] = self.weights
+        return library
+
+    def without(self, name: str) -> "MotionLibrary":
+        """This library less one clip (the others keep their order, frames and weights)."""
+        c = self.clip_index(name)
+        if self.num_clips == 1:
+            raise ClipError("a motion library needs at least one clip")
+        first, end = int(self.start[c]), int(self.start[c] + self.num_frames[c])
+        keep = torch.cat((torch.arange(first), torch.arange(end, len(self._linear))))
+        tables = FrameTables(self._linear[keep], self._rot[keep], self._shapes)
+        library = MotionLibrary(self.clips[:c] + self.clips[c + 1:], device=self.device, tables=tables)
+        library.weights = torch.cat((self.weights[:c], self.weights[c + 1:]))
+        return library
 
     # --- construction -----------------------------------------------------------------------------
     @classmethod

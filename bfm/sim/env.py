@@ -177,9 +177,15 @@ class TrackingEnv:
     def reference(self, offset_s: float = 0.0) -> ReferenceState:
         return self._ops["state"](self.library, self.clip_ids, self.times + offset_s)
 
-    def set_library(self, library: MotionLibrary) -> None:
-        """Swap in a library that extends the current one (e.g. after a clip upload); worlds keep their clips."""
-        if list(library.names[: len(self.library.names)]) != list(self.library.names):
+    def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
+        """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
+        worlds keep their clips; with it (a clip removed), each world plays the clip it names."""
+        if clip_ids is not None:
+            clip_ids = torch.as_tensor(clip_ids, device=self.device).long()
+            if clip_ids.shape != self.clip_ids.shape or (clip_ids < 0).any() or (clip_ids >= library.num_clips).any():
+                raise ValueError(f"clip_ids must name one clip of the new library for each of {self.num_envs} worlds")
+            self.clip_ids = clip_ids
+        elif list(library.names[: len(self.library.names)]) != list(self.library.names):
             raise ValueError("the new library must keep the current clips, in order, as its first clips")
         self.library = library
         self._refresh_reference()
@@ -215,6 +221,14 @@ class TrackingEnv:
         qpos = torch.cat((ref.root_pos, ref.root_quat, ref.joint_pos), -1).double().cpu().numpy()
         ang_local = quat_rotate_inverse(ref.root_quat, ref.root_ang_vel)
         qvel = torch.cat((ref.root_lin_vel, ang_local, ref.joint_vel), -1).double().cpu().numpy()
+        self.place(env_ids, qpos, qvel)
+
+    def place(self, env_ids: torch.Tensor, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Put worlds in a given physical state (qpos, qvel of the model) with a fresh episode: its joint
+        positions become the last targets and fill the proprioception history. The reference clock is
+        left as it is."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        joint_pos = torch.as_tensor(qpos[:, 7:], dtype=torch.float32, device=self.device)
         ids = env_ids.cpu().numpy()
         if self.randomizer.dynamics_on:
             for env_id in ids:
@@ -225,7 +239,7 @@ class TrackingEnv:
         self.episode_steps[env_ids] = 0
         self.action[env_ids] = 0.0
         self.last_action[env_ids] = 0.0
-        self.last_target_normalized[env_ids] = self.target_to_action(ref.joint_pos)
+        self.last_target_normalized[env_ids] = self.target_to_action(joint_pos)
         self.air_time[env_ids] = 0.0
         self.robot = self._read_robot()
         self.foot_contact[env_ids] = self.robot.foot_force[env_ids] > self.cfg.reward.contact_force
