@@ -125,7 +125,8 @@ def export_proxy(run: Positional[Path], output: Path = DEFAULT_TEACHER, learner:
     filtered = [f["clip"] for f in data.get("miner", {}).get("filtered", [])]
     counters = {"iteration": data["iteration"], "env_steps": data["env_steps"], "wall_time": data["wall_time"],
                 "curriculum_scale": data["curriculum_scale"], "termination_distance": data["termination_distance"]}
-    policy.save(output, card={**counters, "filtered_clips": filtered, "source": str(path)})
+    # the file's name only: a policy file travels, the folder it was exported from does not
+    policy.save(output, card={**counters, "filtered_clips": filtered, "source": path.name})
     print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB): iteration {data['iteration']}, "
           f"{data['env_steps']} env steps, fingerprint {policy.fingerprint}")
     if learner:
