@@ -197,7 +197,7 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
     """Write the BFM policy file (and optionally its prior + decoder as ONNX) from a run's latest checkpoint.
 
     Args:
-        run: The BFM training run folder.
+        run: The BFM training run folder (its latest checkpoint), or one of its checkpoint files.
         output: The policy file to write.
         onnx: Also export the deployable prior + decoder to this ONNX file.
         half: Store the network weights as fp16 (half the size; they load as fp32, results move by ~0.1 mm).
@@ -206,7 +206,8 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
     from bfm.foundation.policy import CHECKPOINT_KIND, BFMPolicy
     from bfm.onnx_export import export_onnx
 
-    state = load_checkpoint(run / "checkpoints" / "latest.pt", (CHECKPOINT_KIND + ".train",), "BFM training")
+    path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
+    state = load_checkpoint(path, (CHECKPOINT_KIND + ".train",), "BFM training")
     policy = BFMPolicy.from_data(state)
     # What `bfm train bfm --init-from` carries on from (older checkpoints have no wall time or mask p).
     card = {key: state[key] for key in ("iteration", "env_steps", "wall_time", "mask_p") if key in state}
