@@ -6,12 +6,15 @@ things kept here are the viser handles and what is needed not to echo a value ba
 pushed, the last time a person dragged a gizmo).
 
 Drawing: the G1's visual meshes (trimesh, decimated for software WebGL), one batched handle per body
-holding the robot and its translucent reference, poses by forward kinematics of both qpos, pushed in one
-``atomic()`` batch at ``POSE_HZ``, and not at all while nothing moves.
+holding the robot and its translucent reference (hidden when no clip plays underneath), poses by forward
+kinematics of both qpos, pushed in one ``atomic()`` batch at ``POSE_HZ``, and not at all while nothing
+moves. The camera follows the robot smoothly at the same rate (``follow_step``) and holds still while a
+gizmo is dragged.
 """
 
 from __future__ import annotations
 
+import html
 import threading
 import time
 
@@ -24,6 +27,7 @@ from bfm.interface import INTERFACE
 from bfm.sim.model import PhysicsConfig, build_model
 from studio import latents
 from studio.control import MODES, VR_TARGETS
+from studio.session import FALL_ACTIONS
 from studio.job_kinds import JOB_KINDS
 from studio.policy import bfm_for_jobs, scan_checkpoints
 
@@ -32,6 +36,37 @@ GUI_HZ = 4.0
 FACES_PER_BODY = 1500
 ROBOT_COLOR = (170, 180, 200)
 GHOST_COLOR = (255, 150, 60)
+GIZMO_SCALE = 0.15  # small enough that head and hand gizmos do not overlap on a standing G1
+VR_LABELS = {"head": "head", "left_hand": "left hand", "right_hand": "right hand"}
+FOLLOW_TAU_S = 0.35  # the camera closes on the robot with this time constant: smooth, never a jump
+# The panel is docked on the right: the camera aims this share of its distance to the robot's right, so
+# the robot sits left of the middle, clear of the panel.
+PANEL_SHIFT = 0.18
+FALL_LABELS = dict(zip(FALL_ACTIONS, ("reset onto the clip", "stand up where it is", "pause")))
+
+
+def _status_html(lines: list[str]) -> str:
+    """The status panel: always three single lines, each cut with an ellipsis, so the tabs below never
+    move when the text changes."""
+    rows = "".join(f'<div style="white-space:nowrap;overflow:hidden;text-overflow:ellipsis">{line}</div>'
+                   for line in lines[:3])
+    return f'<div style="height:4.2em;line-height:1.4em;font-size:0.85em;overflow:hidden">{rows}</div>'
+
+
+def follow_step(position: np.ndarray, look_at: np.ndarray, robot: np.ndarray, dt: float,
+                tau: float = FOLLOW_TAU_S) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the follow camera: the look-at point eases towards the robot (at waist height, shifted
+    to clear the panel), and the camera moves with it, keeping the person's angle and distance."""
+    position, look_at = np.asarray(position, float), np.asarray(look_at, float)
+    view = look_at - position
+    right = np.cross(view, [0.0, 0.0, 1.0])
+    norm = np.linalg.norm(right)
+    right = right / norm if norm > 1e-6 else np.zeros(3)
+    goal = np.array([robot[0], robot[1], 0.75]) + PANEL_SHIFT * np.linalg.norm(view) * right
+    delta = goal - look_at
+    delta[2] = 0.0  # height is the person's to choose
+    gain = 1.0 if np.linalg.norm(delta) > 2.0 else 1.0 - np.exp(-dt / tau)  # a reset: catch up at once
+    return position + gain * delta, look_at + gain * delta
 
 
 def body_meshes(model: mujoco.MjModel, faces_per_body: int = FACES_PER_BODY) -> dict[int, trimesh.Trimesh]:
@@ -100,6 +135,10 @@ class _Robots:
         mujoco.mj_kinematics(self.model, self.data)
         return self.data.xpos[self.bodies].copy(), self.data.xquat[self.bodies].copy()
 
+    def show_reference(self, shown: bool) -> None:
+        for handle in self.handles:
+            handle.batched_opacities = np.array([1.0, 0.3 if shown else 0.0])
+
     def pose(self, robot_qpos: np.ndarray, ref_qpos: np.ndarray) -> None:
         if not (np.all(np.isfinite(robot_qpos)) and np.all(np.isfinite(ref_qpos))):
             return
@@ -107,6 +146,17 @@ class _Robots:
         for k, handle in enumerate(self.handles):
             handle.batched_positions = np.stack((p0[k], p1[k]))
             handle.batched_wxyzs = np.stack((q0[k], q1[k]))
+
+
+def status_lines(snap: dict) -> list[str]:
+    """The status panel's three lines (HTML): model, what runs and how, the last event."""
+    e = html.escape
+    model = f"<b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"Model: <code>{e(snap['policy']['label'])}</code>"
+    clip = f"clip {e(snap['clip'])} · t = {snap['time']:.2f} s" if snap["on_clip"] else "no clip underneath"
+    run = f"{'paused' if snap['paused'] else 'running'} · mode <b>{e(snap['mode_label'])}</b> · {clip}"
+    event = snap["last_event"]
+    last = f"{e(event['kind'])}: {e(event['message'])}" if event else "no event yet"
+    return [model, run, f"Falls: {snap['falls']} · {last}"]
 
 
 class StudioView:
@@ -118,6 +168,8 @@ class StudioView:
         self._thread: threading.Thread | None = None
         self._pushed: dict[str, object] = {}  # last value pushed to each control (echo guard)
         self._dragged_at: dict[str, float] = {}
+        self._dragging: set[str] = set()  # gizmos held by a person right now: the camera holds still
+        self._ghost_shown = True
         self._seen_event = 0
         model = build_model(PhysicsConfig(), keep_visual_geoms=True)
         meshes = body_meshes(model, faces_per_body)
@@ -129,10 +181,14 @@ class StudioView:
                                               intensity=1.2, position=(0.0, 0.0, 10.0))
         server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=0.5, plane="xy")
         self.robots = _Robots(server, model, meshes)
-        self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=0.3, disable_rotations=True,
+        self.gizmos = {n: server.scene.add_transform_controls(f"/vr/{n}", scale=GIZMO_SCALE, disable_rotations=True,
                                                               depth_test=False, visible=False) for n in VR_TARGETS}
         for name, gizmo in self.gizmos.items():
             gizmo.on_update(self._gizmo_moved(name))
+            gizmo.on_drag_start(lambda e, n=name: self._dragging.add(n))
+            gizmo.on_drag_end(lambda e, n=name: self._dragging.discard(n))
+            server.scene.add_label(f"/vr/{name}/label", VR_LABELS[name], position=(0.0, 0.0, 0.06),
+                                   anchor="bottom-center")
         self._build_gui()
         server.on_client_connect(self._on_connect)
 
@@ -167,7 +223,7 @@ class StudioView:
     def _build_gui(self) -> None:
         gui, s = self.server.gui, self.session
         snap = s.snapshot()
-        self.status = gui.add_markdown("")
+        self.status = gui.add_html(_status_html(["", "", ""]))
         tabs = gui.add_tab_group()
 
         with tabs.add_tab("Play"):
@@ -177,8 +233,15 @@ class StudioView:
             self.timeline.on_update(lambda e: self._from_person(e) and self._call(s.seek, float(self.timeline.value)))
             self.play = gui.add_button("Pause" if not snap["paused"] else "Play")
             self.play.on_click(lambda e: self._call(s.set_paused, not s.snapshot()["paused"]))
+            gui.add_markdown("Play a clip, scrub it, reset the robot, choose the model.")
             reset = gui.add_button("Reset onto the clip")
             reset.on_click(lambda e: self._call(s.reset))
+            stand = gui.add_button("Stand here")
+            stand.on_click(lambda e: self._call(s.stand))
+            self.on_fall = gui.add_dropdown("After a fall", tuple(FALL_LABELS.values()),
+                                            initial_value=FALL_LABELS[snap["on_fall"]])
+            self.on_fall.on_update(lambda e: self._from_person(e) and self._call(
+                s.set_on_fall, next(k for k, v in FALL_LABELS.items() if v == self.on_fall.value)))
             look = gui.add_button("Look at the robot")
             look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
             self.follow = gui.add_checkbox("Camera follows the robot", True)
@@ -192,6 +255,7 @@ class StudioView:
                 unload.on_click(lambda e: self._call(s.unload_checkpoint))
 
         with tabs.add_tab("Control"):
+            gui.add_markdown("Which goal elements the BFM sees: a mode preset, or element by element.")
             self.mode = gui.add_dropdown("Mode preset", tuple(MODES) + ("custom",), initial_value=snap["mode"])
             self.mode.on_update(lambda e: self._from_person(e) and self.mode.value != "custom"
                                 and self._call(s.set_mode, self.mode.value))
@@ -207,7 +271,8 @@ class StudioView:
                         self.bits[name] = box
 
         with tabs.add_tab("Goals"):
-            gui.add_markdown("**VR teleoperation**: drag the head and hand gizmos.")
+            gui.add_markdown("Live goals with no clip underneath: drag the labelled head and hand gizmos "
+                             "(VR), or set a velocity command (locomotion).")
             self.vr = gui.add_checkbox("VR targets on", snap["vr"]["enabled"])
             self.vr.on_update(lambda e: self._from_person(e) and self._call(s.set_vr, bool(self.vr.value)))
             snap_btn = gui.add_button("Snap targets to the robot")
@@ -225,6 +290,7 @@ class StudioView:
                 self.vel[key] = slider
 
         with tabs.add_tab("Blend"):
+            gui.add_markdown("Compose two modes in the latent (α) and modulate it away from the goal-free prior (λ).")
             self.latent_note = gui.add_markdown("")
             self.blend_on = gui.add_checkbox("Compose two modes", snap["blend"]["enabled"])
             self.blend_on.on_update(lambda e: self._from_person(e)
@@ -241,6 +307,7 @@ class StudioView:
 
         self.latents_tab = tabs.add_tab("Latents")
         with self.latents_tab:
+            gui.add_markdown("Where the live latent sits among the latents of known behaviours.")
             self.tsne_note = gui.add_markdown("No t-SNE yet.")
             recompute = gui.add_button("Recompute t-SNE")
             recompute.on_click(lambda e: self._call(self._submit_tsne))
@@ -248,6 +315,7 @@ class StudioView:
             self._tsne_job = None
 
         with tabs.add_tab("Jobs"):
+            gui.add_markdown("Train in the background (residual on the loaded BFM, proxy, imitation, t-SNE).")
             self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="residual")
             with gui.add_folder("Clips", expand_by_default=False):
                 self.job_clips = {n: gui.add_checkbox(n, k == 0) for k, n in enumerate(s.library.names)}
@@ -356,6 +424,7 @@ class StudioView:
         if not self.server.get_clients():
             return
         state = self.session.render_state()
+        self._follow_robot(state["robot_qpos"], 1.0 / POSE_HZ)
         key = (state["ticks"], state["robot_qpos"][:3].tobytes(), state["vr_targets"].tobytes(),
                len(self.server.get_clients()))
         if self._pushed.get("poses") == key:
@@ -363,40 +432,35 @@ class StudioView:
         self._pushed["poses"] = key
         with self.server.atomic():
             self.robots.pose(state["robot_qpos"], state["ref_qpos"])
+            if state["on_clip"] != self._ghost_shown:
+                self._ghost_shown = state["on_clip"]
+                self.robots.show_reference(self._ghost_shown)
             for k, name in enumerate(VR_TARGETS):
                 if time.time() - self._dragged_at.get(name, 0.0) > 0.5:
                     target = state["vr_targets"][k]
                     if np.linalg.norm(self.gizmos[name].position - target) > 1e-3:
                         self.gizmos[name].position = target
 
-    def _follow_robot(self) -> None:
-        """Carry every camera along with the robot's horizontal motion (a reset onto the clip jumps)."""
-        root = self.session.render_state()["robot_qpos"][:3].copy()
-        last = self._pushed.get("camera_root")
-        self._pushed["camera_root"] = root
-        if last is None or not self.follow.value:
-            return
-        delta = np.array([root[0] - last[0], root[1] - last[1], 0.0])
-        if np.linalg.norm(delta) > 0.5:  # a teleport onto the clip: look at the robot again
-            for client in self.server.get_clients().values():
-                self.look_at_robot(client)
+    def _follow_robot(self, qpos: np.ndarray, dt: float) -> None:
+        """Ease every camera towards the robot (``follow_step``); still while a gizmo is held, or off."""
+        if not self.follow.value or self._dragging or not np.all(np.isfinite(qpos[:3])):
             return
         for client in self.server.get_clients().values():
+            camera = client.camera
+            position, look_at = follow_step(camera.position, camera.look_at, qpos[:3], dt)
+            if np.linalg.norm(look_at - np.asarray(camera.look_at)) < 2e-3:
+                continue  # settled: leave the camera to the person
             with client.atomic():
-                client.camera.position = tuple(np.asarray(client.camera.position) + delta)
-                client.camera.look_at = tuple(np.asarray(client.camera.look_at) + delta)
+                camera.position = tuple(position)
+                camera.look_at = tuple(look_at)
 
     def _refresh_gui(self) -> None:
-        self._follow_robot()
         snap = self.session.snapshot()
-        policy = snap["policy"]["label"]
-        warn = (f"**⚠ {snap['notice']}**: the robot holds PD targets at the reference's joints.  \n"
-                if snap["notice"] else "")
-        event = snap["last_event"]
-        self.status.content = (f"{warn}Model: `{policy}` · mode **{snap['mode']}** · "
-                               f"{'paused' if snap['paused'] else 'running'} · t = {snap['time']:.2f} s  \n"
-                               + (f"Last event: {event['kind']}: {event['message']}" if event else "")
-                               + f"  \nFalls so far: {snap['falls']}")
+        status = _status_html(status_lines(snap))
+        if self._pushed.get("status") != status:
+            self._pushed["status"] = status
+            self.status.content = status
+        self._push("on_fall", self.on_fall, FALL_LABELS[snap["on_fall"]])
         self._notify_events()
         self._push("clip", self.clip, snap["clip"])
         if self._pushed.get("duration") != snap["duration"]:
