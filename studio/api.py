@@ -21,7 +21,8 @@ from fastapi.responses import JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from studio.jobs import JobManager
-from studio.routes import checkpoints, clips, control, errors, jobs, session, tsne
+from studio.recording import RecordingStore
+from studio.routes import checkpoints, clips, control, errors, jobs, recordings, session, tsne
 from studio.routes.clip_checks import MAX_UPLOAD_BYTES
 from studio.routes.common import Studio, problem_schemas
 from studio.routes.guard import Guard
@@ -29,7 +30,8 @@ from studio.session import Session
 from studio.uploads import Uploads
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "studio_web"
-ROUTERS = (session.router, control.router, clips.router, checkpoints.router, tsne.router, jobs.router)
+ROUTERS = (session.router, control.router, clips.router, recordings.router, checkpoints.router, tsne.router,
+           jobs.router)
 
 
 def _finite(value):
@@ -89,16 +91,17 @@ def _offline_docs(app: FastAPI) -> None:
 
 def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload_dir: Path,
                eval_dirs: list[Path], urls: dict | None = None, hosts: set[str] | None = None,
-               token: str | None = None) -> FastAPI:
+               token: str | None = None, recordings: RecordingStore | None = None) -> FastAPI:
     """``hosts``: the Host values this server answers to (None: any); ``token``: what state-changing
-    requests must carry (None: nothing)."""
+    requests must carry (None: nothing); ``recordings``: where recordings are kept (default: beside the
+    uploaded clips' folder)."""
     app = FastAPI(title="BFM Studio", version="0.1.0", default_response_class=SafeJSONResponse,
                   docs_url=None, redoc_url=None,
                   description="Steer the G1 Behavior Foundation Model: session, control, goals, blend and λ, "
                               "rollouts, clips, checkpoints, t-SNE and jobs.")
     upload_dir.mkdir(parents=True, exist_ok=True)
     app.state.studio = Studio(session, jobs, checkpoint_root, upload_dir, eval_dirs, urls if urls is not None else {},
-                              Uploads(session, upload_dir))
+                              Uploads(session, upload_dir), recordings or RecordingStore(upload_dir.parent / "recordings"))
     for router in ROUTERS:
         app.include_router(router)
     errors.install(app)

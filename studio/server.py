@@ -29,7 +29,7 @@ class ServerConfig:
     host: str = "127.0.0.1"  # address to bind (0.0.0.0 to serve other machines)
     port: int = 8000  # REST API and web pages (next free one if taken)
     viser_port: int = 8080  # viser 3D view (next free one if taken)
-    state_dir: Path = _REPO_ROOT / "runs" / "studio"  # job store, job folders, uploaded clips, saved evaluations
+    state_dir: Path = _REPO_ROOT / "runs" / "studio"  # job store, job folders, uploaded clips, recordings, evaluations
     checkpoints: Path = _REPO_ROOT / "checkpoints"  # folder with <kind>/*.pt checkpoints
     checkpoint: str = "auto"  # 'auto' (the last one loaded, else the BFM, else a proxy), 'none', or an id of GET /api/checkpoints
     clips: str | None = None  # comma-separated clip names (default: every fetched clip)
@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from bfm.assets import AssetError, require_assets
     from studio.api import create_app
     from studio.jobs import JobManager
+    from studio.recording import RecordingStore
     from studio.policy import CheckpointError, NO_CHECKPOINT, preferred, recalled, scan_checkpoints
     from studio.routes.guard import access_token, served_hosts
     from studio.session import Session, SessionConfig, SessionError
@@ -140,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             "pages": f"http://{host_for_urls}:{api_port}/"}
 
     view = viser_server = None
+    recordings = RecordingStore(state_dir / "recordings")
     if not args.no_viewer:
         import viser
 
@@ -148,12 +150,13 @@ def main(argv: list[str] | None = None) -> int:
         viser_server = viser.ViserServer(host=args.host, port=_free_port(args.host, args.viser_port) if args.viser_port
                                          else _free_port(args.host, 0), verbose=False)
         urls["viewer"] = f"http://{host_for_urls}:{viser_server.get_port()}"
-        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces, args.lite_render)
+        view = StudioView(viser_server, session, jobs, args.checkpoints.resolve(), args.mesh_faces, args.lite_render,
+                          recordings)
 
     token = access_token(args.host)
     app = create_app(session, jobs, args.checkpoints.resolve(), upload_dir,
                      [state_dir / "evaluations", _REPO_ROOT / "runs" / "eval"], urls,
-                     hosts=served_hosts(args.host, api_port), token=token)
+                     hosts=served_hosts(args.host, api_port), token=token, recordings=recordings)
     api = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off"))
     api_thread = threading.Thread(target=api.run, kwargs={"sockets": [api_sock]}, name="api", daemon=True)
     api_thread.start()

@@ -32,6 +32,7 @@ from bfm.sim.randomization import RandomizationConfig
 from studio import control
 from studio.control import MODES, Controls, VR_TARGETS
 from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy, remember
+from studio.recording import Recorder
 
 _VR_BODIES = G1.tracked_index(G1.vr_bodies)
 
@@ -135,6 +136,7 @@ class Session:
         self.ref_qpos = np.zeros(7 + G1.num_joints)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self.recorder: Recorder | None = None
         self._reset_on_clip(0.0, "start", f"started on clip '{self.clip_name}'")
         self.snap_vr()
 
@@ -295,6 +297,24 @@ class Session:
             self._stand("stand", "standing where the robot was")
             self._changed()
 
+    def start_recording(self) -> None:
+        """Record every tick from the next one on (root pose, joints, goal, mask, latent)."""
+        with self.lock:
+            if self.recorder is not None:
+                raise ConflictError("already recording: stop the recording first")
+            self.recorder = Recorder(fps=1.0 / self.dt)
+            self._event("recording", "recording started")
+            self._changed()
+
+    def stop_recording(self) -> Recorder:
+        with self.lock:
+            if self.recorder is None:
+                raise ConflictError("not recording: start a recording first")
+            recorder, self.recorder = self.recorder, None
+            self._event("recording", f"recording stopped after {recorder.frames} frames")
+            self._changed()
+            return recorder
+
     def set_on_fall(self, action: str) -> None:
         with self.lock:
             if action not in FALL_ACTIONS:
@@ -442,6 +462,8 @@ class Session:
             env.advance_time((self.speed - 1.0) * self.dt)
         self.z = None if decision.z is None else decision.z[0].numpy().copy()
         self.last_goal = decision.goal[0]
+        if self.recorder is not None:
+            self._record()
         ref = result.ref
         self.ref_qpos = torch.cat((ref.root_pos[0], ref.root_quat[0], ref.joint_pos[0])).numpy()
         if bool(result.unstable[0]):
@@ -460,6 +482,13 @@ class Session:
             self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **metrics})
         self.tick_ms.append((time.perf_counter() - start) * 1000.0)
         self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
+
+    def _record(self) -> None:
+        recorder = self.recorder
+        recorder.add(self.env.backend.qpos[0], self.last_goal.numpy(), self.controls.mask, self.z)
+        if recorder.full and not recorder.told_full:
+            recorder.told_full = True
+            self._event("recording", f"the recording reached its {recorder.frames} frames: stop it to keep it")
 
     def _after_fall(self, on_clip: bool) -> None:
         fell = f"the robot fell ({self.falls} so far)"
@@ -537,7 +566,21 @@ class Session:
                 "metrics": self.metrics[-1] if self.metrics else {},
                 "last_event": self.events[-1] if self.events else None,
                 "falls": self.falls,
+                "robot": self._robot_motion(),
+                "recording": None if self.recorder is None else {
+                    "frames": self.recorder.frames, "seconds": round(self.recorder.frames * self.dt, 2),
+                    "full": self.recorder.full},
             }
+
+    def _robot_motion(self) -> dict:
+        """The robot's measured planar velocity in its heading frame (x forward, y left) and yaw rate."""
+        robot = self.env.robot
+        w, x, y, z = (float(v) for v in robot.root_quat[0])
+        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        vx_w, vy_w = float(robot.root_lin_vel[0, 0]), float(robot.root_lin_vel[0, 1])
+        vx, vy = np.cos(yaw) * vx_w + np.sin(yaw) * vy_w, -np.sin(yaw) * vx_w + np.cos(yaw) * vy_w
+        return {"vx": round(float(vx), 4), "vy": round(float(vy), 4), "yaw_rate": round(float(robot.root_ang_vel[0, 2]), 4),
+                "speed": round(float(np.hypot(vx, vy)), 4)}
 
     def stats(self) -> dict:
         with self.lock:

@@ -153,7 +153,8 @@ def status_lines(snap: dict) -> list[str]:
     e = html.escape
     model = f"<b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"Model: <code>{e(snap['policy']['label'])}</code>"
     clip = f"clip {e(snap['clip'])} · t = {snap['time']:.2f} s" if snap["on_clip"] else "no clip underneath"
-    run = f"{'paused' if snap['paused'] else 'running'} · mode <b>{e(snap['mode_label'])}</b> · {clip}"
+    recording = f" · ⏺ {snap['recording']['seconds']:.0f} s" if snap.get("recording") else ""
+    run = f"{'paused' if snap['paused'] else 'running'} · mode <b>{e(snap['mode_label'])}</b> · {clip}{recording}"
     event = snap["last_event"]
     last = f"{e(event['kind'])}: {e(event['message'])}" if event else "no event yet"
     return [model, run, f"Falls: {snap['falls']} · {last}"]
@@ -161,8 +162,9 @@ def status_lines(snap: dict) -> list[str]:
 
 class StudioView:
     def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None,
-                 faces_per_body: int = FACES_PER_BODY, lite: bool = False):
+                 faces_per_body: int = FACES_PER_BODY, lite: bool = False, recordings=None):
         self.server, self.session, self.jobs = server, session, jobs
+        self.recordings = recordings  # a RecordingStore: where "Stop and keep" puts a recording
         self.checkpoint_root = checkpoint_root
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -245,6 +247,8 @@ class StudioView:
             look = gui.add_button("Look at the robot")
             look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
             self.follow = gui.add_checkbox("Camera follows the robot", True)
+            self.record = gui.add_button("Start recording")
+            self.record.on_click(lambda e: self._call(self._toggle_recording))
             self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
             self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
             with gui.add_folder("Model", expand_by_default=False):
@@ -365,6 +369,18 @@ class StudioView:
             raise ValueError(f"job {job_id} has registered no checkpoint (yet)")
         self.session.load_checkpoint(rows[-1]["kind"], rows[-1]["path"])
 
+    def _toggle_recording(self) -> None:
+        if self.session.snapshot()["recording"] is None:
+            self.session.start_recording()
+            return
+        if self.recordings is None:
+            raise ValueError("this view keeps no recordings (use the API or the drive page)")
+        name = time.strftime("recording-%Y%m%d-%H%M%S")
+        info = self.recordings.save(self.session.stop_recording(), name)
+        for client in self.server.get_clients().values():
+            client.add_notification("Recorded", f"{info['name']}: {info['seconds']} s (download it from the "
+                                    "drive page or GET /api/recordings)", auto_close_seconds=5.0)
+
     def _submit_tsne(self) -> None:
         snap = self.session.snapshot()
         params = {"clips": self.session.library.names[:5]}
@@ -468,6 +484,8 @@ class StudioView:
             self.timeline.max = max(snap["duration"], 0.1)
         self._push("timeline", self.timeline, round(min(snap["time"], snap["duration"]) / 0.02) * 0.02)
         self.play.label = "Play" if snap["paused"] else "Pause"
+        rec = snap["recording"]
+        self.record.label = "Start recording" if rec is None else f"Stop and keep ({rec['seconds']:.0f} s)"
         self._push("speed", self.speed, snap["speed"])
         self._push("mode", self.mode, snap["mode"])
         on = set(snap["mask"])

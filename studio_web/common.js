@@ -8,7 +8,8 @@ async function api(path, options = {}) {
 }
 
 function header(here) {
-  const links = [["index.html", "Studio"], ["jobs.html", "Jobs"], ["eval.html", "Evaluation"], ["/docs", "API docs"]];
+  const links = [["index.html", "Studio"], ["drive.html", "Drive"], ["jobs.html", "Jobs"], ["eval.html", "Evaluation"],
+                 ["/docs", "API docs"]];
   const nav = links.map(([href, label]) =>
     `<a href="${href}" class="${href === here ? "here" : ""}">${label}</a>`).join("");
   document.body.insertAdjacentHTML("afterbegin", `<header><h1>BFM Studio</h1>${nav}</header>`);

@@ -221,20 +221,50 @@ def test_parallel_uploads_are_all_answered(api, studio):
 
 
 def test_uploading_while_the_robot_runs_keeps_the_loop_in_time(api):
-    """A fetched clip uploaded again is prepared in the upload worker: the 50 Hz loop keeps tick p99
-    within 20 ms meanwhile."""
+    """Clips prepared in the upload worker (a fetched one, then a 5,000-frame one) leave the 50 Hz loop
+    its tick p99 within 20 ms meanwhile."""
     from bfm.motion.library import split_paths
 
-    data = next(p for p in split_paths("all") if p.stem == TEST_CLIPS[1]).read_bytes()
+    fetched = next(p for p in split_paths("all") if p.stem == TEST_CLIPS[1]).read_bytes()
     ok(api.post("/api/session/pause", json={"paused": False}))
     ok(api.post("/api/session/stats/clear"))
-    for k in range(2):  # the first also starts the worker process
-        added = ok(api.post("/api/clips", files={"file": (f"loop_check_{k}.npz", data)}), 201)
-        assert added["frames"] > 100
+    for k, data in enumerate((fetched, _clip_file("long", frames=5000))):
+        assert ok(api.post("/api/clips", files={"file": (f"loop_check_{k}.npz", data)}), 201)["frames"] > 100
     stats = ok(api.get("/api/session/stats"))
+    print("ticks while uploading:", stats["tick_ms"])
     assert stats["tick_ms"]["n"] > 25 and stats["tick_ms"]["p99"] <= 20.0, stats
     for k in range(2):
         ok(api.delete(f"/api/clips/loop_check_{k}"))
+
+
+def test_record_download_and_add_to_the_library(api, studio):
+    from bfm.motion.clip import load_clip
+
+    refused(api.post("/api/recordings/stop", json={}), 409)  # nothing to stop
+    ok(api.post("/api/session/pause", json={"paused": False}))
+    ok(api.post("/api/recordings/start"))
+    refused(api.post("/api/recordings/start"), 409)
+    wait_for(lambda: (ok(api.get("/api/session"))["recording"] or {}).get("frames", 0) > 20, 20, what="frames")
+    refused(api.post("/api/recordings/stop", json={"name": "../up"}), 422)
+    kept = ok(api.post("/api/recordings/stop", json={"name": "take_1"}), 201)
+    assert kept["name"] == "take_1" and kept["frames"] > 20 and kept["fps"] == 50.0
+    assert [r["name"] for r in ok(api.get("/api/recordings"))["recordings"]] == ["take_1"]
+    npz = api.get("/api/recordings/take_1/download", params={"format": "npz"})
+    assert npz.status_code == 200 and "take_1.npz" in npz.headers["content-disposition"]
+    path = studio.state_dir / "downloaded.npz"
+    path.write_bytes(npz.content)
+    assert load_clip(path).num_frames == kept["frames"]
+    assert {"goal", "mask", "latent"} <= set(np.load(path).files)
+    csv = api.get("/api/recordings/take_1/download", params={"format": "csv"})
+    assert csv.status_code == 200 and csv.text.startswith("time,root_x") and len(csv.text.splitlines()) == kept["frames"] + 1
+    refused(api.get("/api/recordings/take_1/download", params={"format": "bvh"}), 422)
+    refused(api.get("/api/recordings/nope/download"), 404)
+    added = ok(api.post("/api/recordings/take_1/to_library"), 201)
+    assert added["name"] == "take_1" and added["uploaded"]
+    refused(api.post("/api/recordings/take_1/to_library"), 409)
+    ok(api.delete("/api/clips/take_1"))
+    assert ok(api.delete("/api/recordings/take_1")) == {"deleted": "take_1"}
+    refused(api.get("/api/recordings/take_1"), 404)
 
 
 def test_stand_and_what_a_fall_does(api):

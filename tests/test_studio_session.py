@@ -320,3 +320,43 @@ def test_clips_are_added_and_removed_incrementally(session):
     session.remove_clip("added_here")
     assert "added_here" not in session.library.names and session.clip_id == 0
     session.tick()
+
+
+def test_a_recording_keeps_the_motion_and_what_drove_it(tmp_path, session, monkeypatch):
+    from bfm.motion.clip import load_clip
+    from studio import recording
+    from studio.recording import RecordingError, RecordingStore, csv_bytes
+
+    session.set_mode("locomotion")
+    session.set_velocity(vx=0.3)
+    session.start_recording()
+    with pytest.raises(SessionError):
+        session.start_recording()
+    for _ in range(30):
+        session.tick()
+    assert session.snapshot()["recording"]["frames"] == 30
+    recorder = session.stop_recording()
+    assert session.snapshot()["recording"] is None
+    store = RecordingStore(tmp_path / "recordings")
+    info = store.save(recorder, "walk_a_bit")
+    assert info["frames"] == 30 and info["fps"] == 50.0
+    clip = load_clip(store.path("walk_a_bit"))  # the project's clip format
+    assert clip.num_frames == 30 and np.allclose(clip.root_pos[-1], session.env.backend.qpos[0, :3], atol=0.05)
+    _, controls = store.load("walk_a_bit")
+    vx = INTERFACE.element("root.lin_vel.x").start
+    assert controls["goal"].shape == (30, INTERFACE.goal_dim) and np.allclose(controls["goal"][:, vx], 0.3)
+    assert controls["mask"].shape == (30, INTERFACE.num_elements) and np.isnan(controls["latent"]).all()
+    rows = csv_bytes(clip).decode().splitlines()
+    assert rows[0].startswith("time,root_x") and len(rows) == 31 and len(rows[1].split(",")) == 8 + 29
+    with pytest.raises(RecordingError):
+        store.save(recorder, "walk_a_bit")  # the name is taken
+    monkeypatch.setattr(recording, "MAX_FRAMES", 5)
+    session.start_recording()
+    for _ in range(10):
+        session.tick()
+    assert session.snapshot()["recording"] == {"frames": 5, "seconds": 0.1, "full": True}
+    assert "stop it to keep it" in [e for e in session.events if e["kind"] == "recording"][-1]["message"]
+    session.stop_recording()
+    with pytest.raises(SessionError):
+        session.stop_recording()
+    session.set_mode("tracking")

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from studio.job_kinds import Int
 from studio.jobs import JobManager
 from studio.policy import CheckpointEntry, scan_checkpoints
+from studio.recording import RecordingStore
 from studio.session import Session
 from studio.uploads import Uploads
 
@@ -36,6 +37,7 @@ class Studio:
     eval_dirs: list[Path]
     urls: dict
     uploads: Uploads
+    recordings: RecordingStore
 
     def checkpoints(self) -> list[CheckpointEntry]:
         return scan_checkpoints(self.checkpoint_root, self.jobs.checkpoints())

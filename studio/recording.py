@@ -1,0 +1,143 @@
+"""Recordings of what the simulated robot did, and the folder that keeps them.
+
+The session appends one frame per control tick (50 fps): the root pose and the 23 controlled joints, with
+the goal the controls asked for, the mask in effect and the latent that drove it (NaN without a latent
+model). A recording stops growing at ``MAX_FRAMES``. Saved, it is a clip in the project's npz format
+(``bfm.motion.clip``; wrists frozen at zero) with those arrays beside the clip's own, so it loads as a
+clip, can join the library, and still says what made it; it downloads as that npz or as CSV.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bfm.interface import INTERFACE
+from bfm.motion.clip import MotionClip
+from bfm.robot import G1, JOINT_NAMES_29
+
+MAX_FRAMES = 30_000  # ten minutes at 50 fps, about 30 MB in memory
+MAX_RECORDINGS = 50  # kept in the folder at once
+NAME = re.compile(r"^[A-Za-z0-9_.-]{1,80}$")
+CONTROL_KEYS = ("goal", "mask", "latent")
+
+
+class RecordingError(ValueError):
+    """A recording request that cannot be done (no such recording, the folder full); nothing changed."""
+
+
+@dataclasses.dataclass
+class Recorder:
+    """Frames gathered while recording; ``add`` is called by the session's tick under its lock."""
+
+    fps: float
+    started: float = dataclasses.field(default_factory=time.time)
+    qpos: list = dataclasses.field(default_factory=list)  # root pose (7) and controlled joints (23)
+    goal: list = dataclasses.field(default_factory=list)
+    mask: list = dataclasses.field(default_factory=list)
+    latent: list = dataclasses.field(default_factory=list)
+    latent_dim: int = 0
+    told_full: bool = False  # the session said once that the limit was reached
+
+    @property
+    def frames(self) -> int:
+        return len(self.qpos)
+
+    @property
+    def full(self) -> bool:
+        return self.frames >= MAX_FRAMES
+
+    def add(self, qpos: np.ndarray, goal: np.ndarray, mask: np.ndarray, latent: np.ndarray | None) -> None:
+        if self.full:
+            return
+        self.qpos.append(np.asarray(qpos, dtype=np.float32).copy())
+        self.goal.append(np.asarray(goal, dtype=np.float32).copy())
+        self.mask.append(np.asarray(mask, dtype=bool).copy())
+        if latent is not None:
+            self.latent_dim = len(latent)
+        self.latent.append(None if latent is None else np.asarray(latent, dtype=np.float32).copy())
+
+    def to_clip(self, name: str) -> tuple[MotionClip, dict[str, np.ndarray]]:
+        """The recorded motion as a clip, and the control arrays that drove it (per frame)."""
+        if self.frames < 2:
+            raise RecordingError("a recording needs at least two frames (record a little longer)")
+        qpos = np.stack(self.qpos).astype(np.float64)
+        joints = np.zeros((self.frames, len(JOINT_NAMES_29)))
+        joints[:, G1.controlled_in_29] = qpos[:, 7:]
+        clip = MotionClip(name=name, fps=self.fps, root_pos=qpos[:, :3], root_quat=qpos[:, 3:7], joint_pos=joints,
+                          source="recorded in BFM Studio")
+        empty = np.full(max(self.latent_dim, 1), np.nan, dtype=np.float32)
+        controls = {"goal": np.stack(self.goal), "mask": np.stack(self.mask),
+                    "latent": np.stack([empty if z is None else z for z in self.latent])}
+        return clip, controls
+
+
+def csv_bytes(clip: MotionClip) -> bytes:
+    """Time, root position and quaternion (w x y z), then the 29 joint angles (radians), one row a frame."""
+    header = ["time", "root_x", "root_y", "root_z", "root_qw", "root_qx", "root_qy", "root_qz", *JOINT_NAMES_29]
+    times = np.arange(clip.num_frames)[:, None] / clip.fps
+    table = np.hstack((times, clip.root_pos, clip.root_quat, clip.joint_pos))
+    out = io.StringIO()
+    np.savetxt(out, table, delimiter=",", fmt="%.6f", header=",".join(header), comments="")
+    return out.getvalue().encode()
+
+
+class RecordingStore:
+    """The recordings folder: ``<name>.npz`` each, in the project's clip format plus the control arrays."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def path(self, name: str) -> Path:
+        if not NAME.match(name):
+            raise RecordingError("a recording name has 1 to 80 letters, digits, '_', '.' or '-'")
+        return self.folder / f"{name}.npz"
+
+    def names(self) -> list[str]:
+        return sorted(p.stem for p in self.folder.glob("[!.]*.npz")) if self.folder.is_dir() else []
+
+    def save(self, recorder: Recorder, name: str) -> dict:
+        target = self.path(name)
+        if target.exists():
+            raise RecordingError(f"a recording named '{name}' already exists")
+        if len(self.names()) >= MAX_RECORDINGS:
+            raise RecordingError(f"{MAX_RECORDINGS} recordings are kept at most: delete one first")
+        clip, controls = recorder.to_clip(name)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        tmp = self.folder / f".{name}.saving.npz"
+        clip.save(tmp)
+        with np.load(tmp) as data:
+            arrays = dict(data)
+        np.savez_compressed(tmp, **arrays, **controls, mask_names=np.array([e.name for e in INTERFACE.elements]))
+        tmp.replace(target)
+        return self.info(name)
+
+    def load(self, name: str) -> tuple[MotionClip, dict[str, np.ndarray]]:
+        from bfm.motion.clip import load_clip
+
+        path = self.path(name)
+        if not path.is_file():
+            raise KeyError(f"no recording '{name}'")
+        with np.load(path) as data:
+            controls = {k: data[k] for k in CONTROL_KEYS if k in data.files}
+        return load_clip(path), controls
+
+    def info(self, name: str) -> dict:
+        path = self.path(name)
+        if not path.is_file():
+            raise KeyError(f"no recording '{name}'")
+        with np.load(path) as data:
+            frames, fps = int(data["root_pos"].shape[0]), float(data["fps"])
+        return {"name": name, "frames": frames, "fps": fps, "seconds": round((frames - 1) / fps, 3),
+                "bytes": path.stat().st_size}
+
+    def delete(self, name: str) -> None:
+        path = self.path(name)
+        if not path.is_file():
+            raise KeyError(f"no recording '{name}'")
+        path.unlink()
