@@ -430,3 +430,32 @@ def test_server_restart_keeps_the_store_and_resumes(tmp_path, assets):
         assert "stopped: interrupted" in api.get(f"/api/jobs/{job['id']}/logs").text
         ok(api.post(f"/api/jobs/{job['id']}/cancel"))
         assert _finished(api, job["id"], 30)["status"] == "cancelled"
+
+
+def test_a_fresh_start_loads_the_bfm_and_a_restart_the_last_model(tmp_path, checkpoints):
+    """As after a clone: the BFM named for its folder loads with no flag, though a proxy beside it is
+    newer; a learner file is not a model; a residual job names no BFM and gets the loaded one; after
+    another model is loaded, the next start loads that one."""
+    import shutil
+    import time as clock
+
+    import torch
+
+    root = tmp_path / "checkpoints"
+    (root / "bfm").mkdir(parents=True)
+    (root / "proxy").mkdir()
+    shutil.copy(checkpoints / "bfm" / "untrained.pt", root / "bfm" / "bfm.pt")
+    shutil.copy(checkpoints / "bfm" / "untrained.pt", root / "bfm" / "other.pt")
+    torch.save({"kind": "bfm.proxy.learner"}, root / "proxy" / "proxy_learner.pt")
+    os.utime(root / "bfm" / "other.pt", (clock.time() + 60, clock.time() + 60))
+    state = tmp_path / "state"
+    with StudioProcess(state, "--workers", "0", checkpoints=root) as first, first.client() as api:
+        loaded = ok(api.get("/api/session"))["policy"]
+        assert loaded["kind"] == "bfm" and loaded["path"].endswith("bfm/bfm.pt")
+        listed = ok(api.get("/api/checkpoints"))
+        assert sorted(c["id"] for c in listed["checkpoints"]) == ["bfm/bfm", "bfm/other"]
+        job = ok(api.post("/api/jobs", json={"kind": "residual", "params": {"clips": [CLIP], "iterations": 1}}), 201)
+        assert job["params"]["bfm_checkpoint"] == loaded["path"]
+        ok(api.post("/api/checkpoints/load", json={"id": "bfm/other"}))
+    with StudioProcess(state, "--workers", "0", checkpoints=root) as second, second.client() as api:
+        assert ok(api.get("/api/session"))["policy"]["path"].endswith("bfm/other.pt")
