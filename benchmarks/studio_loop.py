@@ -3,13 +3,15 @@ real ``bfm-studio`` process with a browser connected to its 3D view, while mask 
 through the REST API.
 
     .venv/bin/python benchmarks/studio_loop.py [--seconds 30] [--no-browser] [--model untrained-bfm|none|auto]
-        [--uploads N] [--upload-frames F]
+        [--uploads N] [--upload-frames F] [--page viewer|drive]
 
 - tick time: compute of one control step (policy or BFM with blend and λ, physics, checks, metrics),
   from the session's own timer; goal p99 < 20 ms.
 - change to action: from a command changing the session (mask, VR target, velocity) to the first action
   computed with it, in ms and in ticks (goal: the next tick, i.e. 1).
 - request time: the HTTP round trip of those commands, seen by this client.
+- with ``--page drive``: the browser is on the drive page (the 3D view embedded) holding W, then W and Q,
+  so that velocity commands arrive at 25 Hz beside the random changes.
 - with ``--uploads N``: N clip uploads (a fetched clip repeated to ``--upload-frames`` frames) spread over
   the window, each prepared off the loop while the robot runs; their answer times are reported too.
 ``--model untrained-bfm`` (the default) writes a freshly initialised BFM so that the measured path is the
@@ -79,7 +81,7 @@ def _upload_all(api, count: int, frames: int, seconds: float, times: list) -> No
         time.sleep(max(0.0, seconds / max(count, 1) - (time.perf_counter() - t0)))
 
 
-def open_browser(url: str):
+def open_browser(urls: dict, page_kind: str = "viewer"):
     from playwright.sync_api import sync_playwright
 
     p = sync_playwright().start()
@@ -87,14 +89,22 @@ def open_browser(url: str):
         "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"])
     page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(url)
-    page.get_by_text("Model:").first.wait_for(timeout=90_000)
-    return p, browser
+    if page_kind == "drive":
+        page.goto(urls["pages"] + "web/drive.html")
+        page.frame_locator("#viewer").get_by_text("Model:").first.wait_for(timeout=90_000)
+        page.get_by_role("button", name="Start driving").click()
+        page.locator("body").click(position={"x": 1200, "y": 780})
+        page.keyboard.down("w")
+    else:
+        page.goto(urls["viewer"])
+        page.get_by_text("Model:").first.wait_for(timeout=90_000)
+    return p, browser, page
 
 
 def main(seconds: float = 30.0, no_browser: bool = False,
          model: Literal["untrained-bfm", "none", "auto"] = "untrained-bfm", mesh_faces: int = 1500,
          lite_render: bool = False, changes_per_s: float = 4.0, uploads: int = 0, upload_frames: int = 455,
+         page: Literal["viewer", "drive"] = "viewer",
          output: Path = Path("runs/benchmarks/studio_loop.json")) -> int:
     """The studio's tick time and change-to-action latency, with a browser connected and controls changing.
 
@@ -107,6 +117,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
         changes_per_s: Mean rate of random control changes through the API.
         uploads: Clip uploads spread over the window (0: none).
         upload_frames: Frames of each uploaded clip.
+        page: The browser's page: the 3D view, or the drive page steering the robot.
         output: Where the JSON result goes.
     """
 
@@ -118,11 +129,11 @@ def main(seconds: float = 30.0, no_browser: bool = False,
     elif model == "none":
         extra += ["--checkpoint", "none"]
     browser_on = not no_browser and Path(CHROMIUM).exists()
-    pw = browser = None
+    pw = browser = tab = None
     with StudioProcess(work / "state", *extra, viewer=True, checkpoints=checkpoints, clips=None) as studio, \
             studio.client() as api:
         if browser_on:
-            pw, browser = open_browser(studio.urls["viewer"])
+            pw, browser, tab = open_browser(studio.urls, page)
         api.put("/api/blend", json={"enabled": model != "none", "alpha": 0.5})
         api.put("/api/guidance", json={"lam": 0.5})
         time.sleep(2.0)
@@ -144,20 +155,24 @@ def main(seconds: float = 30.0, no_browser: bool = False,
                 api.patch("/api/control/mask", json={"changes": {rng.choice(names): rng.random() < 0.5}})
             elif kind == "vr":
                 api.put("/api/goals/vr", json={"enabled": True, "head": [rng.uniform(-1, 1), rng.uniform(-1, 1), 1.1]})
-            else:
+            elif tab is None or page != "drive":
                 api.put("/api/goals/velocity", json={"enabled": True, "vx": rng.uniform(-1, 1)})
+            else:  # the drive page sends the velocity: turn now and then as well
+                (tab.keyboard.down if rng.random() < 0.5 else tab.keyboard.up)("q")
             request_ms.append((time.perf_counter() - t0) * 1000.0)
             time.sleep(rng.expovariate(changes_per_s))
         if uploader is not None:
             uploader.join()
         stats = api.get("/api/session/stats").json()
+        drive_rate = tab.evaluate("window.drive.sent.length") if tab is not None and page == "drive" else None
         label = api.get("/api/session").json()["policy"]["label"]
         if browser is not None:
             browser.close()
             pw.stop()
     shutil.rmtree(work, ignore_errors=True)
 
-    result = {"seconds": seconds, "browser": browser_on, "lite_render": lite_render,
+    result = {"seconds": seconds, "browser": browser_on, "page": page if browser_on else None,
+              "drive_commands_per_s": drive_rate, "lite_render": lite_render,
               "load_average": os.getloadavg()[0], "model": label, "changes": len(request_ms),
               **{k: stats[k] for k in ("tick_ms", "tick_cpu_ms", "period_ms", "overruns", "scheduling")},
               "change_to_action_ms": stats["change_to_action_ms"],
@@ -168,7 +183,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2))
     t, c = result["tick_ms"], result["change_to_action_ms"]
-    print(f"studio loop, {seconds:.0f} s, model {label}, browser {'on' if browser_on else 'off'}"
+    print(f"studio loop, {seconds:.0f} s, model {label}, browser {page if browser_on else 'off'}"
           f"{' (lite render)' if lite_render else ''}, load average {os.getloadavg()[0]:.1f}")
     print(f"  tick time         p50 {t['p50']:.2f} ms   p99 {t['p99']:.2f} ms   max {t['max']:.2f} ms   "
           f"({t['n']} ticks; goal p99 < 20 ms: {'met' if t['p99'] < 20 else 'NOT met'})")
@@ -180,6 +195,8 @@ def main(seconds: float = 30.0, no_browser: bool = False,
           f"ticks: max {result['change_to_action_ticks']['max']} (goal: the next tick, 1)")
     print(f"  API request       p50 {result['request_ms']['p50']:.2f} ms   p99 {result['request_ms']['p99']:.2f} ms")
     print(f"  loop scheduling   {stats['scheduling']}")
+    if drive_rate is not None:
+        print(f"  drive page        {drive_rate} velocity commands in the last second")
     if upload_times:
         print(f"  uploads           {len(upload_times)} of {upload_frames} frames: answered in "
               + ", ".join(f"{u['s']:.1f} s ({u['status']})" for u in upload_times))

@@ -151,7 +151,7 @@ class _Robots:
 def status_lines(snap: dict) -> list[str]:
     """The status panel's three lines (HTML): model, what runs and how, the last event."""
     e = html.escape
-    model = f"<b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"Model: <code>{e(snap['policy']['label'])}</code>"
+    model = f"Model: <b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"Model: <code>{e(snap['policy']['label'])}</code>"
     clip = f"clip {e(snap['clip'])} · t = {snap['time']:.2f} s" if snap["on_clip"] else "no clip underneath"
     recording = f" · ⏺ {snap['recording']['seconds']:.0f} s" if snap.get("recording") else ""
     run = f"{'paused' if snap['paused'] else 'running'} · mode <b>{e(snap['mode_label'])}</b> · {clip}{recording}"
