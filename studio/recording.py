@@ -4,7 +4,8 @@ The session appends one frame per control tick (50 fps): the root pose and the 2
 the goal the controls asked for, the mask in effect and the latent that drove it (NaN without a latent
 model). A recording stops growing at ``MAX_FRAMES``. Saved, it is a clip in the project's npz format
 (``bfm.motion.clip``; wrists frozen at zero) with those arrays beside the clip's own, so it loads as a
-clip, can join the library, and still says what made it; it downloads as that npz or as CSV.
+clip, can join the library, and still says what made it; it downloads as that npz, as CSV or as BVH on the
+G1's skeleton.
 """
 
 from __future__ import annotations
@@ -85,6 +86,14 @@ def csv_bytes(clip: MotionClip) -> bytes:
     out = io.StringIO()
     np.savetxt(out, table, delimiter=",", fmt="%.6f", header=",".join(header), comments="")
     return out.getvalue().encode()
+
+
+def bvh_bytes(clip: MotionClip) -> bytes:
+    """The clip on the G1's skeleton as BVH text (``bfm.motion.bvh_export``)."""
+    from bfm.motion.bvh_export import clip_to_bvh
+    from bfm.retarget.bvh import format_bvh
+
+    return format_bvh(clip_to_bvh(clip)).encode()
 
 
 class RecordingStore:

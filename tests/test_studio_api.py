@@ -257,7 +257,14 @@ def test_record_download_and_add_to_the_library(api, studio):
     assert {"goal", "mask", "latent"} <= set(np.load(path).files)
     csv = api.get("/api/recordings/take_1/download", params={"format": "csv"})
     assert csv.status_code == 200 and csv.text.startswith("time,root_x") and len(csv.text.splitlines()) == kept["frames"] + 1
-    refused(api.get("/api/recordings/take_1/download", params={"format": "bvh"}), 422)
+    bvh = api.get("/api/recordings/take_1/download", params={"format": "bvh"})
+    assert bvh.status_code == 200 and bvh.text.startswith("HIERARCHY\nROOT pelvis")
+    from bfm.motion.bvh_export import clip_from_bvh
+    from bfm.retarget.bvh import parse_bvh
+
+    again = clip_from_bvh(parse_bvh(bvh.text))  # read back with the project's own BVH reader
+    assert np.abs(again.joint_pos - load_clip(path).joint_pos).max() < 1e-5
+    refused(api.get("/api/recordings/take_1/download", params={"format": "fbx"}), 422)
     refused(api.get("/api/recordings/nope/download"), 404)
     added = ok(api.post("/api/recordings/take_1/to_library"), 201)
     assert added["name"] == "take_1" and added["uploaded"]

@@ -1,5 +1,5 @@
 """Recording what the robot does: start, stop and keep (a clip in the project's npz format with the goals,
-masks and latents that drove it), list, download as npz or CSV, add to the library as a clip, delete."""
+masks and latents that drove it), list, download as npz, CSV or BVH, add to the library as a clip, delete."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ from fastapi import APIRouter, Path as PathParam, Query
 from fastapi.responses import Response
 from pydantic import Field
 
-from studio.recording import MAX_FRAMES, MAX_RECORDINGS, RecordingError, csv_bytes
+from studio.recording import MAX_FRAMES, MAX_RECORDINGS, RecordingError, bvh_bytes, csv_bytes
 from studio.routes.clips import ClipInfo, Deleted, clip_info
 from studio.routes.common import CLIP_NAME, READ, WRITE, Answer, Strict, StudioDep, answers, command
 
 router = APIRouter(tags=["recordings"], responses=READ)
 RecordingName = Annotated[str, PathParam(pattern=CLIP_NAME, description="a name of GET /api/recordings")]
-_MEDIA = {"npz": "application/octet-stream", "csv": "text/csv"}
+_MEDIA = {"npz": "application/octet-stream", "csv": "text/csv", "bvh": "text/plain"}
 
 
 class Recording(Answer):
@@ -70,18 +70,19 @@ def recording(name: RecordingName, studio: StudioDep):
 
 
 @router.get("/api/recordings/{name}/download", response_class=Response, responses={
-    200: {"content": {"application/octet-stream": {}, "text/csv": {}},
+    200: {"content": {"application/octet-stream": {}, "text/csv": {}, "text/plain": {}},
           "description": "npz: the project's clip format with goal, mask and latent per frame; csv: time, root "
-                         "pose, 29 joint angles"}, **answers(404, 422)})
+                         "pose, 29 joint angles; bvh: the G1's skeleton, Y up, metres (Blender's defaults)"},
+    **answers(404, 422)})
 async def download(name: RecordingName, studio: StudioDep,
-                   format: Literal["npz", "csv"] = Query("npz", description="npz or csv")):
+                   format: Literal["npz", "csv", "bvh"] = Query("npz", description="npz, csv or bvh")):
     store = studio.recordings
     if format == "npz":
         store.info(name)  # 404 before reading
         data = await asyncio.to_thread(store.path(name).read_bytes)
     else:
         clip, _ = await asyncio.to_thread(store.load, name)
-        data = await asyncio.to_thread(csv_bytes, clip)
+        data = await asyncio.to_thread(csv_bytes if format == "csv" else bvh_bytes, clip)
     return Response(data, media_type=_MEDIA[format],
                     headers={"Content-Disposition": f'attachment; filename="{name}.{format}"'})
 
