@@ -4,8 +4,8 @@ The session appends one frame per control tick (50 fps): the root pose and the 2
 the goal the controls asked for, the mask in effect and the latent that drove it (NaN without a latent
 model). A recording stops growing at ``MAX_FRAMES``. Saved, it is a clip in the project's npz format
 (``bfm.motion.clip``; wrists frozen at zero) with those arrays beside the clip's own, so it loads as a
-clip, can join the library, and still says what made it; it downloads as that npz, as CSV or as BVH on the
-G1's skeleton.
+clip, can join the library, and still says what made it; it downloads as that npz, as CSV, as BVH on the
+G1's skeleton or in mjlab's npz layout.
 """
 
 from __future__ import annotations
@@ -94,6 +94,16 @@ def bvh_bytes(clip: MotionClip) -> bytes:
     from bfm.retarget.bvh import format_bvh
 
     return format_bvh(clip_to_bvh(clip)).encode()
+
+
+def mjlab_bytes(clip: MotionClip) -> bytes:
+    """The clip in the mjlab / BeyondMimic npz layout (``bfm.motion.export``)."""
+    import tempfile
+
+    from bfm.motion.export import export_mjlab_clip
+
+    with tempfile.TemporaryDirectory() as folder:
+        return export_mjlab_clip(clip, Path(folder) / "clip.npz").read_bytes()
 
 
 class RecordingStore:

@@ -264,6 +264,10 @@ def test_record_download_and_add_to_the_library(api, studio):
 
     again = clip_from_bvh(parse_bvh(bvh.text))  # read back with the project's own BVH reader
     assert np.abs(again.joint_pos - load_clip(path).joint_pos).max() < 1e-5
+    mjlab = api.get("/api/recordings/take_1/download", params={"format": "mjlab"})
+    assert mjlab.status_code == 200 and "take_1.mjlab.npz" in mjlab.headers["content-disposition"]
+    (studio.state_dir / "mjlab.npz").write_bytes(mjlab.content)
+    assert load_clip(studio.state_dir / "mjlab.npz").num_frames == kept["frames"]  # imported back
     refused(api.get("/api/recordings/take_1/download", params={"format": "fbx"}), 422)
     refused(api.get("/api/recordings/nope/download"), 404)
     added = ok(api.post("/api/recordings/take_1/to_library"), 201)

@@ -1,5 +1,5 @@
 """Recording what the robot does: start, stop and keep (a clip in the project's npz format with the goals,
-masks and latents that drove it), list, download as npz, CSV or BVH, add to the library as a clip, delete."""
+masks and latents that drove it), list, download as npz, CSV, BVH or mjlab's npz, add to the library as a clip, delete."""
 
 from __future__ import annotations
 
@@ -11,13 +11,15 @@ from fastapi import APIRouter, Path as PathParam, Query
 from fastapi.responses import Response
 from pydantic import Field
 
-from studio.recording import MAX_FRAMES, MAX_RECORDINGS, RecordingError, bvh_bytes, csv_bytes
+from studio.recording import MAX_FRAMES, MAX_RECORDINGS, RecordingError, bvh_bytes, csv_bytes, mjlab_bytes
 from studio.routes.clips import ClipInfo, Deleted, clip_info
 from studio.routes.common import CLIP_NAME, READ, WRITE, Answer, Strict, StudioDep, answers, command
 
 router = APIRouter(tags=["recordings"], responses=READ)
 RecordingName = Annotated[str, PathParam(pattern=CLIP_NAME, description="a name of GET /api/recordings")]
-_MEDIA = {"npz": "application/octet-stream", "csv": "text/csv", "bvh": "text/plain"}
+_MEDIA = {"npz": "application/octet-stream", "mjlab": "application/octet-stream", "csv": "text/csv",
+          "bvh": "text/plain"}
+_SUFFIX = {"mjlab": "mjlab.npz"}
 
 
 class Recording(Answer):
@@ -72,19 +74,20 @@ def recording(name: RecordingName, studio: StudioDep):
 @router.get("/api/recordings/{name}/download", response_class=Response, responses={
     200: {"content": {"application/octet-stream": {}, "text/csv": {}, "text/plain": {}},
           "description": "npz: the project's clip format with goal, mask and latent per frame; csv: time, root "
-                         "pose, 29 joint angles; bvh: the G1's skeleton, Y up, metres (Blender's defaults)"},
+                         "pose, 29 joint angles; bvh: the G1's skeleton, Y up, metres (Blender's defaults); "
+                         "mjlab: the mjlab / BeyondMimic npz (30 bodies by forward kinematics)"},
     **answers(404, 422)})
 async def download(name: RecordingName, studio: StudioDep,
-                   format: Literal["npz", "csv", "bvh"] = Query("npz", description="npz, csv or bvh")):
+                   format: Literal["npz", "csv", "bvh", "mjlab"] = Query("npz", description="npz, csv, bvh or mjlab")):
     store = studio.recordings
     if format == "npz":
         store.info(name)  # 404 before reading
         data = await asyncio.to_thread(store.path(name).read_bytes)
     else:
         clip, _ = await asyncio.to_thread(store.load, name)
-        data = await asyncio.to_thread(csv_bytes if format == "csv" else bvh_bytes, clip)
+        data = await asyncio.to_thread({"csv": csv_bytes, "bvh": bvh_bytes, "mjlab": mjlab_bytes}[format], clip)
     return Response(data, media_type=_MEDIA[format],
-                    headers={"Content-Disposition": f'attachment; filename="{name}.{format}"'})
+                    headers={"Content-Disposition": f'attachment; filename="{name}.{_SUFFIX.get(format, format)}"'})
 
 
 @router.post("/api/recordings/{name}/to_library", status_code=201, response_model=ClipInfo,
