@@ -24,7 +24,8 @@ from bfm.robot import G1, JOINT_NAMES_29
 
 MAX_FRAMES = 30_000  # ten minutes at 50 fps, about 30 MB in memory
 MAX_RECORDINGS = 50  # kept in the folder at once
-NAME = re.compile(r"^[A-Za-z0-9_.-]{1,80}$")
+NAME_PATTERN = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,79}$"  # no leading dot: those are the folder's own files
+NAME = re.compile(NAME_PATTERN)
 CONTROL_KEYS = ("goal", "mask", "latent")
 
 
@@ -114,7 +115,7 @@ class RecordingStore:
 
     def path(self, name: str) -> Path:
         if not NAME.match(name):
-            raise RecordingError("a recording name has 1 to 80 letters, digits, '_', '.' or '-'")
+            raise RecordingError("a recording name has 1 to 80 letters, digits, '_', '.' or '-', not starting with '.'")
         return self.folder / f"{name}.npz"
 
     def names(self) -> list[str]:

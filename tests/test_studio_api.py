@@ -246,6 +246,7 @@ def test_record_download_and_add_to_the_library(api, studio):
     refused(api.post("/api/recordings/start"), 409)
     wait_for(lambda: (ok(api.get("/api/session"))["recording"] or {}).get("frames", 0) > 20, 20, what="frames")
     refused(api.post("/api/recordings/stop", json={"name": "../up"}), 422)
+    refused(api.post("/api/recordings/stop", json={"name": ".hidden"}), 422)
     kept = ok(api.post("/api/recordings/stop", json={"name": "take_1"}), 201)
     assert kept["name"] == "take_1" and kept["frames"] > 20 and kept["fps"] == 50.0
     assert [r["name"] for r in ok(api.get("/api/recordings"))["recordings"]] == ["take_1"]

@@ -11,12 +11,13 @@ from fastapi import APIRouter, Path as PathParam, Query
 from fastapi.responses import Response
 from pydantic import Field
 
-from studio.recording import MAX_FRAMES, MAX_RECORDINGS, RecordingError, bvh_bytes, csv_bytes, mjlab_bytes
+from studio.recording import (MAX_FRAMES, MAX_RECORDINGS, NAME_PATTERN, RecordingError, bvh_bytes, csv_bytes,
+                              mjlab_bytes)
 from studio.routes.clips import ClipInfo, Deleted, clip_info
-from studio.routes.common import CLIP_NAME, READ, WRITE, Answer, Strict, StudioDep, answers, command
+from studio.routes.common import READ, WRITE, Answer, Strict, StudioDep, answers, command
 
 router = APIRouter(tags=["recordings"], responses=READ)
-RecordingName = Annotated[str, PathParam(pattern=CLIP_NAME, description="a name of GET /api/recordings")]
+RecordingName = Annotated[str, PathParam(pattern=NAME_PATTERN, description="a name of GET /api/recordings")]
 _MEDIA = {"npz": "application/octet-stream", "mjlab": "application/octet-stream", "csv": "text/csv",
           "bvh": "text/plain"}
 _SUFFIX = {"mjlab": "mjlab.npz"}
@@ -38,7 +39,7 @@ class Recordings(Answer):
 
 
 class StopRequest(Strict):
-    name: str | None = Field(None, pattern=CLIP_NAME, description="what to call it (default: recording-<time>)")
+    name: str | None = Field(None, pattern=NAME_PATTERN, description="what to call it (default: recording-<time>)")
 
 
 @router.get("/api/recordings", response_model=Recordings)
