@@ -101,6 +101,8 @@ class Snapshot(Answer):
     metrics: dict
     last_event: dict | None
     falls: int
+    robot: dict = Field(description="measured motion in the heading frame: vx, vy (m/s), yaw_rate (rad/s), speed")
+    recording: dict | None = Field(description="the recording in progress (frames, seconds, full), or null")
 
 
 class FieldProblem(BaseModel):
