@@ -124,15 +124,17 @@ def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_c
         trainer.optimizer.step()
     assert trainer.loss(batch)[1]["dagger_prior"] < parts["dagger_prior"]
     assert set(trainer.update(batch)) == {"dagger", "kl", "dagger_prior"}
-    assert "dagger_prior" not in DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "paper",
-                                               library=tiny_lib).loss(batch)[1]  # off by default
+    paper = dataclasses.replace(tiny_config(), dagger=dataclasses.replace(dagger, prior_path_weight=0.0))
+    assert "dagger_prior" not in DAggerTrainer(paper, proxy_checkpoint, tmp_path / "paper",
+                                               library=tiny_lib).loss(batch)[1]  # the paper's objective: off
     with pytest.raises(ValueError, match="prior_path_weight"):
         DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(prior_path_weight=-1.0)),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
 def test_mask_curriculum_moves_p_towards_half_on_the_threshold():
-    cur = MaskCurriculum(MaskCurriculumConfig(decay=0.5, episode_length_threshold=100))
+    # the paper's pure Bernoulli masks (no named modes)
+    cur = MaskCurriculum(MaskCurriculumConfig(decay=0.5, episode_length_threshold=100, named_mode_prob=0.0))
     assert cur.p == 1.0
     cur.update(50)
     assert cur.p == 1.0

@@ -29,18 +29,23 @@ class MaskCurriculumConfig:
     # chosen by ``named_mode_weights``. At p = 0.5 a Bernoulli mask over the interface's elements is almost
     # never a mode the studio deploys (full tracking, three-point VR, a velocity command), so those inputs
     # would stay off the training distribution; MaskedMimic likewise samples structured masks beside random
-    # ones. 0 is the paper's pure Bernoulli masks.
-    named_mode_prob: float = 0.0
+    # ones. 0 is the paper's pure Bernoulli masks. Full tracking weighs most: it is the mode whose bar is the
+    # teacher's own, and the prior's path learned it fast when its episodes were many (a fixed set of
+    # full-mask states: prior-path loss 6.6 -> 2.6 in 600 minibatch steps, below the encoder path's 3.5).
+    named_mode_prob: float = 0.5
     named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")
-    named_mode_weights: tuple[float, ...] = (2.0, 1.0, 1.0, 1.0, 1.0)
+    named_mode_weights: tuple[float, ...] = (4.0, 1.0, 1.0, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class DAggerConfig:
     num_steps_per_env: int = 24
-    num_learning_epochs: int = 2
+    # 3 epochs at 6e-4: the deployed path is a regression limited by its number of minibatch steps on this
+    # CPU budget more than by fresh samples (on a fixed set of states its held-out loss kept falling over 8
+    # passes); 1e-3 learned ~1.3x faster per step than 3e-4 there.
+    num_learning_epochs: int = 3
     num_mini_batches: int = 4
-    learning_rate: float = 3.0e-4
+    learning_rate: float = 6.0e-4
     kl_weight: float = 0.01  # lambda_KL
     # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
     # The deployed policy decodes the prior's mean, so what matters is how close rho gets to q: at
@@ -52,14 +57,14 @@ class DAggerConfig:
     # Share of worlds that act as the deployed BFM does (decoder on the prior's mean) while collecting; the
     # rest act on z ~ q as MaskedMimic does. With posterior-only rollouts the prior path is never on-policy:
     # it fell after 66 steps on average where the posterior path lasted 116 (measured at 3.3 M steps).
-    # DAgger's point is to label the states the deployed policy visits, so half the worlds visit them.
-    prior_rollout_fraction: float = 0.5
+    # DAgger's point is to label the states the deployed policy visits, so most worlds visit them.
+    prior_rollout_fraction: float = 0.75
     # Weight of a second DAgger term on the deployed path (decoder on the prior's mean) beside the paper's
     # on z ~ q; 0 is the paper's objective. With the iteration-14850 teacher the posterior path tracked the
     # train clips at 52 mm (the teacher: 56) and the prior path at 126 mm after 9.2 M steps (randomisation
-    # off): the KL term alone did not bring the prior to the posterior's latent. Not in the
-    # paper; an option to close that gap.
-    prior_path_weight: float = 0.0
+    # off): the KL term alone did not bring the prior to the posterior's latent. Not in the paper, which
+    # trains only through z ~ q; the deployed path it adds is the paper's (prior mean, then decoder).
+    prior_path_weight: float = 1.0
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"
