@@ -144,6 +144,10 @@ def archive_run(run: Path, archive: Path, every: int = 10) -> dict:
 
 CURVE_CSV_COLUMNS = ("iteration", "env_steps", "wall_time_s", "episode_length", "episode_return",
                      "mean_link_distance_mm", "mining_success_rate", "mining_mpkpe_mm")
+# DAgger runs add their losses and the encoder path's mining evaluation (blank in PPO rows; files written
+# before these columns existed read the same)
+DAGGER_CSV_COLUMNS = ("loss_dagger", "loss_dagger_prior", "loss_kl", "mask_p", "mining_posterior_success_rate",
+                      "mining_posterior_mpkpe_mm")
 
 
 def write_curve_csv(run: Path, output: Path, every: int = 50, until: int | None = None) -> int:
@@ -176,15 +180,22 @@ def write_curve_csv(run: Path, output: Path, every: int = 50, until: int | None 
     output.parent.mkdir(parents=True, exist_ok=True)
     with output.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(CURVE_CSV_COLUMNS)
+        dagger = any("loss/dagger" in r for r in rows)
+        writer.writerow(CURVE_CSV_COLUMNS + (DAGGER_CSV_COLUMNS if dagger else ()))
         for end, group in sorted(bins.items()):
             m = mining.get(end, {})
             mpkpe = m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe"))
-            writer.writerow([end, round(at(end, "env_steps")), round(at(end, "wall_time"), 1),
-                             mean(group, "episode_length"), mean(group, "episode_return"),
-                             mean(group, "mean_link_distance_mm"),
-                             round(m["success_rate"], 4) if "success_rate" in m else "",
-                             round(mpkpe, 2) if mpkpe is not None else ""])
+            row = [end, round(at(end, "env_steps")), round(at(end, "wall_time"), 1),
+                   mean(group, "episode_length"), mean(group, "episode_return"),
+                   mean(group, "mean_link_distance_mm"),
+                   round(m["success_rate"], 4) if "success_rate" in m else "",
+                   round(mpkpe, 2) if mpkpe is not None else ""]
+            if dagger:
+                post = m.get("eval_posterior", {})
+                row += [mean(group, "loss/dagger"), mean(group, "loss/dagger_prior"), mean(group, "loss/kl"),
+                        mean(group, "mask_p"), round(post["success_rate"], 4) if post else "",
+                        round(post["mean"]["mpkpe"], 2) if post else ""]
+            writer.writerow(row)
     return len(bins)
 
 
@@ -196,13 +207,22 @@ def read_curve_csv(path: Path) -> tuple[list[dict], list[dict]]:
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
             it = int(row["iteration"])
-            cells = {k: float(v) if v != "" else float("nan") for k, v in row.items() if k != "iteration"}
-            progress.append({"iteration": it, "env_steps": int(cells["env_steps"]), "wall_time": cells["wall_time_s"],
-                             "episode_length": cells["episode_length"], "episode_return": cells["episode_return"],
-                             "mean_link_distance_mm": cells["mean_link_distance_mm"]})
-            if row["mining_mpkpe_mm"] != "":
-                mining.append({"iteration": it, "success_rate": cells["mining_success_rate"],
-                               "mpkpe_mm": cells["mining_mpkpe_mm"]})
+            cells = {k: float(v) for k, v in row.items() if k != "iteration" and v not in ("", None)}
+            entry = {"iteration": it, "env_steps": int(cells["env_steps"]), "wall_time": cells["wall_time_s"]}
+            for log_key, column in (("episode_length", "episode_length"), ("episode_return", "episode_return"),
+                                    ("mean_link_distance_mm", "mean_link_distance_mm"),
+                                    ("loss/dagger", "loss_dagger"), ("loss/dagger_prior", "loss_dagger_prior"),
+                                    ("loss/kl", "loss_kl"), ("mask_p", "mask_p")):
+                if column in cells:  # a column a run does not log stays out, as in its progress.jsonl
+                    entry[log_key] = cells[column]
+            progress.append(entry)
+            if "mining_mpkpe_mm" in cells:
+                evaluation = {"iteration": it, "success_rate": cells["mining_success_rate"],
+                              "mpkpe_mm": cells["mining_mpkpe_mm"]}
+                if "mining_posterior_mpkpe_mm" in cells:
+                    evaluation["eval_posterior"] = {"success_rate": cells["mining_posterior_success_rate"],
+                                                    "mean": {"mpkpe": cells["mining_posterior_mpkpe_mm"]}}
+                mining.append(evaluation)
     return progress, mining
 
 
@@ -223,15 +243,20 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
     if not rows:
         raise FileNotFoundError(f"no progress rows in {run}")
     steps = [r["env_steps"] / 1e6 for r in rows]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
 
-    axes[0].plot(steps, smooth([r["episode_length"] for r in rows]))
+    dagger_mining = any("eval_posterior" in m for m in mining)
+    fig, axes = plt.subplots(1, 4 if dagger_mining else 3, figsize=(17 if dagger_mining else 13, 3.6), dpi=110)
+    axes[0].plot(steps, smooth([r.get("episode_length", float("nan")) for r in rows]))
     axes[0].set_ylabel("episode length (control steps)")
     if any("episode_return" in r for r in rows):  # PPO runs
         axes[1].plot(steps, smooth([r.get("episode_return", float("nan")) for r in rows]))
         axes[1].set_ylabel("episode return")
     else:  # DAgger runs: the distillation loss
-        axes[1].plot(steps, smooth([r.get("loss/dagger", float("nan")) for r in rows]))
+        axes[1].plot(steps, smooth([r.get("loss/dagger", float("nan")) for r in rows]), label="encoder path (z ~ q)")
+        if any("loss/dagger_prior" in r for r in rows):
+            axes[1].plot(steps, smooth([r.get("loss/dagger_prior", float("nan")) for r in rows]),
+                         label="deployed path (prior mean)")
+            axes[1].legend(fontsize=8)
         axes[1].set_yscale("log")
         axes[1].set_ylabel("DAgger loss ||a_hat - a||^2")
     if any("mean_link_distance_mm" in r for r in rows):
@@ -245,9 +270,15 @@ def learning_curve(run: Path, output: Path, title: str = "") -> Path:
         ys = [m.get("mpkpe_mm", m.get("eval", {}).get("mean", {}).get("mpkpe", float("nan"))) for m in mining]
         axes[2].plot(xs, ys, "o-", label="eval (all clips, DR on)" if not any("eval_posterior" in m for m in mining)
                      else "eval, deployed prior path (all clips, DR on)")
-        if any("eval_posterior" in m for m in mining):  # DAgger runs: the encoder's path beside the deployed one
+        if dagger_mining:  # DAgger runs: the encoder's path beside the deployed one, and both paths' success
             post = [m.get("eval_posterior", {}).get("mean", {}).get("mpkpe", float("nan")) for m in mining]
             axes[2].plot(xs, post, "s--", label="eval, encoder (posterior) path")
+            axes[3].plot(xs, [m.get("success_rate", float("nan")) for m in mining], "o-", label="deployed prior path")
+            axes[3].plot(xs, [m.get("eval_posterior", {}).get("success_rate", float("nan")) for m in mining], "s--",
+                         label="encoder (posterior) path")
+            axes[3].set_ylabel("share of clips tracked (DR on)")
+            axes[3].set_ylim(0, 1)
+            axes[3].legend(fontsize=8)
     axes[2].set_ylabel("mean link distance / MPKPE (mm)")
     axes[2].legend(fontsize=8)
     for ax in axes:

@@ -269,7 +269,7 @@ def test_half_precision_policy_file(tiny_lib, proxy_checkpoint, tmp_path):
 
 
 def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoint, tmp_path):
-    from bfm.reports import learning_curve
+    from bfm.reports import learning_curve, read_curve_csv, write_curve_csv
 
     cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2))
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
@@ -282,6 +282,12 @@ def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoin
     assert np.isfinite(prior["mean"]["mpkpe"]) and np.isfinite(posterior["mean"]["mpkpe"])
     assert prior["mean"]["mpkpe"] != posterior["mean"]["mpkpe"]
     assert learning_curve(tmp_path, tmp_path / "curve.png").stat().st_size > 0
+    # the compact CSV keeps both paths' evaluations and the losses, and draws the same curve
+    assert write_curve_csv(tmp_path, tmp_path / "curve.csv", every=1) == 1
+    progress, mining = read_curve_csv(tmp_path / "curve.csv")
+    assert "loss/dagger_prior" in progress[0] and "episode_return" not in progress[0]
+    assert mining[0]["eval_posterior"]["mean"]["mpkpe"] == pytest.approx(posterior["mean"]["mpkpe"], abs=0.01)
+    assert learning_curve(tmp_path / "curve.csv", tmp_path / "curve_csv.png").stat().st_size > 0
 
 
 def _old_layout(config) -> dict:
