@@ -240,14 +240,14 @@ def test_uploading_while_the_robot_runs_keeps_the_loop_in_time(api):
 def test_record_download_and_add_to_the_library(api, studio):
     from bfm.motion.clip import load_clip
 
-    refused(api.post("/api/recordings/stop", json={}), 409)  # nothing to stop
+    refused(api.post("/api/recording/stop", json={}), 409)  # nothing to stop
     ok(api.post("/api/session/pause", json={"paused": False}))
-    ok(api.post("/api/recordings/start"))
-    refused(api.post("/api/recordings/start"), 409)
+    ok(api.post("/api/recording/start"))
+    refused(api.post("/api/recording/start"), 409)
     wait_for(lambda: (ok(api.get("/api/session"))["recording"] or {}).get("frames", 0) > 20, 20, what="frames")
-    refused(api.post("/api/recordings/stop", json={"name": "../up"}), 422)
-    refused(api.post("/api/recordings/stop", json={"name": ".hidden"}), 422)
-    kept = ok(api.post("/api/recordings/stop", json={"name": "take_1"}), 201)
+    refused(api.post("/api/recording/stop", json={"name": "../up"}), 422)
+    refused(api.post("/api/recording/stop", json={"name": ".hidden"}), 422)
+    kept = ok(api.post("/api/recording/stop", json={"name": "take_1"}), 201)
     assert kept["name"] == "take_1" and kept["frames"] > 20 and kept["fps"] == 50.0
     assert [r["name"] for r in ok(api.get("/api/recordings"))["recordings"]] == ["take_1"]
     npz = api.get("/api/recordings/take_1/download", params={"format": "npz"})

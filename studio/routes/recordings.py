@@ -17,6 +17,8 @@ from studio.routes.clips import ClipInfo, Deleted, clip_info
 from studio.routes.common import READ, WRITE, Answer, Strict, StudioDep, answers, command
 
 router = APIRouter(tags=["recordings"], responses=READ)
+# Starting and stopping act on the one recording in progress, /api/recording: apart from the kept ones
+# under /api/recordings/{name}, so that no action's path could also be a recording's name.
 RecordingName = Annotated[str, PathParam(pattern=NAME_PATTERN, description="a name of GET /api/recordings")]
 _MEDIA = {"npz": "application/octet-stream", "mjlab": "application/octet-stream", "csv": "text/csv",
           "bvh": "text/plain"}
@@ -49,11 +51,11 @@ def recordings(studio: StudioDep):
             "max_frames": MAX_FRAMES, "max_recordings": MAX_RECORDINGS}
 
 
-command(router, "POST", "/api/recordings/start", "start_recording", lambda st, _: st.session.start_recording(),
+command(router, "POST", "/api/recording/start", "start_recording", lambda st, _: st.session.start_recording(),
         errors=(409,))
 
 
-@router.post("/api/recordings/stop", status_code=201, response_model=Recording, responses={**WRITE, **answers(409)})
+@router.post("/api/recording/stop", status_code=201, response_model=Recording, responses={**WRITE, **answers(409)})
 async def stop_recording(req: StopRequest, studio: StudioDep):
     """Stops the recording in progress and keeps it (409, still recording, if the name is taken or the
     folder is full)."""
