@@ -80,7 +80,7 @@ def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> 
     return goal
 
 
-def _heading_rotation(root_quat) -> np.ndarray:
+def heading_rotation(root_quat) -> np.ndarray:
     w, x, y, z = (float(v) for v in root_quat)
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     c, s = np.cos(yaw), np.sin(yaw)
@@ -90,21 +90,21 @@ def _heading_rotation(root_quat) -> np.ndarray:
 def tracked_vr_points(targets: np.ndarray, root_quat) -> np.ndarray:
     """VR targets as people place them (head, hands) -> the bodies the model tracks (torso, wrists)."""
     out = np.array(targets, dtype=np.float64)
-    out[0] -= _heading_rotation(root_quat) @ HEAD_OFFSET
+    out[0] -= heading_rotation(root_quat) @ HEAD_OFFSET
     return out
 
 
 def vr_targets_on_robot(body_pos: np.ndarray, root_quat) -> np.ndarray:
     """Targets where the robot's head and hands are now (the inverse of ``tracked_vr_points``)."""
     out = np.array(body_pos, dtype=np.float64)
-    out[0] += _heading_rotation(root_quat) @ HEAD_OFFSET
+    out[0] += heading_rotation(root_quat) @ HEAD_OFFSET
     return out
 
 
 def carry_vr_targets(targets: np.ndarray, old_root: np.ndarray, new_root: np.ndarray) -> np.ndarray:
     """Targets moved with the robot from one root pose (x, y, z, qw, qx, qy, qz) to another: the same
     place relative to its feet and heading (a reset must not leave them where the robot was)."""
-    r_old, r_new = _heading_rotation(old_root[3:7]), _heading_rotation(new_root[3:7])
+    r_old, r_new = heading_rotation(old_root[3:7]), heading_rotation(new_root[3:7])
     local = (np.asarray(targets) - [old_root[0], old_root[1], 0.0]) @ r_old  # rows: R_old^T (t - p)
     return local @ r_new.T + [new_root[0], new_root[1], 0.0]
 
@@ -173,11 +173,17 @@ def action_to_targets(env: TrackingEnv, model, action: torch.Tensor) -> torch.Te
 
 
 @torch.no_grad()
-def decide(env: TrackingEnv, policy: LoadedPolicy, controls: Controls, overrides: bool = True) -> Decision:
+def decide(env: TrackingEnv, policy: LoadedPolicy, controls: Controls, overrides: bool = True,
+           previous: tuple[Controls, float] | None = None) -> Decision:
+    """The action for the env's next step. ``previous`` (controls, w): a blend-in from other controls,
+    z = (1 - w) z(previous) + w z(controls), for a latent model."""
     goal = build_goal(env, controls, overrides)
     if policy.is_latent:
         proprio = env.real_proprio()
         z = latent(policy.model, proprio, goal, controls)
+        if previous is not None and previous[1] < 1.0:
+            before, w = previous
+            z = (1.0 - w) * latent(policy.model, proprio, build_goal(env, before, overrides), before) + w * z
         targets = action_to_targets(env, policy.model, policy.model.decode(proprio, z))
         return Decision(targets, goal, z)
     return Decision(policy.model(env), goal, None)

@@ -33,6 +33,7 @@ from studio import control
 from studio.control import MODES, Controls, VR_TARGETS
 from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy, remember
 from studio.recording import Recorder
+from studio.sequence import Segment, SequenceRun, check_sequence
 
 _VR_BODIES = G1.tracked_index(G1.vr_bodies)
 
@@ -137,6 +138,8 @@ class Session:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.recorder: Recorder | None = None
+        self.sequence: list[Segment] = []
+        self.sequence_run: SequenceRun | None = None
         self._reset_on_clip(0.0, "start", f"started on clip '{self.clip_name}'")
         self.snap_vr()
 
@@ -315,6 +318,57 @@ class Session:
             self._changed()
             return recorder
 
+    def set_sequence(self, segments: list[Segment]) -> None:
+        with self.lock:
+            if self.sequence_run is not None:
+                raise ConflictError("a sequence is playing: stop it first")
+            try:
+                check_sequence(segments, self.library.names)  # an unknown clip: KeyError, a 404
+            except ValueError as exc:
+                raise SessionError(str(exc)) from None
+            self.sequence = list(segments)
+            self._changed()
+
+    def play_sequence(self, standing: bool = True) -> None:
+        """Play the sequence from the next tick, from the standing pose where the robot is by default."""
+        with self.lock:
+            if not self.sequence:
+                raise ConflictError("no sequence to play: PUT one first")
+            if standing:
+                self._stand("sequence", "standing for the sequence")
+            self.sequence_run = SequenceRun(self.sequence)
+            self._event("sequence", f"playing {len(self.sequence)} segments")
+            self._changed()
+
+    def stop_sequence(self) -> None:
+        with self.lock:
+            if self.sequence_run is not None:
+                self._event("sequence", f"stopped in segment {self.sequence_run.index + 1}")
+            self.sequence_run = None
+            self._changed()
+
+    def _advance_sequence(self) -> tuple[Controls, float] | None:
+        """Before a tick's decision: start the next segment when it is due; what to blend from."""
+        run = self.sequence_run
+        if run.due(self.dt):
+            run.previous, run.index, run.elapsed = self.controls.copy(), run.index + 1, 0.0
+            if run.finished:
+                self.sequence_run = None
+                self._event("sequence", "the sequence ended")
+                return None
+            self._start_segment(run.segments[run.index])
+        return None if run.previous is None else (run.previous, run.weight())
+
+    def _start_segment(self, segment: Segment) -> None:
+        robot = self.env.robot
+        on_robot = control.vr_targets_on_robot(robot.body_pos[0, _VR_BODIES].double().numpy(),
+                                               robot.root_quat[0].double().numpy())
+        self.controls = segment.controls(self.controls, on_robot, control.heading_rotation(robot.root_quat[0]))
+        if segment.clip is not None:
+            self.clip_id = self.library.clip_index(segment.clip)
+            self.env.move_reference(torch.tensor([self.clip_id]), torch.tensor([segment.clip_time]))
+        self._changed()
+
     def set_on_fall(self, action: str) -> None:
         with self.lock:
             if action not in FALL_ACTIONS:
@@ -443,7 +497,8 @@ class Session:
         start, cpu_start = time.perf_counter(), time.thread_time()
         env, version = self.env, self.version
         try:
-            decision = control.decide(env, self.policy, self.controls)
+            previous = self._advance_sequence() if self.sequence_run is not None else None
+            decision = control.decide(env, self.policy, self.controls, previous=previous)
             applied = time.perf_counter()
             result = env.step_targets(decision.targets, auto_reset=False, with_reward=False)
         except Exception as exc:  # a model or the physics failing must not stop the loop
@@ -567,6 +622,8 @@ class Session:
                 "last_event": self.events[-1] if self.events else None,
                 "falls": self.falls,
                 "robot": self._robot_motion(),
+                "sequence": {"segments": len(self.sequence),
+                             "playing": None if self.sequence_run is None else self.sequence_run.state()},
                 "recording": None if self.recorder is None else {
                     "frames": self.recorder.frames, "seconds": round(self.recorder.frames * self.dt, 2),
                     "full": self.recorder.full},

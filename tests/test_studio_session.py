@@ -15,7 +15,7 @@ from bfm.interface import INTERFACE, MaskError
 from bfm.robot import G1
 from bfm.rotations import quat_rotate_inverse, yaw_quat
 from studio import control
-from studio.control import MODES, Controls
+from studio.control import MODES, VR_TARGETS, Controls
 from studio.job_kinds import JobKindError, validate_params
 from studio.policy import CheckpointError, LoadedPolicy, bfm_for_jobs, preferred, recalled, scan_checkpoints
 from studio.session import Session, SessionConfig, SessionError
@@ -359,4 +359,46 @@ def test_a_recording_keeps_the_motion_and_what_drove_it(tmp_path, session, monke
     session.stop_recording()
     with pytest.raises(SessionError):
         session.stop_recording()
+    session.set_mode("tracking")
+
+
+def test_a_sequence_switches_segments_and_blends_the_latent(session):
+    from studio.sequence import Segment
+
+    spy = SpyLatent()
+    session.policy = LoadedPolicy("bfm", spy, "spy.pt")
+    segments = [Segment("locomotion", seconds=0.2, velocity=(0.0, 0.0, 0.0), blend_in=0.0),
+                Segment("locomotion", seconds=0.2, velocity=(0.5, 0.0, 0.0), blend_in=0.1),
+                Segment("locomotion", seconds=0.2, velocity=(0.0, 0.0, 0.8)),
+                Segment("vr", seconds=0.2, vr={"right_hand": (0.0, 0.0, 0.4)}, lam=0.5)]
+    with pytest.raises(SessionError):
+        session.set_sequence([Segment("dance")])
+    with pytest.raises(KeyError):
+        session.set_sequence([Segment(clip="nope")])
+    session.set_sequence(segments)
+    session.play_sequence()
+    assert session.events[-1]["kind"] == "sequence"
+    vx = []
+    for _ in range(10):
+        session.tick()
+        vx.append(float(session.controls.velocity[0]))
+    assert vx[:10] == [0.0] * 10 and session.sequence_run.index == 0
+    session.tick()  # segment 2 starts: its z is blended in over 0.1 s (5 ticks)
+    z_new = control.latent(spy, session.env.real_proprio(), control.build_goal(session.env, session.controls),
+                           session.controls)[0]
+    assert session.controls.velocity[0] == 0.5 and not np.allclose(session.z, z_new.numpy(), atol=1e-4)
+    for _ in range(5):
+        session.tick()
+    z_new = control.latent(spy, session.env.real_proprio(), control.build_goal(session.env, session.controls),
+                           session.controls)[0]
+    assert np.allclose(session.z, z_new.numpy(), atol=1e-4)  # blended in: this segment's own latent
+    for _ in range(20):
+        session.tick()
+    assert session.controls.vr_enabled and session.controls.lam == 0.5 and not session.on_clip
+    hand = session.controls.vr_targets[VR_TARGETS.index("right_hand")]
+    assert hand[2] > session.env.robot.body_pos[0, G1.tracked_index(G1.vr_bodies)[2], 2] + 0.2  # raised
+    for _ in range(12):
+        session.tick()
+    assert session.sequence_run is None and session.events[-1]["message"] == "the sequence ended"
+    session.unload_checkpoint()
     session.set_mode("tracking")

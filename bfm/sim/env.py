@@ -190,6 +190,12 @@ class TrackingEnv:
         self.library = library
         self._refresh_reference()
 
+    def move_reference(self, clip_ids: torch.Tensor, times: torch.Tensor) -> None:
+        """Play other clips, from other times, without touching the worlds' physical state."""
+        self.clip_ids = torch.as_tensor(clip_ids, device=self.device).long().expand(self.num_envs).clone()
+        self.times = torch.as_tensor(times, dtype=torch.float32, device=self.device).expand(self.num_envs).clone()
+        self._refresh_reference()
+
     def advance_time(self, seconds: float | torch.Tensor) -> None:
         """Move the worlds' reference clocks (playback speed, scrubbing) without touching their state."""
         self.times += torch.as_tensor(seconds, dtype=torch.float32, device=self.device)
