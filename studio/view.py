@@ -36,12 +36,14 @@ GUI_HZ = 4.0
 FACES_PER_BODY = 1500
 ROBOT_COLOR = (170, 180, 200)
 GHOST_COLOR = (255, 150, 60)
-GIZMO_SCALE = 0.15  # small enough that head and hand gizmos do not overlap on a standing G1
+GIZMO_SCALE = 0.3  # arrows shorter than the hands are apart; larger than that is easy to grab
 VR_LABELS = {"head": "head", "left_hand": "left hand", "right_hand": "right hand"}
-FOLLOW_TAU_S = 0.35  # the camera closes on the robot with this time constant: smooth, never a jump
+FOLLOW_TAU_S = 0.25  # the camera closes on the robot with this time constant: smooth, never a jump
 # The panel is docked on the right: the camera aims this share of its distance to the robot's right, so
-# the robot sits left of the middle, clear of the panel.
-PANEL_SHIFT = 0.18
+# the robot sits a little left of the middle, clear of the panel (a browser run with 0.18 put it up to
+# 0.6 of the half-width left while walking).
+PANEL_SHIFT = 0.06
+TELEPORT_M = 0.5  # the robot moved this far in one pose step: a reset, caught up at once
 FALL_LABELS = dict(zip(FALL_ACTIONS, ("reset onto the clip", "stand up where it is", "pause")))
 
 
@@ -54,18 +56,21 @@ def _status_html(lines: list[str]) -> str:
 
 
 def follow_step(position: np.ndarray, look_at: np.ndarray, robot: np.ndarray, dt: float,
-                tau: float = FOLLOW_TAU_S) -> tuple[np.ndarray, np.ndarray]:
+                velocity: np.ndarray | None = None, tau: float = FOLLOW_TAU_S) -> tuple[np.ndarray, np.ndarray]:
     """One step of the follow camera: the look-at point eases towards the robot (at waist height, shifted
-    to clear the panel), and the camera moves with it, keeping the person's angle and distance."""
+    to clear the panel, and ahead by its velocity times tau, which cancels the easing's lag behind a
+    walking robot), and the camera moves with it, keeping the person's angle and distance."""
     position, look_at = np.asarray(position, float), np.asarray(look_at, float)
     view = look_at - position
     right = np.cross(view, [0.0, 0.0, 1.0])
     norm = np.linalg.norm(right)
     right = right / norm if norm > 1e-6 else np.zeros(3)
     goal = np.array([robot[0], robot[1], 0.75]) + PANEL_SHIFT * np.linalg.norm(view) * right
+    if velocity is not None:
+        goal[:2] += tau * np.asarray(velocity)[:2]
     delta = goal - look_at
     delta[2] = 0.0  # height is the person's to choose
-    gain = 1.0 if np.linalg.norm(delta) > 2.0 else 1.0 - np.exp(-dt / tau)  # a reset: catch up at once
+    gain = 1.0 - np.exp(-dt / tau)
     return position + gain * delta, look_at + gain * delta
 
 
@@ -171,6 +176,8 @@ class StudioView:
         self._pushed: dict[str, object] = {}  # last value pushed to each control (echo guard)
         self._dragged_at: dict[str, float] = {}
         self._dragging: set[str] = set()  # gizmos held by a person right now: the camera holds still
+        self._robot_xy: np.ndarray | None = None  # where the robot was at the last pose step
+        self._robot_velocity = np.zeros(2)  # smoothed, for the follow camera's lead
         self._ghost_shown = True
         self._seen_event = 0
         model = build_model(PhysicsConfig(), keep_visual_geoms=True)
@@ -458,12 +465,21 @@ class StudioView:
                         self.gizmos[name].position = target
 
     def _follow_robot(self, qpos: np.ndarray, dt: float) -> None:
-        """Ease every camera towards the robot (``follow_step``); still while a gizmo is held, or off."""
-        if not self.follow.value or self._dragging or not np.all(np.isfinite(qpos[:3])):
+        """Ease every camera towards the robot (``follow_step``); still while a gizmo is held, or off; a
+        reset (a jump of the robot) is caught up at once."""
+        if not np.all(np.isfinite(qpos[:3])):
+            return
+        xy, last = qpos[:2].copy(), self._robot_xy
+        self._robot_xy = xy
+        jumped = last is None or np.linalg.norm(xy - last) > TELEPORT_M
+        self._robot_velocity = np.zeros(2) if jumped else (
+            self._robot_velocity + (1.0 - np.exp(-dt / FOLLOW_TAU_S)) * ((xy - last) / dt - self._robot_velocity))
+        if not self.follow.value or self._dragging:
             return
         for client in self.server.get_clients().values():
             camera = client.camera
-            position, look_at = follow_step(camera.position, camera.look_at, qpos[:3], dt)
+            step = np.inf if jumped else dt  # after a reset: all the way at once, the same angle
+            position, look_at = follow_step(camera.position, camera.look_at, qpos[:3], step, self._robot_velocity)
             if np.linalg.norm(look_at - np.asarray(camera.look_at)) < 2e-3:
                 continue  # settled: leave the camera to the person
             with client.atomic():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from studio.view import GIZMO_SCALE, follow_step, status_lines
+from studio.view import FOLLOW_TAU_S, GIZMO_SCALE, follow_step, status_lines
 
 
 def _screen(position, look_at, point, fov_y: float, aspect: float) -> np.ndarray:
@@ -22,31 +22,40 @@ def _screen(position, look_at, point, fov_y: float, aspect: float) -> np.ndarray
     return np.array([(rel @ right) / depth / (half_h * aspect), (rel @ up) / depth / half_h])
 
 
+def _walk(dt: float, seconds: float, position, look_at, fov: float, aspect: float, resets: bool = False):
+    """A robot walking at 1 m/s (a gentle arc, then a tight turn; with ``resets``, put 0.4 m ahead every
+    second, as a reset onto the clip does) followed the way the view does; its screen positions."""
+    robot, heading, velocity, steps, screen = np.array([0.0, 0.0, 0.78]), 0.0, np.zeros(2), [], []
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        heading += (0.1 if t < 12 else 0.8) * dt
+        step = np.array([np.cos(heading), np.sin(heading), 0.0]) * dt
+        jumped = resets and k % int(1.0 / dt) == 0 and k > 0
+        robot = robot + step + (0.4 * step / dt if jumped else 0.0)
+        velocity = np.zeros(2) if jumped else velocity + (1 - np.exp(-dt / FOLLOW_TAU_S)) * (step[:2] / dt - velocity)
+        new_position, look_at = follow_step(position, look_at, robot, np.inf if jumped else dt, velocity)
+        steps.append(np.nan if jumped else np.linalg.norm(new_position - position))
+        position = new_position
+        if t > 1.0:
+            screen.append(_screen(position, look_at, robot, fov, aspect))
+    return np.array(screen), np.array(steps), position, look_at, robot
+
+
 def test_the_follow_camera_keeps_a_walking_robot_in_the_middle_half():
     dt, fov, aspect = 1.0 / 25.0, np.radians(50.0), 16 / 9
     position, look_at = np.array([1.9, 1.3, 1.25]), np.array([0.0, 0.0, 0.75])
-    steps, robot, heading = [], np.array([0.0, 0.0, 0.78]), 0.0
-    for k in range(int(20.0 / dt)):  # 20 s at 1 m/s: a gentle arc, then a tight turn
-        t = k * dt
-        heading += (0.1 if t < 12 else 0.8) * dt
-        robot = robot + np.array([np.cos(heading), np.sin(heading), 0.0]) * dt
-        new_position, look_at = follow_step(position, look_at, robot, dt)
-        steps.append(np.linalg.norm(new_position - position))
-        position = new_position
-        if t > 1.0:
-            x, y = _screen(position, look_at, robot, fov, aspect)
-            assert abs(x) < 0.5 and abs(y) < 0.5, (t, x, y)  # the middle half of the view
-    jerk = np.abs(np.diff(steps))
-    assert jerk.max() < 0.02  # metres per frame: eased, no jumps
+    screen, steps, position, look_at, robot = _walk(dt, 20.0, position, look_at, fov, aspect)
+    assert np.abs(screen).max() < 0.3, np.abs(screen).max(axis=0)  # well inside the middle half
+    assert np.nanmax(np.abs(np.diff(steps))) < 0.02  # metres per frame: eased, no jumps
     for _ in range(100):  # standing still: the camera settles with the robot left of the middle
         position, look_at = follow_step(position, look_at, robot, dt)
-    assert -0.4 < _screen(position, look_at, robot, fov, aspect)[0] < -0.05
+    assert -0.2 < _screen(position, look_at, robot, fov, aspect)[0] < -0.02
 
 
-def test_a_reset_far_away_is_caught_up_at_once():
-    position, look_at = np.array([2.0, 0.0, 1.2]), np.array([0.0, 0.0, 0.75])
-    _, after = follow_step(position, look_at, np.array([10.0, 0.0, 0.78]), 0.04)
-    assert after[0] == pytest.approx(10.0, abs=0.5)
+def test_resets_are_caught_up_at_once():
+    dt, fov, aspect = 1.0 / 25.0, np.radians(50.0), 16 / 9
+    screen, *_ = _walk(dt, 20.0, np.array([1.9, 1.3, 1.25]), np.array([0.0, 0.0, 0.75]), fov, aspect, resets=True)
+    assert np.abs(screen).max() < 0.3, np.abs(screen).max(axis=0)
 
 
 def _snapshot(**overrides) -> dict:
@@ -72,5 +81,5 @@ def test_vr_targets_start_apart_at_head_and_hands(assets):
     session.set_mode("vr")
     targets = session.controls.vr_targets
     distances = [np.linalg.norm(targets[a] - targets[b]) for a, b in ((0, 1), (0, 2), (1, 2))]
-    assert min(distances) > 2 * GIZMO_SCALE
+    assert min(distances) > GIZMO_SCALE  # no gizmo's arrow reaches another's centre
     assert targets[0, 2] > 1.1  # the head, not the torso link at the waist
