@@ -164,7 +164,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
         if uploader is not None:
             uploader.join()
         stats = api.get("/api/session/stats").json()
-        drive_rate = tab.evaluate("window.drive.sent.length") if tab is not None and page == "drive" else None
+        drive_rate = tab.evaluate("window.drive.rate") if tab is not None and page == "drive" else None
         label = api.get("/api/session").json()["policy"]["label"]
         if browser is not None:
             browser.close()

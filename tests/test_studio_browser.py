@@ -218,7 +218,7 @@ def test_drive_page_and_recording(running_studio, browser, tmp_path):
         early = api.get("/api/session").json()["velocity"]["vx"]
         page.wait_for_timeout(2750)
         held = api.get("/api/session").json()
-        rate = page.evaluate("window.drive.sent.length")
+        rate = page.evaluate("window.drive.rate")
         measured = page.locator("#measured").inner_text()
         page.keyboard.up("w")
         print("drive: vx after 0.25 s", early, "after 3 s", held["velocity"]["vx"], "rate", rate, "measured", measured)
