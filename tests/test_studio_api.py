@@ -279,6 +279,29 @@ def test_record_download_and_add_to_the_library(api, studio):
     refused(api.get("/api/recordings/take_1"), 404)
 
 
+def test_a_sequence_saved_loaded_and_played(api):
+    example = ok(api.get("/openapi.json"))["components"]["schemas"]["SequenceRequest"]["examples"][0]
+    refused(api.post("/api/sequence/play", json={}), 409)  # nothing to play yet
+    refused(api.put("/api/sequence", json={"segments": []}), 422)
+    problem = refused(api.put("/api/sequence", json={"segments": [{"mode": "vr", "seconds": 1.0,
+                                                                  "vr": {"head": [0, 0, 9]}}]}), 422)
+    assert "head" in str(problem)
+    refused(api.put("/api/sequence", json={"segments": [{"mode": "tracking", "seconds": 1.0, "clip": "nope"}]}), 404)
+    refused(api.put("/api/sequence", json={"segments": [{"mode": "tracking", "seconds": 100.0}] * 7}), 400)  # > 600 s
+    saved = ok(api.put("/api/sequence", json=example))
+    assert len(saved["segments"]) == 4 and saved["playing"] is None
+    assert ok(api.put("/api/sequence", json={"segments": saved["segments"]}))["segments"] == saved["segments"]  # reloads
+    ok(api.post("/api/session/pause", json={"paused": False}))
+    state = ok(api.post("/api/sequence/play", json={"standing": True}))
+    assert state["sequence"]["segments"] == 4
+    wait_for(lambda: (ok(api.get("/api/sequence"))["playing"] or {}).get("segment", -1) >= 0, 10, what="playing")
+    refused(api.put("/api/sequence", json=example), 409)  # not while it plays
+    assert ok(api.get("/api/session"))["velocity"]["enabled"]
+    ok(api.post("/api/sequence/stop"))
+    assert ok(api.get("/api/sequence"))["playing"] is None
+    ok(api.put("/api/control/mode", json={"mode": "tracking"}))
+
+
 def test_stand_and_what_a_fall_does(api):
     refused(api.put("/api/session/on_fall", json={"on_fall": "dance"}), 422)
     state = ok(api.put("/api/session/on_fall", json={"on_fall": "stand"}))

@@ -103,6 +103,7 @@ class Snapshot(Answer):
     falls: int
     robot: dict = Field(description="measured motion in the heading frame: vx, vy (m/s), yaw_rate (rad/s), speed")
     recording: dict | None = Field(description="the recording in progress (frames, seconds, full), or null")
+    sequence: dict = Field(description="segments loaded, and where a playing one is (or null)")
 
 
 class FieldProblem(BaseModel):
