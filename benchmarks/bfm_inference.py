@@ -67,9 +67,9 @@ def main(checkpoint: Path | None = None, repeats: int = 500, threads: int = 1) -
             proprio = torch.randn(batch, model.proprio_dim)
             goal = torch.randn(batch, INTERFACE.goal_dim)
             mask = torch.rand(batch, INTERFACE.num_elements) < 0.5
-            t = timings(lambda: model.act(proprio, goal, mask), repeats)
+            t = timings(lambda p=proprio, g=goal, m=mask: model.act(p, g, m), repeats)
             feeds = {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()}
-            o = timings(lambda: session.run(None, feeds), repeats)
+            o = timings(lambda f=feeds: session.run(None, f), repeats)
             print(f"{batch:5d} {np.median(t):13.3f} {np.percentile(t, 99):13.3f} {np.median(o):12.3f} "
                   f"{np.percentile(o, 99):12.3f}")
 

@@ -51,7 +51,7 @@ def raw_rollout(env: TrackingEnv, records) -> float:
     out_sens = np.zeros((n, decimation, model.nsensordata))
     controls = [np.ascontiguousarray(np.repeat(ctrl[:, None], decimation, axis=1)) for _, ctrl in records]
     start = time.perf_counter()
-    for (state, _), ctrl in zip(records, controls):
+    for (state, _), ctrl in zip(records, controls, strict=True):
         runner.rollout([model] * n, datas, state, ctrl, nstep=decimation, skip_checks=True,
                        state=out_state, sensordata=out_sens)
     elapsed = time.perf_counter() - start

@@ -15,21 +15,18 @@ throughput beside the first's (a larger N amortises the per-step tensor work ove
 from __future__ import annotations
 
 import collections
+import dataclasses
 import tempfile
 import time
 from typing import Literal
 
-import torch
+import sim_throughput  # same folder
 import tyro
-
-import dataclasses
 
 from bfm.proxy.config import ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.trainer import ProxyTrainer
-from bfm.sim.env import EnvConfig
 from bfm.sim import env as env_module
-
-import sim_throughput  # same folder
+from bfm.sim.env import EnvConfig
 
 
 class Timers:
@@ -62,19 +59,19 @@ def main(num_envs: tuple[int, ...] = (256,), iterations: int = 5,
         print("this CPU reports no bf16 support: measuring fp32 only")
         precision = ("off",)
     fps = {}
-    for num_envs in num_envs:
-        for precision in precision:
-            fps[num_envs, precision] = measure(num_envs, iterations, precision)
-    for num_envs in num_envs:
-        if (num_envs, "off") in fps and (num_envs, "on") in fps:
-            on, off = fps[num_envs, "on"], fps[num_envs, "off"]
-            print(f"\nN={num_envs}: bf16 update vs fp32: training throughput x{on / off:.2f} "
+    for n in num_envs:
+        for p in precision:
+            fps[n, p] = measure(n, iterations, p)
+    for n in num_envs:
+        if (n, "off") in fps and (n, "on") in fps:
+            on, off = fps[n, "on"], fps[n, "off"]
+            print(f"\nN={n}: bf16 update vs fp32: training throughput x{on / off:.2f} "
                   f"({on:.0f} vs {off:.0f} env steps/s)")
     first = num_envs[0]
-    for num_envs in num_envs[1:]:
-        for precision in precision:
-            a, b = fps[num_envs, precision], fps[first, precision]
-            print(f"\nupdate precision {precision}: N={num_envs} vs N={first}: training throughput "
+    for n in num_envs[1:]:
+        for p in precision:
+            a, b = fps[n, p], fps[first, p]
+            print(f"\nupdate precision {p}: N={n} vs N={first}: training throughput "
                   f"x{a / b:.2f} ({a:.0f} vs {b:.0f} env steps/s)")
 
 

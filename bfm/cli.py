@@ -6,7 +6,7 @@ Each command is a typed function; tyro builds its parser from the signature and 
 from __future__ import annotations
 
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 import tyro
 

@@ -7,7 +7,7 @@ any control mode and the baselines are all measured by the same runner.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -45,7 +45,7 @@ class EvalResult:
         (MPKPE alone favours one that fails early, before its error grows)."""
         return sum(c.tracked for c in self.clips) / max(len(self.clips), 1)
 
-    def subset(self, names: set[str]) -> "EvalResult":
+    def subset(self, names: set[str]) -> EvalResult:
         return EvalResult([c for c in self.clips if c.clip in names])
 
     def table(self, title: str = "") -> str:

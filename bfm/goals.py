@@ -44,7 +44,7 @@ def vr_goal(robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor, head_po
     n = robot_root_pos.shape[0]
     goal = torch.zeros(n, interface.goal_dim)
     heading = yaw_quat(robot_root_quat)
-    for body, target in zip(G1.vr_bodies, (head_pos_w, left_hand_pos_w, right_hand_pos_w)):
+    for body, target in zip(G1.vr_bodies, (head_pos_w, left_hand_pos_w, right_hand_pos_w), strict=True):
         target = _as_batch(target, n, 3)
         local = quat_rotate_inverse(heading, target - robot_root_pos)
         goal[:, interface.element(f"keypoints.{short_body_name(body)}").slice] = local

@@ -139,7 +139,7 @@ class ControlInterface:
         mask = self.check_mask(mask)
         if mask.ndim != 1:
             raise MaskError("names_of takes one mask, not a batch")
-        return [n for n, on in zip(self.element_names, mask.tolist()) if on]
+        return [n for n, on in zip(self.element_names, mask.tolist(), strict=True) if on]
 
     def check_mask(self, mask, num_envs: int | None = None) -> torch.Tensor:
         """Validate a mask at a boundary: bool or 0/1 values, shape (E,) or (N, E)."""

@@ -26,7 +26,7 @@ class G1Kinematics:
         self._frame_ids = [self.model.getFrameId(b, pin.BODY) for b in BODY_NAMES]
 
     @classmethod
-    def from_assets(cls, freeze_wrists: bool = True) -> "G1Kinematics":
+    def from_assets(cls, freeze_wrists: bool = True) -> G1Kinematics:
         from bfm.assets import require_assets
 
         return cls(require_assets().robot_xml, freeze_wrists=freeze_wrists)

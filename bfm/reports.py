@@ -45,7 +45,7 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
         raise ValueError(f"{len(runs)} runs but {len(labels)} labels")
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
     summary = {}
-    for run, label in zip(runs, labels):
+    for run, label in zip(runs, labels, strict=True):
         rows = read_jsonl(run / "progress.jsonl")
         if not rows:
             raise FileNotFoundError(f"no progress.jsonl in {run}")
@@ -58,7 +58,8 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
         axes[0].plot(steps, dev, label=label)
         axes[1].plot(steps, length, label=label)
         finite = [d for d in dev if d == d]
-        summary[label] = {"run": str(run), "env_steps": rows[-1]["env_steps"], "final_deviation_mm": finite[-1] if finite else None,
+        summary[label] = {"run": str(run), "env_steps": rows[-1]["env_steps"],
+                          "final_deviation_mm": finite[-1] if finite else None,
                           "best_deviation_mm": min(finite) if finite else None,
                           "final_episode_length": next((v for v in reversed(length) if v == v), None)}
     axes[0].set_ylabel("mean keypoint deviation (mm)")

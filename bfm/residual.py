@@ -134,7 +134,7 @@ class ResidualTrainer(ProxyTrainer):
                           activation=self.config.ppo.activation, obs_normalization=self.config.ppo.obs_normalization)
         return build_residual_actor(obs, self.config.ppo, zero_init=self.bfm is not None), critic
 
-    def policy(self) -> "ResidualPolicy":
+    def policy(self) -> ResidualPolicy:
         obs = self.vec.get_observations()
         actor = build_residual_actor(obs, self.config.ppo, zero_init=self.bfm is not None)
         actor.load_state_dict(self.alg.get_policy().state_dict())
@@ -176,16 +176,15 @@ class ResidualPolicy:
             "config": to_dict(deployable(self.bfm.config)), "model": self.bfm.model.state_dict(),
             "dims": {"proprio": self.bfm.model.proprio_dim, "privileged": self.bfm.model.privileged_dim,
                      "action": self.bfm.model.action_dim}}
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)), "obs_dim": self.obs_dim,
-                    "actor": self.actor.state_dict(), "card": card or {}, "bfm": bfm}, path)
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
+                    "obs_dim": self.obs_dim, "actor": self.actor.state_dict(), "card": card or {}, "bfm": bfm}, path)
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "ResidualPolicy":
+    def load(cls, path: str | Path) -> ResidualPolicy:
+        from bfm.checkpoints import load_checkpoint
         from bfm.foundation.config import BFMTrainConfig
         from bfm.foundation.cvae import BFMCVAE
-
-        from bfm.checkpoints import load_checkpoint
 
         data = load_checkpoint(path, (CHECKPOINT_KIND,), "residual")
         bfm = None

@@ -5,7 +5,7 @@ latents and the paper's per-frame errors."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -58,7 +58,8 @@ class ObsLayout:
 
     def __init__(self, proprio: int, goal: int, elements: int, privileged: int):
         edges = np.cumsum([0, proprio, goal, elements, privileged])
-        self.proprio, self.goal, self.mask, self.privileged = (slice(int(a), int(b)) for a, b in zip(edges, edges[1:]))
+        self.proprio, self.goal, self.mask, self.privileged = (
+            slice(int(a), int(b)) for a, b in zip(edges, edges[1:], strict=False))
         self.dim = int(edges[-1])
 
     def split(self, x: torch.Tensor):

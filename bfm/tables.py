@@ -192,7 +192,9 @@ def provenance_note(models: dict[str, dict]) -> str:
 
 
 def _fmt(metric: str, value: float) -> str:
-    return f"{value:.1f}" if metric == "mpkpe" else f"{value:.2f}" if metric in ("success", "tracked") else f"{value:.3f}"
+    if metric == "mpkpe":
+        return f"{value:.1f}"
+    return f"{value:.2f}" if metric in ("success", "tracked") else f"{value:.3f}"
 
 
 def to_markdown(entries: list[dict], metrics: tuple[str, ...], sets: tuple[str, ...], title: str) -> str:

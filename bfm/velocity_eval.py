@@ -55,8 +55,8 @@ class CommandResult:
 def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> CommandResult:
     """Several commands' results as one: falls over all world-minutes, errors over all upright frames."""
     total = max(sum(frames), 1.0)
-    speed = sum(r.speed_error * f for r, f in zip(results, frames)) / total
-    yaw = sum(r.yaw_error * f for r, f in zip(results, frames)) / total
+    speed = sum(r.speed_error * f for r, f in zip(results, frames, strict=True)) / total
+    yaw = sum(r.yaw_error * f for r, f in zip(results, frames, strict=True)) / total
     return CommandResult(name, (float("nan"),) * 3, sum(r.falls for r in results),
                          sum(r.world_minutes for r in results), speed, yaw)
 

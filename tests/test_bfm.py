@@ -6,6 +6,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
@@ -23,8 +24,6 @@ from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
 
-from conftest import synthetic_clip
-
 TINY_CVAE = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
 ENV = EnvConfig(num_envs=6, randomization=RandomizationConfig.off(), nthread=2)
 P, S = 25 * 75, 1104
@@ -37,7 +36,8 @@ def tiny_lib(assets):
 
 @pytest.fixture(scope="module")
 def proxy_checkpoint(tiny_lib, tmp_path_factory):
-    cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
+    cfg = ProxyTrainConfig(env=ENV,
+                           ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
                            mining=MiningConfig(enabled=False), normalizer_warmup_steps=2,
                            run=RunConfig(update_threads=1))
     out = tmp_path_factory.mktemp("proxy")
@@ -153,7 +153,7 @@ def test_checkpoint_round_trip_and_resume(tiny_lib, proxy_checkpoint, tmp_path):
     trainer.train(2, progress=False)
     other = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     assert other.resume_latest() and other.iteration == 2
-    for a, b in zip(trainer.model.state_dict().values(), other.model.state_dict().values()):
+    for a, b in zip(trainer.model.state_dict().values(), other.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     # the learning rate is the config's on resume, not the one stored with Adam's moments
     faster = tiny_config()
@@ -265,7 +265,8 @@ def test_half_precision_policy_file(tiny_lib, proxy_checkpoint, tmp_path):
     stored = torch.load(half, weights_only=False)["model"]
     assert stored["decoder.0.weight"].dtype == torch.float16 and stored["proprio_norm.mean"].dtype == torch.float32
     assert half.stat().st_size < 0.7 * full.stat().st_size
-    torch.testing.assert_close(BFMPolicy.load(half)(trainer.env), BFMPolicy.load(full)(trainer.env), atol=5e-3, rtol=1e-2)
+    torch.testing.assert_close(BFMPolicy.load(half)(trainer.env), BFMPolicy.load(full)(trainer.env),
+                               atol=5e-3, rtol=1e-2)
 
 
 def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoint, tmp_path):
@@ -336,7 +337,7 @@ def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_che
     fresh = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "new", library=MotionLibrary(tiny_lib.clips))
     restored = fresh.init_from_policy(tmp_path / "bfm.pt")
     assert "mask p 0.800" in restored and fresh.iteration == 2 and fresh.env_steps == first.env_steps
-    for a, b in zip(first.model.state_dict().values(), fresh.model.state_dict().values()):
+    for a, b in zip(first.model.state_dict().values(), fresh.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     fresh.train(1, progress=False)
     assert fresh.iteration == 3

@@ -1,11 +1,10 @@
 import numpy as np
 import pytest
+from conftest import synthetic_clip
 
 from bfm.motion.clip import ClipError, MotionClip, import_mjlab_clip, load_clip
 from bfm.motion.export import export_mjlab_clip
 from bfm.robot import JOINT_NAMES, JOINT_NAMES_29
-
-from conftest import synthetic_clip
 
 
 def test_round_trip(tmp_path, clip):
@@ -97,8 +96,8 @@ def test_too_short():
 
 def _random_clip(seed: int = 0, frames: int = 6) -> MotionClip:
     """Random joint angles inside the G1's limits and a random tilted, turning root."""
-    from bfm.robot import G1  # noqa: F401  (limits come from the model file below)
     from bfm.kinematics import G1Kinematics
+    from bfm.robot import G1  # noqa: F401  (limits come from the model file below)
 
     rng = np.random.default_rng(seed)
     model = G1Kinematics.from_assets(freeze_wrists=False).model

@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.motion.library import MotionLibrary
 from bfm.robot import G1
@@ -11,10 +12,14 @@ from bfm.sim.env import EnvConfig, TrackingEnv, mean_link_distance
 from bfm.sim.model import PhysicsConfig, build_model
 from bfm.sim.randomization import DomainRandomizer, RandomizationConfig
 from bfm.sim.rewards import (
-    REGULARIZATION_TERMS, RewardConfig, RewardInputs, RobotState, TASK_TERMS, compute_reward, max_task_reward,
+    REGULARIZATION_TERMS,
+    TASK_TERMS,
+    RewardConfig,
+    RewardInputs,
+    RobotState,
+    compute_reward,
+    max_task_reward,
 )
-
-from conftest import synthetic_clip
 
 NO_DR = RandomizationConfig.off()
 
@@ -272,7 +277,8 @@ def test_training_push_knobs_leave_evaluation_alone(small_lib, assets):
     assert (env.last_push_step[pushed] < steps[pushed]).all() and (steps[~pushed] <= 2 / env.dt).all()
     env.reset(torch.arange(8))
     assert (env.last_push_step == -1).all()  # no push yet in the new episode
-    env.close(); evaluation.close()
+    env.close()
+    evaluation.close()
 
 
 def test_an_evaluation_can_leave_parts_of_the_randomisation_out(small_lib):
@@ -324,7 +330,8 @@ def test_compiled_tensor_ops_match_the_eager_env(train_library):
         torch.testing.assert_close(b.reward, a.reward, rtol=1e-5, atol=1e-5)
         for name in a.reward_terms:
             torch.testing.assert_close(b.reward_terms[name], a.reward_terms[name], rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(compiled.privileged_observation(), eager.privileged_observation(), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled.privileged_observation(), eager.privileged_observation(),
+                                   rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(compiled.control_goal(), eager.control_goal(), rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(compiled.real_proprio(), eager.real_proprio(), rtol=1e-5, atol=1e-5)
     eager.close()

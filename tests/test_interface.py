@@ -3,7 +3,6 @@ import pytest
 import torch
 
 from bfm.interface import INTERFACE, MaskError
-from bfm.robot import G1
 
 
 def test_sizes_come_from_one_definition():

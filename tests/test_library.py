@@ -1,13 +1,11 @@
-import json
 
 import numpy as np
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.motion.library import MotionLibrary, load_splits, split_paths
 from bfm.rotations import quat_diff_angle
-
-from conftest import synthetic_clip
 
 
 @pytest.fixture(scope="module")

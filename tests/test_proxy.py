@@ -3,6 +3,7 @@ import json
 
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.evaluation import ClipResult, EvalResult, evaluate, make_eval_env
@@ -14,8 +15,6 @@ from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
-
-from conftest import synthetic_clip
 
 TINY = ProxyTrainConfig(
     env=EnvConfig(num_envs=8, randomization=RandomizationConfig.off(), nthread=2),
@@ -71,7 +70,8 @@ def test_checkpoint_saves_loads_and_resumes_to_the_same_state(tiny_lib, tmp_path
     other = ProxyTrainer(TINY, tmp_path, library=MotionLibrary(tiny_lib.clips))
     assert other.resume_latest()
     assert other.iteration == trainer.iteration == 2
-    for a, b in zip(trainer.alg.get_policy().state_dict().values(), other.alg.get_policy().state_dict().values()):
+    for a, b in zip(trainer.alg.get_policy().state_dict().values(), other.alg.get_policy().state_dict().values(),
+                    strict=True):
         assert torch.equal(a, b)
     assert torch.equal(trainer.library.weights, other.library.weights)
     assert other.env.curriculum.scale == trainer.env.curriculum.scale
@@ -96,7 +96,7 @@ def test_no_filtering_while_the_policy_is_still_learning(tiny_lib):
 
 def _result(names, successes):
     return EvalResult([ClipResult(n, s, 10, {m: 1.0 for m in METRIC_NAMES})
-                       for n, s in zip(names, successes)])
+                       for n, s in zip(names, successes, strict=True)])
 
 
 def test_mining_raises_failed_and_lowers_tracked_weights(tiny_lib):
@@ -371,7 +371,8 @@ def test_init_from_an_exported_policy_continues_with_its_critic_curricula_and_co
     other = ProxyTrainer(TINY, tmp_path / "other", library=MotionLibrary(tiny_lib.clips))
     other.policy().save(tmp_path / "proxy.pt")
     with pytest.raises(ValueError, match="another actor"):
-        ProxyTrainer(TINY, tmp_path / "again", library=MotionLibrary(tiny_lib.clips)).init_actor_from(tmp_path / "proxy.pt")
+        again = ProxyTrainer(TINY, tmp_path / "again", library=MotionLibrary(tiny_lib.clips))
+        again.init_actor_from(tmp_path / "proxy.pt")
 
 
 def test_eval_reports_the_acceptance_set_of_locomotion_and_turning_clips():
@@ -415,12 +416,14 @@ def test_carried_filters_keep_an_earlier_runs_filtered_clip_out_from_the_start(t
 def test_init_from_adds_command_line_carried_filters_to_the_policys(tiny_lib, tmp_path):
     from bfm.commands.train_cmd import train_proxy
 
-    saved = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining, carried_filters=("idle_turn_270_001__A048",)))
+    saved = dataclasses.replace(TINY, mining=dataclasses.replace(TINY.mining,
+                                                                 carried_filters=("idle_turn_270_001__A048",)))
     trainer = ProxyTrainer(TINY, tmp_path / "a", library=tiny_lib)
     path = ProxyPolicy(trainer.policy().actor, saved, trainer.obs_dim).save(tmp_path / "proxy.pt")
     pushes = RandomizationConfig(push_phase_at_reset=True, training_push_interval_s=(2.0, 5.0),
                                  training_push_max_velocity=1.5, friction=(0.1, 0.2))
-    cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022", "idle_turn_270_001__A048")),
+    cli = ProxyTrainConfig(mining=MiningConfig(carried_filters=("walk_forward_loop_002__A022",
+                                                                "idle_turn_270_001__A048")),
                            env=dataclasses.replace(ProxyTrainConfig().env, randomization=pushes))
     assert train_proxy(cli, log_dir=tmp_path / "b", iterations=1, init_from=path, progress=False) == 0
     stored = json.loads((tmp_path / "b" / "config.json").read_text())

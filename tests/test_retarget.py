@@ -58,7 +58,7 @@ def test_analytic_jacobians_match_autograd(fk):
     _, jac = objective._points(x, objective.init_rot, jacobian=True)
     for t in range(frames):
         auto = torch.autograd.functional.jacobian(
-            lambda v: objective._points(v[None], objective.init_rot[t:t + 1], jacobian=False)[0][0], x[t])
+            lambda v, t=t: objective._points(v[None], objective.init_rot[t:t + 1], jacobian=False)[0][0], x[t])
         assert torch.allclose(jac[t], auto, atol=1e-9), float((jac[t] - auto).abs().max())
 
 
@@ -118,7 +118,8 @@ def g1_bvh(assets, root_pos, root_rot, joints29, fps=30.0) -> str:
     joints.append(BvhJoint("neck", BODY_NAMES.index("torso_link"), np.array(NECK) * 100,
                            ("Zrotation", "Yrotation", "Xrotation"), end_site=np.array([0.0, 0.0, 10.0])))
     columns.append(np.zeros((len(root_pos), 3)))
-    return format_bvh(Bvh(joints=joints, frame_time=1.0 / fps, motion=np.concatenate(columns, 1), name="g1"), precision=9)
+    return format_bvh(Bvh(joints=joints, frame_time=1.0 / fps, motion=np.concatenate(columns, 1), name="g1"),
+                      precision=9)
 
 
 def _mirror_map() -> SkeletonMap:
@@ -137,7 +138,8 @@ def _mirror_map() -> SkeletonMap:
             "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")),
     }
     return SkeletonMap(name="g1_mirror", root="pelvis", matches=tuple(matches), scale_groups=groups,
-                       left_foot=("left_ankle_roll_link", "left_toe"), right_foot=("right_ankle_roll_link", "right_toe"))
+                       left_foot=("left_ankle_roll_link", "left_toe"),
+                       right_foot=("right_ankle_roll_link", "right_toe"))
 
 
 G1_MIRROR = _mirror_map()
@@ -251,7 +253,8 @@ def lafan_like_bvh(frames=75, fps=30.0) -> str:
         angles = _wild_angles(left_name, phase + (np.pi if right else 0.0))
         if right:
             angles[:, :2] *= -1  # mirror: rotations about Z and Y change sign across the sagittal plane
-        joints.append(BvhJoint(name, names.index(parent), np.array([x, y, z], float), ("Zrotation", "Yrotation", "Xrotation")))
+        joints.append(BvhJoint(name, names.index(parent), np.array([x, y, z], float),
+                               ("Zrotation", "Yrotation", "Xrotation")))
         columns.append(angles)
     return format_bvh(Bvh(joints=joints, frame_time=1.0 / fps, motion=np.concatenate(columns, 1), name="wild"))
 

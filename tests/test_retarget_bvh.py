@@ -66,7 +66,8 @@ def test_composed_euler_matches_channel_order():
     """'Zrotation Xrotation' composes as Rz @ Rx (intrinsic, in the order listed)."""
     from scipy.spatial.transform import Rotation
 
-    joints = [BvhJoint("root", -1, np.zeros(3), ("Zrotation", "Xrotation")), BvhJoint("tip", 0, np.array([0.0, 1.0, 0.0]), ())]
+    joints = [BvhJoint("root", -1, np.zeros(3), ("Zrotation", "Xrotation")),
+              BvhJoint("tip", 0, np.array([0.0, 1.0, 0.0]), ())]
     bvh = Bvh(joints=joints, frame_time=0.1, motion=np.array([[30.0, 70.0]]))
     rot, trans = bvh.local_transforms()
     pos, _ = forward_kinematics(bvh.parents, rot, trans)

@@ -1,6 +1,7 @@
 """The RL-from-scratch BFM baseline: the CVAE trained by PPO with the KL term, saved as a BFM policy."""
 
 import torch
+from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.evaluation import evaluate, make_eval_env
@@ -12,8 +13,6 @@ from bfm.proxy.config import MiningConfig, PPOConfig
 from bfm.scratch import ScratchTrainConfig, ScratchTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
-
-from conftest import synthetic_clip
 
 TINY = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
 

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.foundation.cvae import BFMCVAE, CVAEConfig
@@ -12,8 +13,6 @@ from bfm.robot import G1, short_body_name
 from bfm.rollout import command_goal, run_rollout
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
-
-from conftest import synthetic_clip
 
 P, S = 25 * 75, 1104
 TINY = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
@@ -68,7 +67,8 @@ def test_composition_endpoints_equal_the_single_modes(model):
     torch.testing.assert_close(compose(model, proprio, goal, a, b, 0.0), model.encode_prior(proprio, goal, a)[0])
     torch.testing.assert_close(compose(model, proprio, goal, a, b, 1.0), model.encode_prior(proprio, goal, b)[0])
     mid = compose(model, proprio, goal, a, b, 0.5)
-    torch.testing.assert_close(mid, 0.5 * (model.encode_prior(proprio, goal, a)[0] + model.encode_prior(proprio, goal, b)[0]))
+    torch.testing.assert_close(mid, 0.5 * (model.encode_prior(proprio, goal, a)[0]
+                                           + model.encode_prior(proprio, goal, b)[0]))
     with pytest.raises(ValueError):
         compose(model, proprio, goal, a, b, 1.5)
 

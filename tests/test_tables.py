@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig
@@ -17,8 +18,6 @@ from bfm.proxy.trainer import ProxyTrainer
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
 from bfm.tables import TableBuilder, TableModels, TablesConfig, composition_sweep, plot_sweep, write_tables
-
-from conftest import synthetic_clip
 
 TINY = CVAEConfig(latent_dim=8, prior_hidden=(32,), encoder_hidden=(32,), decoder_hidden=(32,))
 ENV = EnvConfig(num_envs=4, randomization=RandomizationConfig.off(), nthread=2)
@@ -34,8 +33,10 @@ def libraries(assets):
 @pytest.fixture(scope="module")
 def policy_files(libraries, tmp_path_factory):
     out = tmp_path_factory.mktemp("models")
-    cfg = ProxyTrainConfig(env=ENV, ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
-                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2, run=RunConfig(update_threads=1))
+    cfg = ProxyTrainConfig(env=ENV,
+                           ppo=PPOConfig(num_steps_per_env=4, actor_hidden_dims=(16,), critic_hidden_dims=(16,)),
+                           mining=MiningConfig(enabled=False), normalizer_warmup_steps=2,
+                           run=RunConfig(update_threads=1))
     proxy = ProxyTrainer(cfg, out / "proxy_run", library=libraries["train"]).policy().save(out / "proxy.pt")
     torch.manual_seed(0)
     model = BFMCVAE(25 * 75, 1104, 23, TINY)

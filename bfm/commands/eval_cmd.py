@@ -169,7 +169,7 @@ def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_on
     output.mkdir(parents=True, exist_ok=True)
     (output / "composition.json").write_text(json.dumps(sweep, indent=2))
     png = plot_sweep(sweep, output / "composition.png")
-    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"]):
+    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"], strict=True):
         print(f"alpha {a:.2f}: MPKPE {e:7.1f} mm, tracked {s:.2f} of the clip")
     print(f"wrote {png}")
     return 0

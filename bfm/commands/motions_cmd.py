@@ -78,7 +78,8 @@ def show(clip: Positional[str]) -> int:
     return 0
 
 
-def import_clip(source: Positional[Path], output: Positional[Path], layout: Literal["mjlab", "bfm"] = "mjlab", name: str | None = None) -> int:
+def import_clip(source: Positional[Path], output: Positional[Path], layout: Literal["mjlab", "bfm"] = "mjlab",
+                name: str | None = None) -> int:
     """Convert a clip file into the project's format (validating it).
 
     Args:

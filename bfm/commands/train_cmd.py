@@ -53,13 +53,14 @@ def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = P
         config: The training configuration (env, PPO, mining).
         log_dir: Run folder: checkpoints/, tb/, progress.jsonl, mining.jsonl, filtered_clips.json.
         iterations: PPO iterations to run in this call (each num_envs x num_steps_per_env samples).
-        resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there; thread counts from this command line).
+        resume: Continue from LOG_DIR/checkpoints/latest.pt (with the config stored there; thread counts from
+            this command line).
         init_from: Start a new run from a proxy policy file (e.g. checkpoints/proxy/proxy.pt): its actor, and
             the critic, learning rate, curricula and counters from its ``*_learner.pt`` beside it when present
             (else the untrained critic warms up with the actor frozen). PPO, env and mining settings
             come from the policy's config (the training-only push knobs ``push-phase-at-reset`` and
-            ``training-push-interval-s`` from this command line), ``--config.mining.carried-filters`` adding to its carried
-            filters; its mirrored clips too, unless ``--config.mirror-clips`` names others. Mining
+            ``training-push-interval-s`` from this command line), ``--config.mining.carried-filters`` adding to its
+            carried filters; its mirrored clips too, unless ``--config.mirror-clips`` names others. Mining
             weights start fresh (clips filtered in its run come back unless carried).
         progress: Show a progress bar.
         resume_mining: With --resume, take the mining schedule (interval, weight factors and bounds,
@@ -114,10 +115,10 @@ def export_proxy(run: Positional[Path], output: Path = DEFAULT_TEACHER, learner:
         output: Where to write the small policy file.
         learner: Also write OUTPUT's ``*_learner.pt``.
     """
+    import torch
+
     from bfm.checkpoints import load_checkpoint
     from bfm.proxy.policy import CHECKPOINT_KIND, ProxyPolicy, learner_file_for, learner_state_from
-
-    import torch
 
     path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
     data = load_checkpoint(path, (CHECKPOINT_KIND + ".train",), "proxy training")

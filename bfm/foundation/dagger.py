@@ -89,7 +89,7 @@ class DAggerTrainer(RunFolder):
             z = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
             z = torch.where(self.prior_worlds[:, None], mu_p, z)
             action = model.decode(proprio, z)
-            for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher)):
+            for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher), strict=True):
                 store[key].append(value)
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
@@ -163,8 +163,9 @@ class DAggerTrainer(RunFolder):
             elapsed = time.perf_counter() - start
             self.wall_time += elapsed
             stats = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
-                     "episode_length": mean_len, "mask_p": self.masks_curriculum.p, "fps": batch["proprio"].shape[0] / elapsed,
-                     "time_collect_share": t_collect / elapsed, "kl_weight": cfg.dagger.kl_weight_at(self.iteration),
+                     "episode_length": mean_len, "mask_p": self.masks_curriculum.p,
+                     "fps": batch["proprio"].shape[0] / elapsed, "time_collect_share": t_collect / elapsed,
+                     "kl_weight": cfg.dagger.kl_weight_at(self.iteration),
                      **{f"loss/{k}": v for k, v in losses.items()}}
             for key, value in stats.items():
                 if key != "iteration" and np.isfinite(value):
@@ -172,8 +173,8 @@ class DAggerTrainer(RunFolder):
             with open(self.log_dir / "progress.jsonl", "a") as f:
                 f.write(json.dumps(stats) + "\n")
             bar.update(1)
-            bar.set_postfix(loss=f"{losses['dagger']:.3f}", kl=f"{losses['kl']:.2f}", p=f"{self.masks_curriculum.p:.2f}",
-                            len=f"{mean_len:.0f}")
+            bar.set_postfix(loss=f"{losses['dagger']:.3f}", kl=f"{losses['kl']:.2f}",
+                            p=f"{self.masks_curriculum.p:.2f}", len=f"{mean_len:.0f}")
             if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
                 self.mine()
             if self.iteration % cfg.run.save_interval == 0 or self.iteration == target:
@@ -232,7 +233,8 @@ class DAggerTrainer(RunFolder):
         if stored is not None and stored["fingerprint"] != self.teacher["fingerprint"]:
             raise ValueError(f"{path} was distilled from other teacher weights ({stored['path']}, fingerprint "
                              f"{stored['fingerprint']}) than {self.teacher['path']} has now "
-                             f"({self.teacher['fingerprint']}); resume with the original teacher file (--proxy FILE names a copy)")
+                             f"({self.teacher['fingerprint']}); resume with the original teacher file "
+                             "(--proxy FILE names a copy)")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         # Adam's state carries the rate it ran at; the config's is the one to use (a --take of

@@ -59,26 +59,26 @@ class BFMPolicy:
     def lam(self) -> float:
         return self.rule.lam
 
-    def _with(self, latent: str | None = None, **rule) -> "BFMPolicy":
+    def _with(self, latent: str | None = None, **rule) -> BFMPolicy:
         return BFMPolicy(self.model, self.config, latent=latent or self.latent,
                          rule=dataclasses.replace(self.rule, **rule))
 
-    def with_mode(self, mode) -> "BFMPolicy":
+    def with_mode(self, mode) -> BFMPolicy:
         """The policy in a named control mode (or a list of element names), no composition."""
         return self._with(mask=torch.as_tensor(mode_mask(mode)), mask_b=None, alpha=0.0)
 
-    def with_blend(self, mode_a, mode_b, alpha: float | torch.Tensor) -> "BFMPolicy":
+    def with_blend(self, mode_a, mode_b, alpha: float | torch.Tensor) -> BFMPolicy:
         """Composition: z = (1 - alpha) mu(s, g masked by A) + alpha mu(s, g masked by B)."""
         return self._with(mask=torch.as_tensor(mode_mask(mode_a)), mask_b=torch.as_tensor(mode_mask(mode_b)),
                           alpha=alpha)
 
-    def with_modulation(self, lam: float) -> "BFMPolicy":
+    def with_modulation(self, lam: float) -> BFMPolicy:
         """Behaviour modulation: z = (1 + lam) z_0 - lam mu(s, empty), z_0 this policy's latent."""
         if lam < 0:
             raise ValueError(f"lambda must be >= 0, got {lam}")
         return self._with(lam=float(lam))
 
-    def with_latent(self, latent: Literal["prior", "posterior"]) -> "BFMPolicy":
+    def with_latent(self, latent: Literal["prior", "posterior"]) -> BFMPolicy:
         """"posterior": act on the encoder's mean (privileged state), a diagnostic of the distillation gap;
         the deployed BFM is "prior"."""
         if latent not in ("prior", "posterior"):
@@ -111,11 +111,11 @@ class BFMPolicy:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "BFMPolicy":
+    def load(cls, path: str | Path) -> BFMPolicy:
         return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM"))
 
     @classmethod
-    def from_data(cls, data: dict) -> "BFMPolicy":
+    def from_data(cls, data: dict) -> BFMPolicy:
         """From a loaded policy file or training checkpoint (see ``load``)."""
         config = from_dict(BFMTrainConfig, data["config"])
         dims = data["dims"]

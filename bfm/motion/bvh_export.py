@@ -52,7 +52,7 @@ def clip_to_bvh(clip: MotionClip) -> Bvh:
         local = mounts[b] @ _hinge(axes[b], clip.joint_pos[:, b - 1])  # body b carries hinge b - 1
         columns.append(Rotation.from_matrix(TO_BVH @ local @ TO_BVH.T).as_euler("ZYX", degrees=True))
     joints = [BvhJoint(name, parent, TO_BVH @ offset, ROOT_CHANNELS if parent < 0 else LINK_CHANNELS)
-              for name, parent, offset in zip(names, parents, offsets)]
+              for name, parent, offset in zip(names, parents, offsets, strict=True)]
     return Bvh(joints, 1.0 / clip.fps, np.concatenate(columns, axis=1).reshape(frames, -1), clip.name)
 
 

@@ -104,7 +104,7 @@ class MotionClip:
         )
         return path
 
-    def slice(self, start: int, stop: int) -> "MotionClip":
+    def slice(self, start: int, stop: int) -> MotionClip:
         sl = slice(start, stop)
         return MotionClip(
             name=self.name, fps=self.fps, root_pos=self.root_pos[sl], root_quat=self.root_quat[sl],

@@ -38,7 +38,7 @@ class ReferenceState:
     body_lin_vel: torch.Tensor  # (N, B, 3)
     body_ang_vel: torch.Tensor  # (N, B, 3)
 
-    def index(self, idx: torch.Tensor | slice) -> "ReferenceState":
+    def index(self, idx: torch.Tensor | slice) -> ReferenceState:
         return ReferenceState(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
 
 
@@ -82,7 +82,7 @@ class FrameTables:
     shapes: dict[str, tuple[int, ...]]
 
     @classmethod
-    def pack(cls, frames: dict[str, np.ndarray], device: torch.device) -> "FrameTables":
+    def pack(cls, frames: dict[str, np.ndarray], device: torch.device) -> FrameTables:
         total = frames["root_pos"].shape[0]
         linear = np.concatenate([frames[key].reshape(total, -1) for key in _LINEAR_FIELDS], 1)
         rot = np.concatenate([frames[key].reshape(total, -1, 4) for key in _ROTATION_FIELDS], 1)
@@ -91,7 +91,7 @@ class FrameTables:
                    {key: frames[key].shape[1:] for key in frames})
 
     @classmethod
-    def of_clip(cls, clip: MotionClip, kinematics=None, device: str | torch.device = "cpu") -> "FrameTables":
+    def of_clip(cls, clip: MotionClip, kinematics=None, device: str | torch.device = "cpu") -> FrameTables:
         """One clip's tables (its forward kinematics): what an upload worker hands back."""
         return cls.pack(reference_frames(clip, kinematics or g1_kinematics()), torch.device(device))
 
@@ -133,7 +133,7 @@ class MotionLibrary:
         self.weights = torch.ones(len(clips), dtype=torch.float32, device=self.device)
 
     # --- growing and shrinking (an interactive library: only the changed clip costs anything) -------
-    def appended(self, clip: MotionClip, frames: "FrameTables | None" = None, kinematics=None) -> "MotionLibrary":
+    def appended(self, clip: MotionClip, frames: FrameTables | None = None, kinematics=None) -> MotionLibrary:
         """This library with one more clip at the end; only that clip's kinematics are computed (or come
         as ``frames``, packed elsewhere with ``FrameTables.of_clip``). Weights carry over."""
         if clip.name in self.names:
@@ -146,7 +146,7 @@ class MotionLibrary:
         library.weights[:-1] = self.weights
         return library
 
-    def without(self, name: str) -> "MotionLibrary":
+    def without(self, name: str) -> MotionLibrary:
         """This library less one clip (the others keep their order, frames and weights)."""
         c = self.clip_index(name)
         if self.num_clips == 1:
@@ -160,15 +160,15 @@ class MotionLibrary:
 
     # --- construction -----------------------------------------------------------------------------
     @classmethod
-    def from_files(cls, paths: list[str | Path], **kwargs) -> "MotionLibrary":
+    def from_files(cls, paths: list[str | Path], **kwargs) -> MotionLibrary:
         return cls([load_clip(p) for p in paths], **kwargs)
 
     @classmethod
-    def from_split(cls, split: str = "train", motion_dir: str | Path | None = None, **kwargs) -> "MotionLibrary":
+    def from_split(cls, split: str = "train", motion_dir: str | Path | None = None, **kwargs) -> MotionLibrary:
         paths = split_paths(split, motion_dir)
         return cls.from_files(paths, **kwargs)
 
-    def with_mirrors(self, names: tuple[str, ...] | list[str]) -> "MotionLibrary":
+    def with_mirrors(self, names: tuple[str, ...] | list[str]) -> MotionLibrary:
         """This library plus the left-right mirror of each named clip (``("all",)``: of every clip)."""
         from bfm.motion.mirror import mirror_clip
 
@@ -214,9 +214,9 @@ class MotionLibrary:
         linear = lin0 + (lin1 - lin0) * blend
         rot = quat_slerp(self._rot[i0], self._rot[i1], blend.unsqueeze(-1))
         out = {}
-        for key, part in zip(_LINEAR_FIELDS, torch.split(linear, self._linear_sizes, dim=1)):
+        for key, part in zip(_LINEAR_FIELDS, torch.split(linear, self._linear_sizes, dim=1), strict=True):
             out[key] = part.reshape(n, *self._shapes[key])
-        for key, part in zip(_ROTATION_FIELDS, torch.split(rot, self._rot_sizes, dim=1)):
+        for key, part in zip(_ROTATION_FIELDS, torch.split(rot, self._rot_sizes, dim=1), strict=True):
             out[key] = part.reshape(n, *self._shapes[key])
         return ReferenceState(**out)
 

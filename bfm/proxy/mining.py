@@ -18,7 +18,6 @@ from bfm.evaluation import EvalResult
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import MiningConfig
 
-
 CARRIED_ITERATION = -1  # a FilteredClip's iteration when it was carried over from an earlier run
 
 
@@ -91,8 +90,8 @@ class HardNegativeMiner:
         self.library.set_enabled(self.enabled_clips)
         self.history.append({
             "iteration": iteration, "success_rate": success,
-            "failed": [n for n, f in zip(self.library.names, failed.tolist()) if f],
-            "weights": dict(zip(self.library.names, self.library.weights.tolist())),
+            "failed": [n for n, f in zip(self.library.names, failed.tolist(), strict=True) if f],
+            "weights": dict(zip(self.library.names, self.library.weights.tolist(), strict=True)),
             "mpkpe_mm": result.mean("mpkpe"),
             "tracked": {n: by_name[n].tracked for n in self.library.names},
         })

@@ -86,18 +86,18 @@ class ProxyPolicy:
         path.parent.mkdir(parents=True, exist_ok=True)
         from bfm.configs import to_dict
 
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)), "obs_dim": self.obs_dim,
-                    "actor": self.actor.state_dict(), "card": card or {}}, path)
+        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
+                    "obs_dim": self.obs_dim, "actor": self.actor.state_dict(), "card": card or {}}, path)
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "ProxyPolicy":
+    def load(cls, path: str | Path) -> ProxyPolicy:
         from bfm.checkpoints import load_checkpoint
 
         return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "proxy"))
 
     @classmethod
-    def from_data(cls, data: dict) -> "ProxyPolicy":
+    def from_data(cls, data: dict) -> ProxyPolicy:
         """From a loaded policy file or training checkpoint (one read when the caller needs more of it)."""
         config = from_dict(ProxyTrainConfig, data["config"])
         actor = build_actor(data["obs_dim"], config.ppo)

@@ -20,8 +20,15 @@ from bfm.evaluation import evaluate, make_eval_env
 from bfm.motion.library import MotionLibrary, acceptance_clips
 from bfm.proxy.config import NETWORK_FIELDS, ProxyTrainConfig, mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
-from bfm.proxy.policy import (CHECKPOINT_KIND, LEARNER_COUNTERS, LEARNER_KIND, ProxyPolicy, build_actor,
-                              build_critic, learner_file_for)
+from bfm.proxy.policy import (
+    CHECKPOINT_KIND,
+    LEARNER_COUNTERS,
+    LEARNER_KIND,
+    ProxyPolicy,
+    build_actor,
+    build_critic,
+    learner_file_for,
+)
 from bfm.proxy.vecenv import ProxyVecEnv
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv, mean_link_distance

@@ -86,7 +86,7 @@ class Bvh:
         frames, count = self.num_frames, len(self.joints)
         rotations = np.broadcast_to(np.eye(3), (frames, count, 3, 3)).copy()
         translations = np.broadcast_to(self.offsets, (frames, count, 3)).copy()
-        for j, (joint, sl) in enumerate(zip(self.joints, self.channel_slices())):
+        for j, (joint, sl) in enumerate(zip(self.joints, self.channel_slices(), strict=True)):
             values = self.motion[:, sl]
             for c, channel in enumerate(joint.channels):
                 axis = _AXES[channel[0]]

@@ -62,7 +62,7 @@ class HumanMotion:
     def world_rotations(self) -> np.ndarray:
         return forward_kinematics(self.parents, self.rotations, self.translations)[1]
 
-    def slice(self, start: int, stop: int) -> "HumanMotion":
+    def slice(self, start: int, stop: int) -> HumanMotion:
         return dataclasses.replace(self, rotations=self.rotations[start:stop],
                                    translations=self.translations[start:stop])
 

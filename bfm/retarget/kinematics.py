@@ -73,7 +73,7 @@ class TorchG1Kinematics:
 
     @classmethod
     @functools.cache
-    def from_assets(cls) -> "TorchG1Kinematics":
+    def from_assets(cls) -> TorchG1Kinematics:
         from bfm.assets import require_assets
 
         return cls(require_assets().robot_xml)

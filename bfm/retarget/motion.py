@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg
@@ -115,7 +115,8 @@ class MotionObjective:
         self.num_sole = len(soles[0])
         feet = [BODY_NAMES.index(f) for f in G1.feet]
         # All tracked points: matched points first, then each foot's sole points.
-        body_of = [BODY_NAMES.index(m.robot) for m in skeleton.matches] + [b for b in feet for _ in range(self.num_sole)]
+        body_of = ([BODY_NAMES.index(m.robot) for m in skeleton.matches]
+                   + [b for b in feet for _ in range(self.num_sole)])
         offsets = [m.offset for m in skeleton.matches] + [tuple(p) for sole in soles for p in sole]
         self.bodies = sorted(set(body_of))
         self.point_slot = [self.bodies.index(b) for b in body_of]

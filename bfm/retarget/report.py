@@ -66,9 +66,11 @@ class RetargetReport:
             "    per link (cm): " + ", ".join(f"{k} {v * 100:.1f}" for k, v in self.link_error_m.items()),
             f"  joint-limit violations: {self.joint_limit_violations}",
             f"  foot penetration: max {self.foot_penetration_max_m * 1000:.2f} mm, mean "
-            f"{self.foot_penetration_mean_m * 1000:.3f} mm (after a root lift of at most {self.lift_max_m * 1000:.2f} mm)",
+            f"{self.foot_penetration_mean_m * 1000:.3f} mm "
+            f"(after a root lift of at most {self.lift_max_m * 1000:.2f} mm)",
             f"  foot skating while planted: {self.foot_skating_mps:.3f} m/s (capture's contacts, "
-            f"{self.contact_fraction * 100:.0f}% of foot-frames), {self.foot_skating_low_mps:.3f} m/s (G1 sole within 1 mm)",
+            f"{self.contact_fraction * 100:.0f}% of foot-frames), "
+            f"{self.foot_skating_low_mps:.3f} m/s (G1 sole within 1 mm)",
             f"  jerk: joints {self.jerk_joint:.0f} rad/s^3, links {self.jerk_link:.1f} m/s^3 "
             f"(human input {self.target_jerk_link:.1f} m/s^3)",
         ]

@@ -170,7 +170,8 @@ def _starting_pose(human: HumanMotion, human_idx: list[int], target: np.ndarray,
     """Of the capture's frames (and the skeleton's zero pose), the one closest to the G1 rest pose up to
     a rotation and a scale: its local rotations with the root turned onto the G1's heading."""
     frames = np.unique(np.linspace(0, human.num_frames - 1, min(_CANDIDATE_FRAMES, human.num_frames)).astype(int))
-    zero = dataclasses.replace(human.slice(0, 1), rotations=np.broadcast_to(np.eye(3), human.rotations[:1].shape).copy())
+    zero = dataclasses.replace(human.slice(0, 1),
+                               rotations=np.broadcast_to(np.eye(3), human.rotations[:1].shape).copy())
     candidates = [(zero, 0)] + [(human, int(f)) for f in frames]
     best = None
     for motion, f in candidates:
@@ -226,7 +227,7 @@ def fit_shape(human: HumanMotion, skeleton: SkeletonMap, fk: TorchG1Kinematics, 
     raw_height = unscaled[root, 2] - unscaled[ankles, 2].mean()
     return ShapeFit(
         skeleton=skeleton, bone_scale=bone_scale,
-        group_scale={g: float(np.exp(v)) for g, v in zip(model.groups, model.unpack(flat)[2])},
+        group_scale={g: float(np.exp(v)) for g, v in zip(model.groups, model.unpack(flat)[2], strict=True)},
         root_scale=float(height / raw_height),
         rest_error=np.linalg.norm(scaled[human_idx] - target, axis=1),
         human_rest_rot=rest_rot, human_rest_root_pos=scaled[0], robot_rest_root_pos=robot_root,

@@ -59,7 +59,7 @@ class SkeletonMap:
                            f"does not have (it has {names[:8]}{'...' if len(names) > 8 else ''})")
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "SkeletonMap":
+    def from_json(cls, path: str | Path) -> SkeletonMap:
         """A map from a JSON file: {name, root, matches: [{human, robot, offset?, weight?}], scale_groups:
         {group: [joints]}, left_foot: [ankle, toe...], right_foot: [...]}."""
         data = json.loads(Path(path).read_text())

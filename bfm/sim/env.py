@@ -24,8 +24,14 @@ from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
 from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
 from bfm.sim.randomization import DomainRandomizer, RandomizationConfig
 from bfm.sim.rewards import (
-    CurriculumConfig, PenaltyCurriculum, RewardConfig, RewardInputs, RobotState, TerminationCurriculum,
-    TerminationCurriculumConfig, compute_reward,
+    CurriculumConfig,
+    PenaltyCurriculum,
+    RewardConfig,
+    RewardInputs,
+    RobotState,
+    TerminationCurriculum,
+    TerminationCurriculumConfig,
+    compute_reward,
 )
 
 

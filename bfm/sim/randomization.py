@@ -54,10 +54,10 @@ class RandomizationConfig:
                 f"training_push_max_velocity must be >= 0 m/s, got {self.training_push_max_velocity}")
 
     @classmethod
-    def off(cls) -> "RandomizationConfig":
+    def off(cls) -> RandomizationConfig:
         return cls(enabled=False)
 
-    def for_evaluation(self) -> "RandomizationConfig":
+    def for_evaluation(self) -> RandomizationConfig:
         """The same ranges with the training-only push knobs removed: the protocol evaluations share."""
         return dataclasses.replace(self, push_phase_at_reset=False, training_push_interval_s=None,
                                    training_push_max_velocity=None)

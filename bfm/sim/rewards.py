@@ -9,7 +9,7 @@ non-negative costs whose weights (negative) come from Table I, scaled by the cur
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
