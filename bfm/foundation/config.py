@@ -39,12 +39,13 @@ class MaskCurriculumConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DAggerConfig:
-    num_steps_per_env: int = 24
-    # 3 epochs at 6e-4: the deployed path is a regression limited by its number of minibatch steps on this
-    # CPU budget more than by fresh samples (on a fixed set of states its held-out loss kept falling over 8
-    # passes); 1e-3 learned ~1.3x faster per step than 3e-4 there.
+    num_steps_per_env: int = 24  # control steps each world collects per iteration
+    # Passes over each iteration's samples. The deployed path is a regression limited by its number of
+    # minibatch steps on this CPU budget more than by fresh samples: on a fixed set of states its held-out
+    # loss kept falling over 8 passes.
     num_learning_epochs: int = 3
-    num_mini_batches: int = 4
+    num_mini_batches: int = 4  # minibatches per pass
+    # Adam's rate; 1e-3 learned about 1.3x faster per step than 3e-4 on the deployed path's regression.
     learning_rate: float = 6.0e-4
     kl_weight: float = 0.01  # lambda_KL
     # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
