@@ -33,8 +33,8 @@ class MaskCurriculumConfig:
     # teacher's own, and the prior's path learned it fast when its episodes were many (a fixed set of
     # full-mask states: prior-path loss 6.6 -> 2.6 in 600 minibatch steps, below the encoder path's 3.5).
     named_mode_prob: float = 0.5
-    named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")
-    named_mode_weights: tuple[float, ...] = (4.0, 1.0, 1.0, 1.0, 1.0)
+    named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")  # the modes drawn
+    named_mode_weights: tuple[float, ...] = (4.0, 1.0, 1.0, 1.0, 1.0)  # their relative odds
 
 
 @dataclasses.dataclass(frozen=True)
