@@ -66,7 +66,8 @@ def upload_file(frames: int) -> bytes:
     fields = ("root_pos", "root_quat", "joint_pos", "joint_vel", "root_lin_vel", "root_ang_vel")
     arrays = {k: np.concatenate([getattr(clip, k)] * reps)[:frames] for k in fields}
     for k in range(1, reps):  # each repeat carries on from where the last ended
-        arrays["root_pos"][k * clip.num_frames:(k + 1) * clip.num_frames, :2] += k * (clip.root_pos[-1, :2] - clip.root_pos[0, :2])
+        stride = clip.root_pos[-1, :2] - clip.root_pos[0, :2]
+        arrays["root_pos"][k * clip.num_frames:(k + 1) * clip.num_frames, :2] += k * stride
     buffer = io.BytesIO()
     np.savez_compressed(buffer, fps=np.float64(clip.fps), **arrays)
     return buffer.getvalue()

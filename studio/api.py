@@ -100,8 +100,9 @@ def create_app(session: Session, jobs: JobManager, checkpoint_root: Path, upload
                   description="Steer the G1 Behavior Foundation Model: session, control, goals, blend and λ, "
                               "rollouts, clips, checkpoints, t-SNE and jobs.")
     upload_dir.mkdir(parents=True, exist_ok=True)
+    recordings = recordings or RecordingStore(upload_dir.parent / "recordings")
     app.state.studio = Studio(session, jobs, checkpoint_root, upload_dir, eval_dirs, urls if urls is not None else {},
-                              Uploads(session, upload_dir), recordings or RecordingStore(upload_dir.parent / "recordings"))
+                              Uploads(session, upload_dir), recordings)
     for router in ROUTERS:
         app.include_router(router)
     errors.install(app)

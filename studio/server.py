@@ -31,7 +31,8 @@ class ServerConfig:
     viser_port: int = 8080  # viser 3D view (next free one if taken)
     state_dir: Path = _REPO_ROOT / "runs" / "studio"  # job store, job folders, uploaded clips, recordings, evaluations
     checkpoints: Path = _REPO_ROOT / "checkpoints"  # folder with <kind>/*.pt checkpoints
-    checkpoint: str = "auto"  # 'auto' (the last one loaded, else the BFM, else a proxy), 'none', or an id of GET /api/checkpoints
+    # 'auto' (the last one loaded, else the BFM, else a proxy), 'none', or an id of GET /api/checkpoints
+    checkpoint: str = "auto"
     clips: str | None = None  # comma-separated clip names (default: every fetched clip)
     clip: str | None = None  # clip to start on
     on_fall: str = "clip"  # after a fall: 'clip' (reset onto it), 'stand' (stand up where it is) or 'pause'
@@ -88,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     from bfm.assets import AssetError, require_assets
     from studio.api import create_app
     from studio.jobs import JobManager
+    from studio.policy import NO_CHECKPOINT, CheckpointError, preferred, recalled, scan_checkpoints
     from studio.recording import RecordingStore
-    from studio.policy import CheckpointError, NO_CHECKPOINT, preferred, recalled, scan_checkpoints
     from studio.routes.guard import access_token, served_hosts
     from studio.session import Session, SessionConfig, SessionError
 

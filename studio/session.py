@@ -30,7 +30,7 @@ from bfm.robot import G1
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
 from studio import control
-from studio.control import MODES, Controls, VR_TARGETS
+from studio.control import MODES, VR_TARGETS, Controls
 from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy, remember
 from studio.recording import Recorder
 from studio.sequence import Segment, SequenceRun, check_sequence
@@ -636,7 +636,8 @@ class Session:
         yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         vx_w, vy_w = float(robot.root_lin_vel[0, 0]), float(robot.root_lin_vel[0, 1])
         vx, vy = np.cos(yaw) * vx_w + np.sin(yaw) * vy_w, -np.sin(yaw) * vx_w + np.cos(yaw) * vy_w
-        return {"vx": round(float(vx), 4), "vy": round(float(vy), 4), "yaw_rate": round(float(robot.root_ang_vel[0, 2]), 4),
+        yaw_rate = float(robot.root_ang_vel[0, 2])
+        return {"vx": round(float(vx), 4), "vy": round(float(vy), 4), "yaw_rate": round(yaw_rate, 4),
                 "speed": round(float(np.hypot(vx, vy)), 4)}
 
     def stats(self) -> dict:

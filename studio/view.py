@@ -27,9 +27,9 @@ from bfm.interface import INTERFACE
 from bfm.sim.model import PhysicsConfig, build_model
 from studio import latents
 from studio.control import MODES, VR_TARGETS
-from studio.session import FALL_ACTIONS
 from studio.job_kinds import JOB_KINDS
 from studio.policy import bfm_for_jobs, scan_checkpoints
+from studio.session import FALL_ACTIONS
 
 POSE_HZ = 25.0
 GUI_HZ = 4.0
@@ -44,7 +44,7 @@ FOLLOW_TAU_S = 0.25  # the camera closes on the robot with this time constant: s
 # 0.6 of the half-width left while walking).
 PANEL_SHIFT = 0.06
 TELEPORT_M = 0.5  # the robot moved this far in one pose step: a reset, caught up at once
-FALL_LABELS = dict(zip(FALL_ACTIONS, ("reset onto the clip", "stand up where it is", "pause")))
+FALL_LABELS = dict(zip(FALL_ACTIONS, ("reset onto the clip", "stand up where it is", "pause"), strict=True))
 
 
 def _status_html(lines: list[str]) -> str:
@@ -156,7 +156,8 @@ class _Robots:
 def status_lines(snap: dict) -> list[str]:
     """The status panel's three lines (HTML): model, what runs and how, the last event."""
     e = html.escape
-    model = f"Model: <b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"Model: <code>{e(snap['policy']['label'])}</code>"
+    label = f"<b>⚠ {e(snap['notice'])}</b>" if snap["notice"] else f"<code>{e(snap['policy']['label'])}</code>"
+    model = f"Model: {label}"
     clip = f"clip {e(snap['clip'])} · t = {snap['time']:.2f} s" if snap["on_clip"] else "no clip underneath"
     recording = f" · ⏺ {snap['recording']['seconds']:.0f} s" if snap.get("recording") else ""
     run = f"{'paused' if snap['paused'] else 'running'} · mode <b>{e(snap['mode_label'])}</b> · {clip}{recording}"

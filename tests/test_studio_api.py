@@ -257,7 +257,8 @@ def test_record_download_and_add_to_the_library(api, studio):
     assert load_clip(path).num_frames == kept["frames"]
     assert {"goal", "mask", "latent"} <= set(np.load(path).files)
     csv = api.get("/api/recordings/take_1/download", params={"format": "csv"})
-    assert csv.status_code == 200 and csv.text.startswith("time,root_x") and len(csv.text.splitlines()) == kept["frames"] + 1
+    assert csv.status_code == 200 and csv.text.startswith("time,root_x")
+    assert len(csv.text.splitlines()) == kept["frames"] + 1
     bvh = api.get("/api/recordings/take_1/download", params={"format": "bvh"})
     assert bvh.status_code == 200 and bvh.text.startswith("HIERARCHY\nROOT pelvis")
     from bfm.motion.bvh_export import clip_from_bvh
@@ -290,7 +291,8 @@ def test_a_sequence_saved_loaded_and_played(api):
     refused(api.put("/api/sequence", json={"segments": [{"mode": "tracking", "seconds": 100.0}] * 7}), 400)  # > 600 s
     saved = ok(api.put("/api/sequence", json=example))
     assert len(saved["segments"]) == 4 and saved["playing"] is None
-    assert ok(api.put("/api/sequence", json={"segments": saved["segments"]}))["segments"] == saved["segments"]  # reloads
+    reloaded = ok(api.put("/api/sequence", json={"segments": saved["segments"]}))
+    assert reloaded["segments"] == saved["segments"]
     ok(api.post("/api/session/pause", json={"paused": False}))
     state = ok(api.post("/api/sequence/play", json={"standing": True}))
     assert state["sequence"]["segments"] == 4

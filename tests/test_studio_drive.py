@@ -33,7 +33,7 @@ console.log(JSON.stringify({walk, fast, pad, ramped, brake_ticks: ticks}));
 """)
     assert out["walk"] == {"vx": 0.5, "vy": 0, "yaw": 0.8} and out["fast"]["vx"] == 1.2
     assert out["pad"]["vx"] == pytest.approx(0.5) and out["pad"]["vy"] == 0 and out["pad"]["yaw"] < 0  # dead zone
-    steps = [b - a for a, b in zip([0.0] + out["ramped"], out["ramped"])]
+    steps = [b - a for a, b in zip([0.0] + out["ramped"][:-1], out["ramped"], strict=True)]
     assert max(steps) <= 0.04 + 1e-9 and out["ramped"][-1] == pytest.approx(0.5)  # 1 m/s², no jump
     assert out["brake_ticks"] in (5, 6)  # Space: 0.5 m/s to rest in about 0.2 s, still a ramp
 

@@ -30,6 +30,7 @@ phases.coverage.enabled = false
 """
 
 
+@pytest.mark.timeout(1800)  # 57 operations: about 15 minutes on two cores shared with a training run
 def test_schemathesis_finds_nothing(tmp_path, assets):
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "schemathesis.toml").write_text(CONFIG)

@@ -4,7 +4,6 @@ view, left of the panel, and moves smoothly; the status panel keeps its three li
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from studio.view import FOLLOW_TAU_S, GIZMO_SCALE, follow_step, status_lines
 

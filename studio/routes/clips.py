@@ -8,7 +8,8 @@ import re
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, File, HTTPException, Path as PathParam, UploadFile
+from fastapi import APIRouter, File, HTTPException, UploadFile
+from fastapi import Path as PathParam
 from pydantic import Field
 
 from bfm.motion.clip import ClipError

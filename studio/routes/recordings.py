@@ -1,5 +1,6 @@
 """Recording what the robot does: start, stop and keep (a clip in the project's npz format with the goals,
-masks and latents that drove it), list, download as npz, CSV, BVH or mjlab's npz, add to the library as a clip, delete."""
+masks and latents that drove it), list, download as npz, CSV, BVH or mjlab's npz, add to the library as a
+clip, delete."""
 
 from __future__ import annotations
 
@@ -7,12 +8,12 @@ import asyncio
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path as PathParam, Query
+from fastapi import APIRouter, Query
+from fastapi import Path as PathParam
 from fastapi.responses import Response
 from pydantic import Field
 
-from studio.recording import (MAX_FRAMES, MAX_RECORDINGS, NAME_PATTERN, RecordingError, bvh_bytes, csv_bytes,
-                              mjlab_bytes)
+from studio.recording import MAX_FRAMES, MAX_RECORDINGS, NAME_PATTERN, RecordingError, bvh_bytes, csv_bytes, mjlab_bytes
 from studio.routes.clips import ClipInfo, Deleted, clip_info
 from studio.routes.common import READ, WRITE, Answer, Strict, StudioDep, answers, command
 

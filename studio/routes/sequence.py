@@ -78,11 +78,11 @@ def _segment_json(segment: Segment) -> dict:
     if segment.clip is not None:
         out.update(clip=segment.clip, clip_time=segment.clip_time)
     if segment.velocity is not None:
-        out["velocity"] = dict(zip(("vx", "vy", "yaw_rate"), segment.velocity))
+        out["velocity"] = dict(zip(("vx", "vy", "yaw_rate"), segment.velocity, strict=True))
     if segment.vr is not None:
         out["vr"] = {k: list(v) for k, v in segment.vr.items()}
     if segment.compose is not None:
-        out["compose"] = dict(zip(("mode_a", "mode_b", "alpha"), segment.compose))
+        out["compose"] = dict(zip(("mode_a", "mode_b", "alpha"), segment.compose, strict=True))
     return out
 
 
