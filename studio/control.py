@@ -54,7 +54,7 @@ class Controls:
     def mode(self) -> str:
         return mode_of(self.mask)
 
-    def copy(self) -> "Controls":
+    def copy(self) -> Controls:
         return dataclasses.replace(self, mask=self.mask.copy(), vr_targets=self.vr_targets.copy(),
                                    velocity=self.velocity.copy())
 

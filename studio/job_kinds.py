@@ -9,7 +9,7 @@ Adding a kind is one entry here with a pydantic model of its parameters.
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Type
+from typing import Annotated
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
@@ -71,7 +71,7 @@ class TsneParams(_Params):
 @dataclasses.dataclass(frozen=True)
 class JobKind:
     target: str  # "module:function"
-    params: Type[BaseModel]
+    params: type[BaseModel]
     resumable: bool
     description: str
 

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from bfm.interface import INTERFACE
-from bfm.tsne import project
 from bfm.motion.library import MotionLibrary
 from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
+from bfm.tsne import project
 
 
 def _goal_features(library: MotionLibrary, seconds: float, stride: int, dt: float):

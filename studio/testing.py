@@ -36,7 +36,7 @@ class StudioProcess:
         self.urls: dict = {}
         self.output: list[str] = []
 
-    def start(self) -> "StudioProcess":
+    def start(self) -> StudioProcess:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      cwd=_REPO_ROOT, env=env, start_new_session=True)
@@ -73,7 +73,7 @@ class StudioProcess:
             os.killpg(self.proc.pid, signal.SIGKILL)
             return self.proc.wait(10)
 
-    def __enter__(self) -> "StudioProcess":
+    def __enter__(self) -> StudioProcess:
         return self.start()
 
     def __exit__(self, *exc) -> None:

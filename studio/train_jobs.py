@@ -54,7 +54,7 @@ class ImitationPolicy:
         return env.default_joint_pos + self.net.cfg.action_scale * self.net(env.privileged_observation())
 
     @classmethod
-    def load(cls, path: str | Path) -> "ImitationPolicy":
+    def load(cls, path: str | Path) -> ImitationPolicy:
         data = torch.load(path, map_location="cpu", weights_only=False)
         if not isinstance(data, dict) or data.get("kind") != IMITATION_KIND:
             raise ValueError(f"{path} is not an imitation checkpoint")

@@ -16,8 +16,8 @@ import time
 import traceback
 from pathlib import Path
 
-from studio.jobs import JobStore
 from studio.job_kinds import JOB_KINDS
+from studio.jobs import JobStore
 from studio.policy import resolve
 
 

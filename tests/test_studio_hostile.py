@@ -66,10 +66,13 @@ UNKNOWN_NAMES = [
     ("POST", "/api/jobs", {"kind": "imitation", "params": {"clips": ["nope"]}}, 404),
     ("POST", "/api/checkpoints/load", {"id": "../../etc/passwd"}, 404),
     ("POST", "/api/jobs", {"kind": "residual", "params": {"clips": [CLIP], "bfm_checkpoint": "/etc/passwd"}}, 404),
-    ("POST", "/api/jobs", {"kind": "residual", "params": {"clips": [CLIP], "bfm_checkpoint": "proxy/not_a_bfm"}}, 422),
+    ("POST", "/api/jobs", {"kind": "residual", "params": {"clips": [CLIP], "bfm_checkpoint": "proxy/not_a_bfm"}},
+     422),
     ("POST", "/api/jobs", {"kind": "tsne", "params": {"clips": [CLIP], "checkpoint_path": "/etc/passwd"}}, 404),
-    ("PUT", "/api/control/mode", {"mode": "dance"}, 422), ("PATCH", "/api/control/mask", {"changes": {"tail": True}}, 422),
-    ("PUT", "/api/blend", {"mode_a": "dance"}, 422), ("POST", "/api/rollouts", {"clips": [CLIP], "mask": ["tail"]}, 422),
+    ("PUT", "/api/control/mode", {"mode": "dance"}, 422),
+    ("PATCH", "/api/control/mask", {"changes": {"tail": True}}, 422),
+    ("PUT", "/api/blend", {"mode_a": "dance"}, 422),
+    ("POST", "/api/rollouts", {"clips": [CLIP], "mask": ["tail"]}, 422),
 ]
 
 
@@ -126,7 +129,8 @@ def test_non_finite_and_out_of_range_numbers(api):
 def test_refusals_name_the_bound(api):
     detail = refused(api.put("/api/guidance", json={"lam": 9.0}), 422, "lam")
     assert "3" in detail
-    detail = refused(api.put("/api/guidance", content='{"lam": NaN}', headers={"content-type": "application/json"}), 422)
+    detail = refused(api.put("/api/guidance", content='{"lam": NaN}', headers={"content-type": "application/json"}),
+                     422)
     assert "from 0.0 to 3.0" in detail
     assert "2147483647" in refused(api.post("/api/jobs", json={"kind": "imitation", "params": {
         "clips": [CLIP], "seed": 2**40}}), 422, "seed")

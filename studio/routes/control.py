@@ -8,7 +8,8 @@ from typing import Annotated, Literal
 
 from annotated_types import Interval
 from fastapi import APIRouter
-from pydantic import BeforeValidator, Field, Strict as StrictType
+from pydantic import BeforeValidator, Field
+from pydantic import Strict as StrictType
 
 from bfm.interface import INTERFACE
 from studio.control import MODES, VR_TARGETS
@@ -128,7 +129,8 @@ def _vr(studio, req: VRGoal) -> None:
 
 command(router, "PUT", "/api/control/mode", "set_mode", lambda st, r: st.session.set_mode(r.mode), ModeRequest)
 command(router, "PUT", "/api/control/mask", "set_mask", _mask, MaskByNames | MaskByBits)
-command(router, "PATCH", "/api/control/mask", "patch_mask", lambda st, r: st.session.set_mask_bits(r.changes), MaskPatch)
+command(router, "PATCH", "/api/control/mask", "patch_mask", lambda st, r: st.session.set_mask_bits(r.changes),
+        MaskPatch)
 command(router, "PUT", "/api/goals/clip", "goal_clip", _clip, ClipGoal, errors=(404,))
 command(router, "PUT", "/api/goals/time", "goal_time", lambda st, r: st.session.seek(r.time), TimeGoal)
 command(router, "PUT", "/api/goals/vr", "goal_vr", _vr, VRGoal)

@@ -67,7 +67,8 @@ def _range(schema: dict, defs: dict, loc: list) -> str:
             return ""
         schema = nxt[0]
     schema = next((o for o in schema.get("anyOf", [schema]) if o.get("type") != "null"), schema)
-    low, high = schema.get("minimum", schema.get("exclusiveMinimum")), schema.get("maximum", schema.get("exclusiveMaximum"))
+    low = schema.get("minimum", schema.get("exclusiveMinimum"))
+    high = schema.get("maximum", schema.get("exclusiveMaximum"))
     if low is None and high is None:
         return ""
     kind = schema.get("type", "value")

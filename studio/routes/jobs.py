@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Body, Path as PathParam, Query, Request
+from fastapi import APIRouter, Body, Query, Request
+from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse, StreamingResponse
 from pydantic import Field, create_model
 
@@ -23,9 +24,9 @@ JOB_ID = r"^[0-9]{8}-[0-9]{6}-[0-9a-f]{6}$"
 JobId = Annotated[str, PathParam(pattern=JOB_ID, description="an id of GET /api/jobs")]
 _EXAMPLE = {"kind": "imitation", "params": {"clips": ["<clip>"], "steps": 40, "batch": 16}}
 
-JobRequest = Annotated[Union[tuple(
+JobRequest = Annotated[(tuple(
     create_model(f"{kind.title()}Job", __base__=Strict, kind=(Literal[kind], ...), params=(spec.params, ...))
-    for kind, spec in JOB_KINDS.items())], Field(discriminator="kind")]
+    for kind, spec in JOB_KINDS.items())), Field(discriminator="kind")]
 
 
 class Job(Answer):
