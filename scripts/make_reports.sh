@@ -7,7 +7,7 @@
 #   trained". TABLES_OUT picks the tables' folder (default reports/tables); TABLES_ARGS adds options to
 #   `bfm eval tables` (e.g. "--config.randomize" for randomisation on).
 #
-#   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/bfm/teacher_proxy.pt scripts/make_reports.sh [tables compose tsne residual]
+#   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/proxy/proxy.pt scripts/make_reports.sh [tables compose tsne residual]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BFM_FILE=${BFM:-checkpoints/bfm/bfm.pt}
