@@ -28,6 +28,20 @@ class RunFolder:
     def load(self, path: str | Path) -> None:
         raise NotImplementedError
 
+    def save(self) -> Path:
+        raise NotImplementedError
+
+    def mine(self) -> None:
+        raise NotImplementedError
+
+    def end_iteration(self, mining, save_interval: int, target: int) -> None:
+        """What every trainer does after an iteration: a mining evaluation and a checkpoint when they are due
+        (``self.iteration`` counts the iterations done)."""
+        if mining.enabled and self.iteration % mining.interval == 0:
+            self.mine()
+        if self.iteration % save_interval == 0 or self.iteration == target:
+            self.save()
+
     @property
     def checkpoint_dir(self) -> Path:
         return self.log_dir / "checkpoints"

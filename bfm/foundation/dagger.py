@@ -175,10 +175,7 @@ class DAggerTrainer(RunFolder):
             bar.update(1)
             bar.set_postfix(loss=f"{losses['dagger']:.3f}", kl=f"{losses['kl']:.2f}",
                             p=f"{self.masks_curriculum.p:.2f}", len=f"{mean_len:.0f}")
-            if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
-                self.mine()
-            if self.iteration % cfg.run.save_interval == 0 or self.iteration == target:
-                self.save()
+            self.end_iteration(cfg.mining, cfg.run.save_interval, target)
         bar.close()
 
     def policy(self, mode="tracking") -> BFMPolicy:

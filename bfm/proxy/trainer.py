@@ -256,10 +256,7 @@ class ProxyTrainer(RunFolder):
             bar.update(1)
             bar.set_postfix(rew=f"{stats['reward']:.2f}", len=f"{stats['episode_length']:.0f}",
                             fps=f"{stats['fps']:.0f}", lr=f"{self.alg.learning_rate:.1e}")
-            if cfg.mining.enabled and self.iteration % cfg.mining.interval == 0:
-                self.mine()
-            if self.iteration % cfg.run.save_interval == 0 or self.iteration == target:
-                self.save()
+            self.end_iteration(cfg.mining, cfg.run.save_interval, target)
         bar.close()
 
     def _update(self) -> dict:
