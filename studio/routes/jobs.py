@@ -4,7 +4,9 @@ BFM resolved before anything is queued), list, inspect, follow (server-sent even
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
+import operator
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Body, Query, Request
@@ -24,9 +26,10 @@ JOB_ID = r"^[0-9]{8}-[0-9]{6}-[0-9a-f]{6}$"
 JobId = Annotated[str, PathParam(pattern=JOB_ID, description="an id of GET /api/jobs")]
 _EXAMPLE = {"kind": "imitation", "params": {"clips": ["<clip>"], "steps": 40, "batch": 16}}
 
-JobRequest = Annotated[(tuple(
-    create_model(f"{kind.title()}Job", __base__=Strict, kind=(Literal[kind], ...), params=(spec.params, ...))
-    for kind, spec in JOB_KINDS.items())), Field(discriminator="kind")]
+_JOB_MODELS = [create_model(f"{kind.title()}Job", __base__=Strict, kind=(Literal[kind], ...), params=(spec.params, ...))
+               for kind, spec in JOB_KINDS.items()]
+# one tagged union over the registered kinds (X | Y | ... built from the list, as the kinds are data)
+JobRequest = Annotated[functools.reduce(operator.or_, _JOB_MODELS), Field(discriminator="kind")]
 
 
 class Job(Answer):
