@@ -40,8 +40,21 @@ def browser():
 
     with sync_playwright() as p:
         chromium = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield chromium
+        yield _SlowMachinePages(chromium)
         chromium.close()
+
+
+class _SlowMachinePages:
+    """Pages with a 60 s default wait: the 3D view renders in software on the same two cores as the studio,
+    so a panel element can take longer than playwright's 30 s to appear (seen once in a full run)."""
+
+    def __init__(self, chromium):
+        self.chromium = chromium
+
+    def new_page(self, **kwargs):
+        page = self.chromium.new_page(**kwargs)
+        page.set_default_timeout(60_000)
+        return page
 
 
 def _topmost_gizmo_arrow(png: Path, panel_x: int) -> tuple[int, int]:
