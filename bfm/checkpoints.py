@@ -139,6 +139,19 @@ def _replace_at(config, names: list[str], value):
     return dataclasses.replace(config, **{names[0]: _replace_at(getattr(config, names[0]), names[1:], value)})
 
 
+def save_policy_file(path: str | Path, kind: str, config, card: dict | None, **payload) -> Path:
+    """A deployable policy file: its kind, format, the config that made it (``deployable``), a card and the
+    model's own entries (weights, dimensions); every policy kind is written by this one function."""
+    import torch
+
+    from bfm.configs import to_dict
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"kind": kind, "format": 1, "config": to_dict(deployable(config)), **payload, "card": card or {}}, path)
+    return path
+
+
 def deployable(config):
     """A config as a policy file stores it: the training machine's runtime choices (compiled tensor ops,
     physics threads) reset to their defaults, so whoever loads the policy starts instantly."""

@@ -15,8 +15,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bfm.checkpoints import deployable, load_checkpoint
-from bfm.configs import from_dict, to_dict
+from bfm.checkpoints import load_checkpoint, save_policy_file
+from bfm.configs import from_dict
 from bfm.foundation.config import BFMTrainConfig
 from bfm.foundation.cvae import BFMCVAE
 from bfm.foundation.latent import LatentRule
@@ -103,12 +103,8 @@ class BFMPolicy:
 
     def save(self, path: str | Path, card: dict | None = None, half: bool = False) -> Path:
         """The deployable file: the whole CVAE's weights (small) and the config that made it."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
-                    "dims": model_dims(self.model),
-                    "model": half_precision(self.model) if half else self.model.state_dict(), "card": card or {}}, path)
-        return path
+        return save_policy_file(path, CHECKPOINT_KIND, self.config, card, dims=model_dims(self.model),
+                                model=half_precision(self.model) if half else self.model.state_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> BFMPolicy:

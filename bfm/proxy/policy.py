@@ -8,7 +8,6 @@ import torch
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
-from bfm.checkpoints import deployable
 from bfm.configs import from_dict
 from bfm.proxy.config import PPOConfig, ProxyTrainConfig
 from bfm.robot import G1
@@ -82,13 +81,10 @@ class ProxyPolicy:
 
     def save(self, path: str | Path, card: dict | None = None) -> Path:
         """A small deployable file: actor weights (with its normaliser) and the config that made it."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        from bfm.configs import to_dict
+        from bfm.checkpoints import save_policy_file
 
-        torch.save({"kind": CHECKPOINT_KIND, "format": 1, "config": to_dict(deployable(self.config)),
-                    "obs_dim": self.obs_dim, "actor": self.actor.state_dict(), "card": card or {}}, path)
-        return path
+        return save_policy_file(path, CHECKPOINT_KIND, self.config, card, obs_dim=self.obs_dim,
+                                actor=self.actor.state_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> ProxyPolicy:
