@@ -249,7 +249,7 @@ def test_kl_weight_ramp():
 
 def test_posterior_latent_diagnostic(tiny_lib, proxy_checkpoint, tmp_path):
     trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
-    for p in trainer.model.encoder.parameters():
+    for p in trainer.deployed_model.encoder.parameters():
         torch.nn.init.normal_(p, std=0.05)
     policy = trainer.policy()
     prior, posterior = policy(trainer.env), policy.with_latent("posterior")(trainer.env)
@@ -274,12 +274,14 @@ def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoin
 
     cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2))
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
-    for p in trainer.model.encoder.parameters():  # an encoder that differs from the prior
-        torch.nn.init.normal_(p, std=0.05)
+    for model in (trainer.model, trainer.deployed_model):  # an encoder that differs from the prior
+        for p in model.encoder.parameters():
+            torch.nn.init.normal_(p, std=0.05)
     trainer.train(1, progress=False)
     record = json.loads((tmp_path / "mining.jsonl").read_text().splitlines()[-1])
     prior, posterior = record["eval"], record["eval_posterior"]
-    assert [c["clip"] for c in prior["clips"]] == [c["clip"] for c in posterior["clips"]] == list(tiny_lib.names)
+    names = [*tiny_lib.names, "standing"]  # the split's clips and the standing clip, all evaluated
+    assert [c["clip"] for c in prior["clips"]] == [c["clip"] for c in posterior["clips"]] == names
     assert np.isfinite(prior["mean"]["mpkpe"]) and np.isfinite(posterior["mean"]["mpkpe"])
     assert prior["mean"]["mpkpe"] != posterior["mean"]["mpkpe"]
     assert learning_curve(tmp_path, tmp_path / "curve.png").stat().st_size > 0
@@ -337,7 +339,8 @@ def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_che
     fresh = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "new", library=MotionLibrary(tiny_lib.clips))
     restored = fresh.init_from_policy(tmp_path / "bfm.pt")
     assert "mask p 0.800" in restored and fresh.iteration == 2 and fresh.env_steps == first.env_steps
-    for a, b in zip(first.model.state_dict().values(), fresh.model.state_dict().values(), strict=True):
+    # the file holds the deployed (averaged) weights: training continues from them
+    for a, b in zip(first.deployed_model.state_dict().values(), fresh.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     fresh.train(1, progress=False)
     assert fresh.iteration == 3
@@ -383,3 +386,67 @@ def test_eval_bfm_judges_vr_and_locomotion_by_falling(tiny_lib, proxy_checkpoint
         assert ("judged by falling" in capsys.readouterr().out) == by_falling
         mean = json.loads(out.read_text())["off"]["mean"]
         assert 0 < mean["mpkpe_vr"] < 1e4 and np.isfinite(mean["mpkpe"])
+
+
+def test_learning_rate_ramp():
+    d = DAggerConfig(learning_rate=6e-4, learning_rate_final=1e-4, lr_ramp=(100, 200))
+    assert d.learning_rate_at(50) == 6e-4 and d.learning_rate_at(250) == 1e-4
+    assert d.learning_rate_at(150) == pytest.approx(3.5e-4)
+    assert DAggerConfig(learning_rate=6e-4).learning_rate_at(10_000) == 6e-4
+
+
+def test_the_deployed_weights_are_an_average_of_the_trained_ones(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, ema_decay=0.5))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.train(1, progress=False)
+    trained, averaged = trainer.model.state_dict(), trainer.deployed_model.state_dict()
+    key = "decoder.0.weight"
+    # between where training started and where it is now, neither end
+    assert not torch.equal(averaged[key], trained[key]) and not torch.equal(averaged[key], start[key])
+    assert torch.equal(averaged["proprio_norm.mean"], trained["proprio_norm.mean"])  # statistics copied
+    assert trainer.policy().model is trainer.deployed_model
+    # a training checkpoint deploys (and exports) the average; a resume keeps both
+    path = trainer.save()
+    assert torch.equal(BFMPolicy.load(path).model.state_dict()[key], averaged[key])
+    again = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert again.resume_latest()
+    assert torch.equal(again.model.state_dict()[key], trained[key])
+    assert torch.equal(again.deployed_model.state_dict()[key], averaged[key])
+    with pytest.raises(ValueError, match="ema_decay"):
+        DAggerTrainer(dataclasses.replace(cfg, dagger=DAggerConfig(ema_decay=1.0)), proxy_checkpoint,
+                      tmp_path / "x", library=MotionLibrary(tiny_lib.clips))
+
+
+def test_standing_episodes_get_their_share_of_starts(tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(standing_share=0.25), proxy_checkpoint, tmp_path,
+                            library=MotionLibrary(tiny_lib.clips))
+    assert trainer.library.names[-1] == "standing" and trainer.library.num_clips == tiny_lib.num_clips + 1
+    probs = trainer.library.weights / trainer.library.weights.sum()
+    assert float(probs[-1]) == pytest.approx(0.25)
+    # mining reweights the other clips; the standing share stays pinned
+    trainer.library.weights[0] = 5.0
+    trainer._pin_standing_weight()
+    probs = trainer.library.weights / trainer.library.weights.sum()
+    assert float(probs[-1]) == pytest.approx(0.25)
+    none = DAggerTrainer(tiny_config(standing_share=0.0), proxy_checkpoint, tmp_path / "none",
+                         library=MotionLibrary(tiny_lib.clips))
+    assert "standing" not in none.library.names
+    with pytest.raises(ValueError, match="standing_share"):
+        DAggerTrainer(tiny_config(standing_share=1.0), proxy_checkpoint, tmp_path / "bad",
+                      library=MotionLibrary(tiny_lib.clips))
+
+
+def test_a_run_resumes_with_a_clip_added_to_its_library(tiny_lib, proxy_checkpoint, tmp_path):
+    """A run checkpointed on the split alone resumes with the standing clip appended: the stored clips keep
+    their mining weights, the new one starts fresh."""
+    old = DAggerTrainer(tiny_config(standing_share=0.0), proxy_checkpoint, tmp_path,
+                        library=MotionLibrary(tiny_lib.clips))
+    old.library.weights[:] = torch.tensor([3.0, 0.5])
+    old.save()
+    new = DAggerTrainer(tiny_config(standing_share=0.2), proxy_checkpoint, tmp_path,
+                        library=MotionLibrary(tiny_lib.clips))
+    assert new.resume_latest()
+    assert new.library.weights[:2].tolist() == [3.0, 0.5]
+    assert float(new.library.weights[-1] / new.library.weights.sum()) == pytest.approx(0.2)

@@ -47,6 +47,15 @@ class DAggerConfig:
     num_mini_batches: int = 4  # minibatches per pass
     # Adam's rate; 1e-3 learned about 1.3x faster per step than 3e-4 on the deployed path's regression.
     learning_rate: float = 6.0e-4
+    # Optional linear ramp of the rate to learning_rate_final between iterations lr_ramp[0] and lr_ramp[1]:
+    # at a constant 6e-4 the deployed path's loss stopped falling (1.4-1.6 from 3.7 M to 6.8 M samples)
+    # while its tracking swung between 0.36 and 0.79 of the clips from one evaluation to the next.
+    learning_rate_final: float | None = None
+    lr_ramp: tuple[int, int] = (0, 0)
+    # Polyak average of the weights kept beside the trained ones (0: none): the deployed BFM, the mining
+    # evaluations and the exported file use it, the rollouts the trained weights. Per minibatch step;
+    # 0.998 averages over ~500 steps (~40 iterations, ~250 k samples).
+    ema_decay: float = 0.998
     kl_weight: float = 0.01  # lambda_KL
     # Optional linear ramp of lambda_KL to kl_weight_final between iterations kl_ramp[0] and kl_ramp[1].
     # The deployed policy decodes the prior's mean, so what matters is how close rho gets to q: at
@@ -71,14 +80,22 @@ class DAggerConfig:
     mixed_precision: str = "auto"
 
     def kl_weight_at(self, iteration: int) -> float:
-        if self.kl_weight_final is None:
-            return self.kl_weight
-        start, end = self.kl_ramp
-        if iteration <= start:
-            return self.kl_weight
-        if iteration >= end:
-            return self.kl_weight_final
-        return self.kl_weight + (self.kl_weight_final - self.kl_weight) * (iteration - start) / (end - start)
+        return _ramp(self.kl_weight, self.kl_weight_final, self.kl_ramp, iteration)
+
+    def learning_rate_at(self, iteration: int) -> float:
+        return _ramp(self.learning_rate, self.learning_rate_final, self.lr_ramp, iteration)
+
+
+def _ramp(initial: float, final: float | None, span: tuple[int, int], iteration: int) -> float:
+    """``initial`` until span[0], ``final`` from span[1], linear between (``final`` None: no ramp)."""
+    if final is None:
+        return initial
+    start, end = span
+    if iteration <= start:
+        return initial
+    if iteration >= end:
+        return final
+    return initial + (final - initial) * (iteration - start) / (end - start)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,4 +106,10 @@ class BFMTrainConfig:
     masks: MaskCurriculumConfig = MaskCurriculumConfig()
     mining: MiningConfig = MiningConfig()
     split: str = "train"
+    # Share of episode starts on a clip of standing still in the default pose, appended to the split's
+    # clips (0: the split alone). The fetched clips have no standing take, so without it the prior never
+    # saw a zero velocity command or still VR targets: in locomotion mode it fell ~2.5 s after a standing
+    # start under every command, while the teacher stood 10 s on the same clip. Its sampling weight is
+    # pinned to this share; hard-negative mining reweights the other clips.
+    standing_share: float = 0.1
     run: RunConfig = RunConfig()

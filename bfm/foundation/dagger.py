@@ -11,6 +11,7 @@ extrapolates from - is trained too (classifier-free-guidance style; the paper do
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -29,12 +30,15 @@ from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
+from bfm.motion.clip import standing_clip
 from bfm.motion.library import MotionLibrary
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv
+
+STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
 
 
 class DAggerTrainer(RunFolder):
@@ -54,10 +58,19 @@ class DAggerTrainer(RunFolder):
         self.config = config
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.library = library if library is not None else MotionLibrary.from_split(config.split)
+        if not 0.0 <= config.standing_share < 1.0:
+            raise ValueError("standing_share must be in [0, 1)")
+        library = library if library is not None else MotionLibrary.from_split(config.split)
+        if config.standing_share > 0:
+            library = library.appended(standing_clip(STANDING_SECONDS))
+        self.library = library
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate)
+        if not 0.0 <= config.dagger.ema_decay < 1.0:
+            raise ValueError("ema_decay must be in [0, 1)")
+        # the averaged weights the BFM deploys with (None: the trained ones)
+        self.ema = copy.deepcopy(self.model).requires_grad_(False) if config.dagger.ema_decay > 0 else None
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate_at(0))
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.run.seed + 1)
@@ -69,6 +82,7 @@ class DAggerTrainer(RunFolder):
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.library)
+        self._pin_standing_weight()
         self._eval_env: TrackingEnv | None = None
         self.iteration = 0
         self.env_steps = 0
@@ -134,10 +148,34 @@ class DAggerTrainer(RunFolder):
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
+                self._update_ema()
                 for key, value in parts.items():
                     totals[key] = totals.get(key, 0.0) + value
                 count += 1
         return {k: v / count for k, v in totals.items()}
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        weight = 1.0 - self.config.dagger.ema_decay
+        for averaged, trained in zip(self.ema.parameters(), self.model.parameters(), strict=True):
+            averaged.lerp_(trained, weight)
+        for averaged, trained in zip(self.ema.buffers(), self.model.buffers(), strict=True):
+            averaged.copy_(trained)  # the normalisers are statistics, not weights: the latest ones
+
+    @property
+    def deployed_model(self) -> BFMCVAE:
+        """The weights the BFM is evaluated and shipped with: the average when one is kept."""
+        return self.ema if self.ema is not None else self.model
+
+    def _pin_standing_weight(self) -> None:
+        """The standing clip (last in the library) gets its configured share of episode starts."""
+        share = self.config.standing_share
+        if share <= 0:
+            return
+        weights = self.library.weights
+        weights[-1] = share / (1.0 - share) * weights[:-1].sum()
 
     def train(self, iterations: int, progress: bool = True) -> None:
         cfg = self.config
@@ -152,6 +190,8 @@ class DAggerTrainer(RunFolder):
             t_collect = time.perf_counter() - start
             self.model.train()
             torch.set_num_threads(cfg.run.update_threads)
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.dagger.learning_rate_at(self.iteration)
             losses = self.update(batch)
             torch.set_num_threads(cfg.run.torch_threads)
             self.iteration += 1
@@ -166,6 +206,7 @@ class DAggerTrainer(RunFolder):
                      "episode_length": mean_len, "mask_p": self.masks_curriculum.p,
                      "fps": batch["proprio"].shape[0] / elapsed, "time_collect_share": t_collect / elapsed,
                      "kl_weight": cfg.dagger.kl_weight_at(self.iteration),
+                     "learning_rate": self.optimizer.param_groups[0]["lr"],
                      **{f"loss/{k}": v for k, v in losses.items()}}
             for key, value in stats.items():
                 if key != "iteration" and np.isfinite(value):
@@ -179,7 +220,7 @@ class DAggerTrainer(RunFolder):
         bar.close()
 
     def policy(self, mode="tracking") -> BFMPolicy:
-        return BFMPolicy(self.model, self.config, mode_mask(mode))
+        return BFMPolicy(self.deployed_model, self.config, mode_mask(mode))
 
     @property
     def eval_env(self) -> TrackingEnv:
@@ -198,6 +239,7 @@ class DAggerTrainer(RunFolder):
         posterior = evaluate(self.policy(mode).with_latent("posterior"), self.eval_env, max_seconds=seconds)
         self.model.train()
         self.miner.update(result, self.iteration)
+        self._pin_standing_weight()
         record = self.miner.history[-1]
         self.writer.add_scalar("mining/success_rate", record["success_rate"], self.iteration)
         self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
@@ -214,6 +256,7 @@ class DAggerTrainer(RunFolder):
         state = {
             "kind": CHECKPOINT_KIND + ".train", "format": 1, "config": to_dict(self.config),
             "dims": model_dims(self.model), "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            **({"ema": self.ema.state_dict()} if self.ema is not None else {}),
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "mask_p": self.masks_curriculum.p, "masks": self.masks, "miner": self.miner.state_dict(),
             "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
@@ -233,15 +276,17 @@ class DAggerTrainer(RunFolder):
                              f"({self.teacher['fingerprint']}); resume with the original teacher file "
                              "(--proxy FILE names a copy)")
         self.model.load_state_dict(state["model"])
+        self._reset_ema(state.get("ema"))
         self.optimizer.load_state_dict(state["optimizer"])
-        # Adam's state carries the rate it ran at; the config's is the one to use (a --take of
+        self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
+        # Adam's state carries the rate it ran at; the config's schedule is the one to use (a --take of
         # dagger.learning_rate changes it mid-run, a plain resume keeps the stored value).
         for group in self.optimizer.param_groups:
-            group["lr"] = self.config.dagger.learning_rate
-        self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
+            group["lr"] = self.config.dagger.learning_rate_at(self.iteration)
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
         self.miner.load_state_dict(state["miner"])
+        self._pin_standing_weight()
         self.env.curriculum.scale = state["curriculum_scale"]
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
@@ -260,6 +305,7 @@ class DAggerTrainer(RunFolder):
                              f"fingerprint {self.teacher['fingerprint']}; start from a policy distilled from this "
                              "teacher (or name its teacher with --proxy)")
         self.model.load_state_dict(BFMPolicy.from_data(data).model.state_dict())
+        self._reset_ema()
         restored = ["weights and normalisers"]
         if "mask_p" in card:
             self.masks_curriculum.p = float(card["mask_p"])
@@ -272,3 +318,8 @@ class DAggerTrainer(RunFolder):
             restored.append(", ".join(counters))
         return "; ".join(restored)
 
+    def _reset_ema(self, state: dict | None = None) -> None:
+        """The average from a checkpoint, or restarted at the trained weights (a file that kept none)."""
+        if self.ema is None:
+            return
+        self.ema.load_state_dict(state if state is not None else self.model.state_dict())

@@ -116,7 +116,9 @@ class BFMPolicy:
         config = from_dict(BFMTrainConfig, data["config"])
         dims = data["dims"]
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()})
+        # A training checkpoint's averaged weights are the deployed ones (DAggerConfig.ema_decay).
+        weights = data["ema"] if "ema" in data else data["model"]
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
         return cls(model, config)
 
 

@@ -122,11 +122,19 @@ class HardNegativeMiner:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if list(state["clip_names"]) != list(self.library.names):
-            raise ValueError("the checkpoint's clips differ from the library's; resume with the same split")
+        stored = list(state["clip_names"])
+        missing = [name for name in stored if name not in self.library.names]
+        if missing:
+            raise ValueError(f"the checkpoint's clips {missing} are not in the library; resume with the same split")
+        # Clips the library has gained since (a standing clip) start at weight 1 with no failures.
+        index = torch.tensor([self.library.clip_index(name) for name in stored], dtype=torch.long)
+        weights = torch.ones_like(self.library.weights)
+        weights[index] = state["weights"].to(weights.dtype)
+        failures = torch.zeros_like(self.consecutive_failures)
+        failures[index] = state["consecutive_failures"].to(failures.dtype)
         # clamped: a resumed run may have been given new bounds
-        self.library.weights = state["weights"].clone().clamp(self.config.min_weight, self.config.max_weight)
-        self.consecutive_failures = state["consecutive_failures"].clone()
+        self.library.weights = weights.clamp(self.config.min_weight, self.config.max_weight)
+        self.consecutive_failures = failures
         self.history = list(state["history"])
         self.best_success = state["best_success"]
         self.evals_since_best = state["evals_since_best"]
