@@ -90,6 +90,18 @@ class ControlInterface:
         return tuple(e.name for e in self.elements)
 
     @cached_property
+    def placing_elements(self) -> np.ndarray:
+        """Element mask of the goals that say where the robot should be on the floor (root x, y and yaw,
+        and every keypoint, which is relative to the robot's root); the others (velocities, height, tilt,
+        joints) hold wherever the robot stands."""
+        return self.select(["root.pos.x", "root.pos.y", "root.rpy.yaw", "keypoints"])
+
+    def places(self, element_mask: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: whether each mask (N, E) turns on any goal that says where the robot should be."""
+        placing = torch.as_tensor(self.placing_elements, device=element_mask.device)
+        return (element_mask.bool() & placing).any(-1)
+
+    @cached_property
     def element_of_dim(self) -> torch.Tensor:
         """For each goal dimension, the index of its element."""
         return torch.as_tensor(np.repeat(np.arange(self.num_elements), [e.width for e in self.elements]))

@@ -450,3 +450,18 @@ def test_a_run_resumes_with_a_clip_added_to_its_library(tiny_lib, proxy_checkpoi
     assert new.resume_latest()
     assert new.library.weights[:2].tolist() == [3.0, 0.5]
     assert float(new.library.weights[-1] / new.library.weights.sum()) == pytest.approx(0.2)
+
+
+def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoint, tmp_path):
+    """A velocity command says nothing of place: those worlds' clips follow the robot; tracking's do not."""
+    def shifts(mode: str, place: bool) -> torch.Tensor:
+        cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode=mode), standing_share=0.0)
+        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, place_reference=place))
+        trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / f"{mode}{place}",
+                                library=MotionLibrary(tiny_lib.clips))
+        trainer.collect()
+        return trainer.env.ref_shift[:, :2].norm(dim=-1)
+
+    assert shifts("locomotion", True).max() > 1e-4
+    assert shifts("tracking", True).max() == 0.0
+    assert shifts("locomotion", False).max() == 0.0

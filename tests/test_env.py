@@ -336,3 +336,45 @@ def test_compiled_tensor_ops_match_the_eager_env(train_library):
         torch.testing.assert_close(compiled.real_proprio(), eager.real_proprio(), rtol=1e-5, atol=1e-5)
     eager.close()
     compiled.close()
+
+
+def test_a_reference_placed_at_the_robot_keeps_its_motion(small_lib):
+    from bfm.interface import INTERFACE
+    from bfm.rotations import quat_from_yaw, quat_mul, quat_to_rpy
+
+    env = make_env(small_lib, n=2)
+    env.reset_to(torch.arange(2), torch.zeros(2, dtype=torch.long), torch.tensor([1.0, 2.0]))
+    # carry the robots away from their clip: up to 1 m aside and turned by 1 and -0.5 rad
+    ref = env.library.state(env.clip_ids, env.times)
+    turn = quat_from_yaw(torch.tensor([1.0, -0.5]))
+    moved = torch.cat((ref.root_pos + torch.tensor([[0.0, 0.7, 0.0], [-1.0, 0.2, 0.0]]),
+                       quat_mul(turn, ref.root_quat), ref.joint_pos), -1)
+    env.place(torch.arange(2), moved.double().numpy(), np.zeros((2, env.backend.model.nv)))
+    before = env.control_goal()
+    env.place_reference_at_robot(torch.arange(2))
+    now = env.reference()
+    assert torch.allclose(now.root_pos[:, :2], env.robot.root_pos[:, :2], atol=1e-4)
+    assert torch.allclose(quat_to_rpy(now.root_quat)[:, 2], quat_to_rpy(env.robot.root_quat)[:, 2], atol=1e-4)
+    assert torch.allclose(now.joint_pos, ref.joint_pos) and torch.allclose(now.root_pos[:, 2], ref.root_pos[:, 2])
+    after = env.control_goal()
+    unplaced = ~torch.as_tensor(INTERFACE.expand(torch.as_tensor(INTERFACE.placing_elements)))
+    # goals that say nothing of place are the same; those that do now say "here"
+    assert torch.allclose(before[:, unplaced], after[:, unplaced], atol=1e-4)
+    assert not torch.allclose(before[:, ~unplaced], after[:, ~unplaced], atol=1e-2)
+    xy = INTERFACE.segment("root.pos")
+    assert after[:, xy][:, :2].abs().max() < 0.05  # one step of the clip's motion, not 0.7 m
+    # the body follows its root: link distances to the placed reference are a pose's, not a place's
+    assert float(mean_link_distance(env.robot, now).max()) < 0.05
+    # a reset plays the clip where it is again
+    env.reset_to(torch.arange(2), torch.zeros(2, dtype=torch.long), torch.tensor([1.0, 2.0]))
+    assert torch.allclose(env.reference().root_pos, env.library.state(env.clip_ids, env.times).root_pos)
+    env.close()
+
+
+def test_which_masks_say_where_the_robot_should_be():
+    from bfm.foundation.modes import mode_mask
+    from bfm.interface import INTERFACE
+
+    masks = torch.stack([torch.as_tensor(mode_mask(m)) for m in ("tracking", "vr", "locomotion", "joints_only",
+                                                                  "none", "root_only")])
+    assert INTERFACE.places(masks).tolist() == [True, True, False, False, False, True]

@@ -75,6 +75,14 @@ class DAggerConfig:
     # off): the KL term alone did not bring the prior to the posterior's latent. Not in the paper, which
     # trains only through z ~ q; the deployed path it adds is the paper's (prior mean, then decoder).
     prior_path_weight: float = 1.0
+    # Worlds whose mask says nothing of where the robot should be (a velocity command, joints only, the
+    # empty mask) have their clip moved onto the robot's root place and heading before every step
+    # (TrackingEnv.place_reference_at_robot), so the teacher's label is the clip's motion from where the
+    # robot is rather than a catch-up to where the clip is, which such a goal cannot tell the student, and
+    # their episodes end on a wrong pose or a fall rather than on drifting 0.3 m from the clip's place.
+    # Without it, locomotion mode fell on 57% of the training clips while the same clips in tracking mode
+    # fell on 29%. MaskedMimic-style distillations keep the reference fixed; a choice of this project.
+    place_reference: bool = True
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

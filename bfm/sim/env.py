@@ -18,7 +18,7 @@ import torch
 from bfm.interface import INTERFACE, ControlInterface
 from bfm.motion.library import MotionLibrary, ReferenceState
 from bfm.robot import G1
-from bfm.rotations import quat_rotate, quat_rotate_inverse
+from bfm.rotations import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse, quat_to_rpy
 from bfm.sim import observations as obs_terms
 from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
 from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
@@ -130,6 +130,11 @@ class TrackingEnv:
         self.last_push_step = np.full(n, -1, dtype=np.int64)
         self.frame_dim = obs_terms.real_proprio_frame_dim(nj)
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
+        # Where each world plays its clip: the clip's frames turned by ref_yaw about the vertical and
+        # shifted by ref_shift (identity until ``place_reference_at_robot``).
+        self.ref_yaw = torch.zeros(n, **f32)
+        self.ref_shift = torch.zeros(n, 3, **f32)
+        self._reference_moved = False
         self.finished_episode_steps: list[int] = []
         self.robot = self._read_robot()
         self._ops = self._build_tensor_ops(config.compile_tensor_ops)
@@ -181,7 +186,40 @@ class TrackingEnv:
         )
 
     def reference(self, offset_s: float = 0.0) -> ReferenceState:
-        return self._ops["state"](self.library, self.clip_ids, self.times + offset_s)
+        ref = self._ops["state"](self.library, self.clip_ids, self.times + offset_s)
+        return self._placed(ref, self.ref_yaw, self.ref_shift) if self._reference_moved else ref
+
+    @staticmethod
+    def _placed(ref: ReferenceState, yaw: torch.Tensor, shift: torch.Tensor) -> ReferenceState:
+        """A reference turned by ``yaw`` about the vertical through the origin, then shifted by ``shift``."""
+        q = quat_from_yaw(yaw)
+        qb = q[:, None].expand(-1, ref.body_pos.shape[1], -1)
+        return ReferenceState(
+            root_pos=quat_rotate(q, ref.root_pos) + shift, root_quat=quat_mul(q, ref.root_quat),
+            root_lin_vel=quat_rotate(q, ref.root_lin_vel), root_ang_vel=quat_rotate(q, ref.root_ang_vel),
+            joint_pos=ref.joint_pos, joint_vel=ref.joint_vel,
+            body_pos=quat_rotate(qb, ref.body_pos) + shift[:, None], body_quat=quat_mul(qb, ref.body_quat),
+            body_lin_vel=quat_rotate(qb, ref.body_lin_vel), body_ang_vel=quat_rotate(qb, ref.body_ang_vel),
+        )
+
+    def place_reference_at_robot(self, env_ids: torch.Tensor) -> None:
+        """Move these worlds' clips so that the reference's root, now, stands where the robot's root is and
+        faces its heading (height, tilt and everything else of the clip unchanged); the clip plays on from
+        there. Goals that say nothing of place (velocities, height, joints) are unchanged by this; the
+        reference's place is then the robot's own, so tracking it asks for the clip's motion, not a return
+        to where the clip is."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        if len(env_ids) == 0:
+            return
+        raw = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
+        root_pos, root_quat = self.robot.root_pos[env_ids], self.robot.root_quat[env_ids]
+        yaw = quat_to_rpy(root_quat)[:, 2] - quat_to_rpy(raw.root_quat)[:, 2]
+        shift = root_pos - quat_rotate(quat_from_yaw(yaw), raw.root_pos)
+        shift[:, 2] = 0.0
+        self.ref_yaw[env_ids] = yaw
+        self.ref_shift[env_ids] = shift
+        self._reference_moved = True
+        self._refresh_reference()
 
     def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
         """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
@@ -229,6 +267,8 @@ class TrackingEnv:
         env_ids = torch.as_tensor(env_ids, device=self.device).long()
         self.clip_ids[env_ids] = torch.as_tensor(clip_ids, device=self.device).long()
         self.times[env_ids] = torch.as_tensor(times, device=self.device, dtype=torch.float32)
+        self.ref_yaw[env_ids] = 0.0  # a reset plays the clip where it is
+        self.ref_shift[env_ids] = 0.0
         ref = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
         qpos = torch.cat((ref.root_pos, ref.root_quat, ref.joint_pos), -1).double().cpu().numpy()
         ang_local = quat_rotate_inverse(ref.root_quat, ref.root_ang_vel)
