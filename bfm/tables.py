@@ -44,6 +44,10 @@ class TablesConfig:
     lambdas: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0)
     sets: tuple[str, ...] = ("train", "test", "heldout")
     heldout_dir: str = ""  # default: the retargeted human clips in the asset cache
+    # The held-out clips (2-4 minutes each) judged in windows of SECONDS starting each STRIDE s, each from its
+    # reference state: the share of windows tracked to their end separates methods that all fall within
+    # minutes of a whole clip. None: whole clips.
+    heldout_windows: tuple[float, float] | None = (10.0, 5.0)
     randomize: bool = False
     max_seconds: float | None = None  # judge long clips on their first part only (quick tables)
 
@@ -91,15 +95,17 @@ def load_row_policy(row: Row, path: str):
     return BFMPolicy.load(path).with_mode(row.mode).with_modulation(row.lam)
 
 
-def set_library(name: str, heldout_dir: str) -> MotionLibrary:
+def set_library(name: str, heldout_dir: str, heldout_windows: tuple[float, float] | None = None) -> MotionLibrary:
     if name in ("train", "test"):
         return MotionLibrary.from_split(name)
     if name == "heldout":
         if heldout_dir:
-            return MotionLibrary.from_split("all", heldout_dir)
-        from bfm.retarget.human_set import human_clip_paths
+            library = MotionLibrary.from_split("all", heldout_dir)
+        else:
+            from bfm.retarget.human_set import human_clip_paths
 
-        return MotionLibrary.from_files(human_clip_paths())
+            library = MotionLibrary.from_files(human_clip_paths())
+        return library.windowed(*heldout_windows) if heldout_windows else library
     raise ValueError(f"unknown evaluation set '{name}': use train, test or heldout")
 
 
@@ -109,7 +115,7 @@ class TableBuilder:
     def __init__(self, config: TablesConfig, libraries: dict[str, MotionLibrary] | None = None):
         self.config = config
         self.libraries = libraries if libraries is not None else {
-            s: set_library(s, config.heldout_dir) for s in config.sets}
+            s: set_library(s, config.heldout_dir, config.heldout_windows) for s in config.sets}
         self.results: dict[tuple, EvalResult | None] = {}
         self._policies: dict[tuple, object] = {}
 

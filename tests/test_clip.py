@@ -141,3 +141,21 @@ def test_mirroring_twice_gives_the_clip_back(assets, clip):
         np.testing.assert_allclose(getattr(back, key), getattr(clip, key))
     mirrored = mirror_clip(clip)  # the clip turns left; its mirror turns right at the same rate
     np.testing.assert_allclose(mirrored.root_ang_vel[:, 2], -clip.root_ang_vel[:, 2])
+
+
+def test_windows_of_a_clip_start_from_its_own_frames():
+    clip = synthetic_clip("w", seconds=12.0)
+    parts = clip.windows(10.0, 5.0)
+    assert [p.name for p in parts] == ["w@0s"]  # 12 s holds one whole 10 s window
+    parts = synthetic_clip("w", seconds=25.0).windows(10.0, 5.0)
+    assert [p.name for p in parts] == ["w@0s", "w@5s", "w@10s", "w@15s"]
+    second = parts[1]
+    assert second.duration == pytest.approx(10.0) and second.num_frames == 501
+    np.testing.assert_allclose(second.root_pos[0], synthetic_clip("w", seconds=25.0).root_pos[250])
+    # the window keeps the clip's velocities (not one-sided differences at its cut)
+    np.testing.assert_allclose(second.root_lin_vel[0], synthetic_clip("w", seconds=25.0).root_lin_vel[250])
+    assert [p.name for p in synthetic_clip("s", seconds=3.0).windows(10.0, 5.0)] == ["s@0s"]  # shorter: whole
+    with pytest.raises(ClipError):
+        clip.window(11.99, 1.0)
+    with pytest.raises(ClipError):
+        clip.windows(10.0, 0.0)

@@ -566,3 +566,17 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
     synthetic_clip("not_in_the_split_file", seconds=1.0).save(other / "x.npz")
     with pytest.raises(ValueError, match="acceptance"):
         eval_snapshots([checkpoint], seeds=(3,), motion_dir=other)
+
+
+def test_eval_in_windows_judges_each_part_of_long_clips_from_its_reference_state(tmp_path):
+    from bfm.commands.eval_cmd import eval_proxy
+
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    synthetic_clip("long", seconds=2.0).save(clips / "long.npz")
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("long", seconds=2.0)]))
+    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    assert eval_proxy(path, randomize="off", motion_dir=clips, windows=(1.0, 0.5), output=tmp_path / "w.json") == 0
+    result = json.loads((tmp_path / "w.json").read_text())["off"]
+    assert [c["clip"] for c in result["clips"]] == ["long@0s", "long@0.5s", "long@1s"]
+    assert result["windows"] == {"seconds": 1.0, "stride": 0.5}

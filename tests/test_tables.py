@@ -126,3 +126,11 @@ def test_composition_sweep_one_point_per_alpha(libraries, policy_files, tmp_path
     assert plot_sweep(sweep, tmp_path / "c.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="alpha"):
         composition_sweep(policy, libraries["train"], "walk", "root_only", "keypoints_only", np.array([0.5, 1.5]))
+
+
+def test_the_held_out_set_is_judged_in_windows(tmp_path):
+    from bfm.tables import set_library
+
+    synthetic_clip("human", seconds=2.0).save(tmp_path / "human.npz")
+    assert set_library("heldout", str(tmp_path), (1.0, 0.5)).names == ["human@0s", "human@0.5s", "human@1s"]
+    assert set_library("heldout", str(tmp_path), None).names == ["human"]

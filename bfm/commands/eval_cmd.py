@@ -14,7 +14,8 @@ from bfm.tables import TablesConfig
 def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "all"] = "train",
                randomize: Literal["off", "on", "both"] = "both", repeats: int = 1,
                output: Path | None = None, motion_dir: Path | None = None, seed: int = 1234,
-               without: tuple[Literal["dynamics", "torque", "pushes"], ...] = ()) -> int:
+               without: tuple[Literal["dynamics", "torque", "pushes"], ...] = (),
+               windows: tuple[float, float] | None = None) -> int:
     """Track every clip of a split from its start with the proxy; print success and the paper's metrics.
 
     Args:
@@ -28,16 +29,18 @@ def eval_proxy(checkpoint: Positional[Path], split: Literal["train", "test", "al
             another, so the choice does not pick the luck of the reported worlds).
         without: Parts of the randomisation left out with it on (dynamics: CoM, masses, friction, gains;
             torque: the random torque injection; pushes), to see which of them the failures come from.
+        windows: SECONDS STRIDE: judge every window of SECONDS starting each STRIDE s of each clip, each from
+            its reference state, instead of whole clips (success: the share of windows tracked to their end).
     """
     from bfm.proxy.policy import ProxyPolicy
 
     return _evaluate_and_report(ProxyPolicy.load(checkpoint), "proxy", split, motion_dir, randomize, repeats, output,
-                                seed, without)
+                                seed, without, windows=windows)
 
 
 def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None, randomize: str, repeats: int,
                          output: Path | None, seed: int = 1234, without: tuple[str, ...] = (),
-                         by_falling: bool = False) -> int:
+                         by_falling: bool = False, windows: tuple[float, float] | None = None) -> int:
     """The evaluation runner over a split, with randomisation off and / or on; tables printed, JSON saved."""
     import torch
 
@@ -49,6 +52,8 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
     # with torch's default 2 threads, 31 s with 1; alone 26 s and 23 s).
     torch.set_num_threads(1)
     library = MotionLibrary.from_split(split, motion_dir)
+    if windows is not None:
+        library = library.windowed(*windows)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         env = make_eval_env(library, policy.config.env, randomize=setting == "on", repeats=repeats, seed=seed,
@@ -56,8 +61,11 @@ def _evaluate_and_report(policy, label: str, split: str, motion_dir: Path | None
         result = evaluate(policy, env, repeats=repeats, failure=fallen if by_falling else None)
         env.close()
         left_out = f" without {', '.join(without)}" if setting == "on" and without else ""
-        print(result.table(f"{label} on {motion_dir or split}, randomisation {setting}{left_out}"))
+        parts = f" in {windows[0]:g} s windows every {windows[1]:g} s" if windows else ""
+        print(result.table(f"{label} on {motion_dir or split}{parts}, randomisation {setting}{left_out}"))
         results[setting] = result.to_dict()
+        if windows:
+            results[setting]["windows"] = {"seconds": windows[0], "stride": windows[1]}
         if left_out:
             results[setting]["without"] = list(without)
         groups = _by_category(result)
@@ -91,7 +99,7 @@ def _category_line(groups: dict) -> str:
 def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
              randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
              motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior",
-             judge: Literal["auto", "distance", "falling"] = "auto") -> int:
+             judge: Literal["auto", "distance", "falling"] = "auto", windows: tuple[float, float] | None = None) -> int:
     """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
 
     Args:
@@ -108,13 +116,16 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
             reference over 0.5 m), "falling" (the root below 60% of the reference's height: success is
             not falling), or "auto": falling for vr and locomotion, whose goals leave most of the body or
             the place free, distance otherwise.
+        windows: SECONDS STRIDE: judge every window of SECONDS starting each STRIDE s of each clip, each from
+            its reference state, instead of whole clips (success: the share of windows tracked to their end).
     """
     from bfm.foundation.policy import BFMPolicy
 
     by_falling = judge == "falling" or (judge == "auto" and mode in ("vr", "locomotion"))
     policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
     label = f"BFM ({mode}, {latent}{', judged by falling' if by_falling else ''})"
-    return _evaluate_and_report(policy, label, split, motion_dir, randomize, repeats, output, by_falling=by_falling)
+    return _evaluate_and_report(policy, label, split, motion_dir, randomize, repeats, output, by_falling=by_falling,
+                                windows=windows)
 
 
 def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("reports/tables")) -> int:

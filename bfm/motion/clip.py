@@ -85,6 +85,29 @@ class MotionClip:
             raise ClipError(f"{where}: root_quat is not unit length (norm {norms[bad]:.3f} at frame {bad})")
         self.root_quat = self.root_quat / norms[:, None]
 
+    def window(self, start_s: float, seconds: float) -> MotionClip:
+        """The part of this clip from ``start_s`` lasting ``seconds`` (to the clip's end if it ends first),
+        its own velocities kept, named ``<name>@<start>s``: an evaluation from the reference state there."""
+        if not (np.isfinite(start_s) and np.isfinite(seconds)) or start_s < 0 or seconds <= 0:
+            raise ClipError(f"clip '{self.name}': a window needs a start >= 0 and a positive length")
+        first = int(round(start_s * self.fps))
+        if first >= self.num_frames - 1:
+            raise ClipError(f"clip '{self.name}' ({self.duration:.2f} s) has no window starting at {start_s} s")
+        last = min(first + int(round(seconds * self.fps)), self.num_frames - 1)
+        part = slice(first, last + 1)
+        return MotionClip(name=f"{self.name}@{start_s:g}s", fps=self.fps, root_pos=self.root_pos[part],
+                          root_quat=self.root_quat[part], joint_pos=self.joint_pos[part],
+                          root_lin_vel=self.root_lin_vel[part], root_ang_vel=self.root_ang_vel[part],
+                          joint_vel=self.joint_vel[part], source=f"{self.source} [{start_s:g} s + {seconds:g} s]")
+
+    def windows(self, seconds: float, stride: float) -> list[MotionClip]:
+        """Every window of ``seconds`` that fits in the clip, one starting each ``stride`` s (a clip shorter
+        than one window is its only window)."""
+        if not (np.isfinite(stride) and stride > 0):
+            raise ClipError("the stride between windows must be a positive number of seconds")
+        count = max(int(np.floor((self.duration - seconds) / stride + 1e-9)) + 1, 1)
+        return [self.window(k * stride, seconds) for k in range(count)]
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

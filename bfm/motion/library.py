@@ -168,6 +168,11 @@ class MotionLibrary:
         paths = split_paths(split, motion_dir)
         return cls.from_files(paths, **kwargs)
 
+    def windowed(self, seconds: float, stride: float) -> MotionLibrary:
+        """A library of every clip's windows (``MotionClip.windows``): long clips judged in parts, each part
+        started from its reference state."""
+        return MotionLibrary([w for clip in self.clips for w in clip.windows(seconds, stride)], device=self.device)
+
     def with_mirrors(self, names: tuple[str, ...] | list[str]) -> MotionLibrary:
         """This library plus the left-right mirror of each named clip (``("all",)``: of every clip)."""
         from bfm.motion.mirror import mirror_clip
