@@ -465,3 +465,20 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
     assert shifts("locomotion", True).max() > 1e-4
     assert shifts("tracking", True).max() == 0.0
     assert shifts("locomotion", False).max() == 0.0
+
+
+def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients():
+    torch.manual_seed(3)
+    model = BFMCVAE(P, S, 23, TINY_CVAE)
+    proprio, z1, z2 = torch.randn(5, P), torch.randn(5, 8), torch.randn(5, 8)
+    a1, a2 = model.decode_latents(proprio, (z1, z2))
+    torch.testing.assert_close(a1, model.decode(proprio, z1))
+    torch.testing.assert_close(a2, model.decode(proprio, z2))
+    grads = []
+    for together in (True, False):
+        model.zero_grad()
+        outs = model.decode_latents(proprio, (z1, z2)) if together else [model.decode(proprio, z) for z in (z1, z2)]
+        sum(o.pow(2).sum() for o in outs).backward()
+        grads.append([p.grad.clone() for p in model.decoder.parameters()])
+    for together, apart in zip(*grads, strict=True):
+        torch.testing.assert_close(together, apart)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from bfm.interface import INTERFACE, ControlInterface
@@ -111,6 +112,16 @@ class BFMCVAE(nn.Module):
     def decode(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Mean action of D(a | s^{p,real}, z)."""
         return self.decoder(torch.cat((self.proprio_norm(proprio), z), dim=-1))
+
+    def decode_latents(self, proprio: torch.Tensor, latents: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
+        """Mean actions for several latents on the same proprioception, as ``decode`` gives each: the
+        proprioception's share of the first layer (most of the decoder's work: 1925 of its 1989 inputs) is
+        computed once, and the rest of the network runs on all latents as one batch."""
+        first = self.decoder[0]
+        p = self.proprio_dim
+        shared = F.linear(self.proprio_norm(proprio), first.weight[:, :p], first.bias)
+        hidden = torch.cat([shared + F.linear(z, first.weight[:, p:]) for z in latents])
+        return list(self.decoder[1:](hidden).split(proprio.shape[0]))
 
     @torch.no_grad()
     def act(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor, deterministic: bool = True,

@@ -118,17 +118,18 @@ class DAggerTrainer(RunFolder):
         mu_p, sigma_p = model.encode_prior(batch["proprio"], batch["goal"], batch["mask"])
         mu_q, sigma_q = model.encode_posterior(batch["privileged"], batch["mask"], mu_p)
         z = mu_q + sigma_q * torch.randn_like(mu_q)
-        action = model.decode(batch["proprio"], z)
+        weight = self.config.dagger.prior_path_weight
+        # both paths through the decoder in one pass: the same numbers as two calls of decode, in half the time
+        latents = (z, mu_p) if weight > 0 else (z,)
+        action, *deployed = model.decode_latents(batch["proprio"], latents)
         # the losses in fp32 even when the networks ran under bf16 autocast
         action, mu_q, sigma_q, mu_p, sigma_p = (t.float() for t in (action, mu_q, sigma_q, mu_p, sigma_p))
         dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
         loss = dagger + self.config.dagger.kl_weight_at(self.iteration) * kl
         parts = {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
-        weight = self.config.dagger.prior_path_weight
         if weight > 0:
-            deployed = model.decode(batch["proprio"], mu_p).float()
-            dagger_prior = (deployed - batch["teacher"]).pow(2).sum(-1).mean()
+            dagger_prior = (deployed[0].float() - batch["teacher"]).pow(2).sum(-1).mean()
             loss = loss + weight * dagger_prior
             parts["dagger_prior"] = float(dagger_prior.detach())
         return loss, parts
