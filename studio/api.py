@@ -22,7 +22,7 @@ from fastapi.staticfiles import StaticFiles
 
 from studio.jobs import JobManager
 from studio.recording import RecordingStore
-from studio.routes import checkpoints, clips, control, errors, jobs, recordings, sequence, session, tsne
+from studio.routes import checkpoints, clips, control, errors, jobs, recordings, residuals, sequence, session, tsne
 from studio.routes.clip_checks import MAX_UPLOAD_BYTES
 from studio.routes.common import Studio, problem_schemas
 from studio.routes.guard import Guard
@@ -30,8 +30,8 @@ from studio.session import Session
 from studio.uploads import Uploads
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "studio_web"
-ROUTERS = (session.router, control.router, sequence.router, clips.router, recordings.router, checkpoints.router,
-           tsne.router, jobs.router)
+ROUTERS = (session.router, control.router, sequence.router, clips.router, residuals.router, recordings.router,
+           checkpoints.router, tsne.router, jobs.router)
 
 
 def _finite(value):

@@ -61,6 +61,7 @@ class LoadedPolicy:
     kind: str  # "none", or a key of LOADERS
     model: object
     path: str | None = None
+    clips: tuple[str, ...] = ()  # the clips it learned, as its file's card names them
 
     @property
     def is_latent(self) -> bool:
@@ -68,7 +69,10 @@ class LoadedPolicy:
 
     @property
     def label(self) -> str:
-        return NO_CHECKPOINT if self.kind == "none" else f"{self.kind}: {Path(self.path).name}"
+        if self.kind == "none":
+            return NO_CHECKPOINT
+        learned = f" (learned {', '.join(self.clips[:2])})" if self.kind == "residual" and self.clips else ""
+        return f"{self.kind}: {Path(self.path).name}{learned}"
 
 
 NONE = LoadedPolicy("none", HoldReference())
@@ -135,7 +139,7 @@ def load_policy(kind: str, path: str | Path) -> LoadedPolicy:
     if not isinstance(model, (LatentModel, Tracker)):
         raise CheckpointError(f"{LOADERS[kind]} returned {type(model).__name__}, which is neither a tracker "
                               "(callable on the env) nor a latent model (encode_prior / decode)")
-    return LoadedPolicy(kind, model, str(path))
+    return LoadedPolicy(kind, model, str(path), stored_clips(path))
 
 
 # The kind a file says it is (the "kind" its saver wrote) -> the studio's kind; anything else (a trainer's
@@ -151,46 +155,64 @@ class CheckpointEntry:
     source: str  # "folder" or "job:<id>"
     size_bytes: int
     modified: float
+    clips: tuple[str, ...] = ()  # the clips it learned (its card's), where it names them
 
 
-_KIND_CACHE: dict[tuple[str, int, int], str | None] = {}
+_HEADER_CACHE: dict[tuple[str, int, int], tuple[str | None, tuple[str, ...]]] = {}
+
+
+def _stored_header(path: Path) -> tuple[str | None, tuple[str, ...]]:
+    """The studio kind of a checkpoint file and the clips its card names, read from the file itself
+    (cached by path, size and time); kind None for a file that is not a model the studio loads."""
+    stat = Path(path).stat()
+    key = (str(path), stat.st_size, stat.st_mtime_ns)
+    if key not in _HEADER_CACHE:
+        found, clips = None, ()
+        try:  # weights_only and mmap: reads the small header dict, runs no pickled code
+            data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except Exception:
+            data = None
+        if isinstance(data, dict):
+            found = data.get("kind")
+            card = data.get("card")
+            named = card.get("clips") if isinstance(card, dict) else None
+            if isinstance(named, (list, tuple)) and all(isinstance(c, str) for c in named):
+                clips = tuple(named)
+        if len(_HEADER_CACHE) > 1000:
+            _HEADER_CACHE.clear()
+        _HEADER_CACHE[key] = (STORED_KINDS.get(found) if isinstance(found, str) else None, clips)
+    return _HEADER_CACHE[key]
 
 
 def stored_kind(path: Path) -> str | None:
-    """The studio kind of a checkpoint file, read from the file itself (cached by path, size and time);
-    None for a file that is not a model the studio loads."""
-    stat = path.stat()
-    key = (str(path), stat.st_size, stat.st_mtime_ns)
-    if key not in _KIND_CACHE:
-        try:  # weights_only and mmap: reads the small header dict, runs no pickled code
-            data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            found = data.get("kind") if isinstance(data, dict) else None
-        except Exception:
-            found = None
-        if len(_KIND_CACHE) > 1000:
-            _KIND_CACHE.clear()
-        _KIND_CACHE[key] = STORED_KINDS.get(found) if isinstance(found, str) else None
-    return _KIND_CACHE[key]
+    """The studio kind stored in a checkpoint file; None for a file that is not a model the studio loads."""
+    return _stored_header(path)[0]
 
 
-def scan_checkpoints(root: Path, registered: list[dict] = ()) -> list[CheckpointEntry]:
-    """Model files under ``root`` (one folder deep), each with the kind stored in it, then those that
-    finished jobs registered. Ids are the path under ``root`` without ``.pt`` (``bfm/bfm``)."""
+def stored_clips(path: Path) -> tuple[str, ...]:
+    """The clips a checkpoint's card says it learned (empty when it names none)."""
+    return _stored_header(path)[1]
+
+
+def scan_checkpoints(root: Path | None, registered: list[dict] = ()) -> list[CheckpointEntry]:
+    """Model files under ``root`` (one folder deep; None: no folder), each with the kind stored in it, then
+    those that finished jobs registered. Ids are the path under ``root`` without ``.pt`` (``bfm/bfm``)."""
     found: dict[str, CheckpointEntry] = {}
-    paths = sorted(root.glob("*/*.pt")) + sorted(root.glob("*.pt")) if root.is_dir() else []
+    paths = sorted(root.glob("*/*.pt")) + sorted(root.glob("*.pt")) if root is not None and root.is_dir() else []
     for path in paths:
         kind = stored_kind(path)
         if kind is None:
             continue
         stat = path.stat()
         entry_id = path.relative_to(root).with_suffix("").as_posix()
-        found[entry_id] = CheckpointEntry(entry_id, kind, str(path.resolve()), "folder", stat.st_size, stat.st_mtime)
+        found[entry_id] = CheckpointEntry(entry_id, kind, str(path.resolve()), "folder", stat.st_size, stat.st_mtime,
+                                          stored_clips(path))
     for row in registered:
         path = Path(row["path"])
         if path.is_file() and row["kind"] in LOADERS:
             stat = path.stat()
             entry = CheckpointEntry(f"job/{row['job_id']}", row["kind"], str(path.resolve()),
-                                    f"job:{row['job_id']}", stat.st_size, stat.st_mtime)
+                                    f"job:{row['job_id']}", stat.st_size, stat.st_mtime, stored_clips(path))
             found[entry.id] = entry
     return list(found.values())
 
@@ -214,6 +236,12 @@ def preferred(entries: list[CheckpointEntry], remembered: str | None = None) -> 
         if of_kind:
             return of_kind[0]
     return None
+
+
+def residuals_for(entries: list[CheckpointEntry], clip: str) -> list[CheckpointEntry]:
+    """The residual policies that learned ``clip``, newest first: the models that perform it."""
+    learned = [e for e in entries if e.kind == "residual" and clip in e.clips]
+    return sorted(learned, key=lambda e: e.modified, reverse=True)
 
 
 def bfm_for_jobs(loaded: LoadedPolicy, entries: list[CheckpointEntry]) -> str | None:

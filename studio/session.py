@@ -399,12 +399,31 @@ class Session:
             self.policy = loaded
             self._event("checkpoint", f"loaded {loaded.label}")
             self._changed()
+        self._remember(loaded)
+        return loaded
+
+    def perform(self, clip: str, kind: str, path: str) -> LoadedPolicy:
+        """Play ``clip`` from its start with a model that learned it (a residual policy): the model is
+        loaded, a playing sequence stops, the robot is put on the clip's first frame and the loop runs."""
+        loaded = load_policy(kind, path)  # slow part outside the lock; raises CheckpointError
+        with self.lock:
+            if clip not in self.library.names:
+                raise SessionError(f"unknown clip '{clip}'; clips are {self.library.names}")
+            self.policy = loaded
+            self.sequence_run = None
+            self.clip_id = self.library.clip_index(clip)
+            self._reset_on_clip(0.0, "checkpoint", f"performing '{clip}' with {loaded.label}")
+            self.paused = False
+            self._changed()
+        self._remember(loaded)
+        return loaded
+
+    def _remember(self, loaded: LoadedPolicy) -> None:
         if self.config.state_dir is not None:
             try:
                 remember(self.config.state_dir, loaded)
             except OSError as exc:  # a read-only state folder costs the memory, not the model
                 self._event("checkpoint", f"could not remember the model: {exc}")
-        return loaded
 
     def unload_checkpoint(self) -> None:
         with self.lock:
@@ -605,7 +624,8 @@ class Session:
                 "paused": self.paused, "speed": self.speed, "ticks": self.ticks, "version": self.version,
                 "clip": self.clip_name, "time": round(self.time, 4),
                 "duration": float(self.library.duration[self.clip_id]),
-                "policy": {"kind": p.kind, "path": p.path, "label": p.label, "latent": p.is_latent},
+                "policy": {"kind": p.kind, "path": p.path, "label": p.label, "latent": p.is_latent,
+                           "clips": list(p.clips)},
                 "notice": NO_CHECKPOINT if p.kind == "none" else "",
                 "mode": c.mode, "mode_label": control.mode_label(c), "mask": INTERFACE.names_of(c.mask),
                 "on_clip": self.on_clip, "on_fall": self.on_fall,

@@ -80,6 +80,24 @@ class StudioProcess:
         self.stop()
 
 
+def save_untrained_bfm(path: Path) -> Path:
+    """An untrained BFM policy file of the real architecture: enough to exercise the latent paths and to
+    build residual jobs on (it does not balance)."""
+    from bfm.foundation.config import BFMTrainConfig
+    from bfm.foundation.cvae import BFMCVAE
+    from bfm.foundation.policy import BFMPolicy
+    from bfm.robot import G1
+    from bfm.sim import observations as obs
+    from bfm.sim.env import EnvConfig
+
+    cfg = BFMTrainConfig()
+    nb, nj = len(G1.tracked_bodies), G1.num_joints
+    privileged = obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj)
+    model = BFMCVAE(EnvConfig().history_length * obs.real_proprio_frame_dim(nj), privileged, nj, cfg.cvae)
+    BFMPolicy(model, cfg).save(path)
+    return Path(path)
+
+
 def wait_for(predicate, timeout: float = 60.0, interval: float = 0.2, what: str = "condition"):
     """Poll until ``predicate()`` returns something truthy; return it."""
     deadline = time.time() + timeout

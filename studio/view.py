@@ -28,7 +28,7 @@ from bfm.sim.model import PhysicsConfig, build_model
 from studio import latents
 from studio.control import MODES, VR_TARGETS
 from studio.job_kinds import JOB_KINDS
-from studio.policy import bfm_for_jobs, scan_checkpoints
+from studio.policy import bfm_for_jobs, residuals_for, scan_checkpoints
 from studio.session import FALL_ACTIONS
 
 POSE_HZ = 25.0
@@ -259,6 +259,15 @@ class StudioView:
             self.record.on_click(lambda e: self._call(self._toggle_recording))
             self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
             self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
+            with gui.add_folder("Learn this clip", expand_by_default=False):
+                gui.add_markdown("When the BFM cannot track this clip: learn a residual on it (a job on the "
+                                 "loaded BFM), then perform the clip with what it learned.")
+                self.learn_iterations = gui.add_number("Iterations", 200, min=1, max=100_000, step=1)
+                learn = gui.add_button("Learn it")
+                learn.on_click(lambda e: self._call(self._learn_clip))
+                self.learned = gui.add_dropdown("Learned policy", ("(none)",), initial_value="(none)")
+                perform = gui.add_button("Perform with it")
+                perform.on_click(lambda e: self._call(self._perform_clip))
             with gui.add_folder("Model", expand_by_default=False):
                 self.checkpoint = gui.add_dropdown("Checkpoint", ("(none)",), initial_value="(none)")
                 load = gui.add_button("Load checkpoint")
@@ -370,6 +379,27 @@ class StudioView:
         job = self.jobs.submit(kind, params)
         self._refresh_jobs(select=job["id"])
 
+    def _learn_clip(self) -> dict:
+        """A residual job on the clip playing now, on the loaded BFM (else the one the jobs would take)."""
+        clip = self.session.snapshot()["clip"]
+        bfm = bfm_for_jobs(self.session.policy, self._checkpoints())
+        if bfm is None:
+            raise ValueError("learning a clip needs a BFM: load one or put it under checkpoints/bfm/")
+        job = self.jobs.submit("residual", {"clips": [clip], "iterations": int(self.learn_iterations.value),
+                                            "bfm_checkpoint": bfm})
+        self._refresh_jobs(select=job["id"])
+        for client in self.server.get_clients().values():
+            client.add_notification("Learning", f"'{clip}': residual job {job['id']} (progress in the Jobs tab)",
+                                    auto_close_seconds=5.0)
+        return job
+
+    def _perform_clip(self) -> None:
+        clip = self.session.snapshot()["clip"]
+        entry = next((e for e in residuals_for(self._checkpoints(), clip) if e.id == self.learned.value), None)
+        if entry is None:
+            raise ValueError(f"no learned policy of '{clip}' chosen (a residual job on it has to finish first)")
+        self.session.perform(clip, entry.kind, entry.path)
+
     def _load_job(self) -> None:
         job_id = self._job_selected()
         rows = [c for c in self.jobs.checkpoints() if c["job_id"] == job_id]
@@ -397,8 +427,6 @@ class StudioView:
         self.jobs.submit("tsne", params)
 
     def _checkpoints(self) -> list:
-        if self.checkpoint_root is None:
-            return []
         return scan_checkpoints(self.checkpoint_root, self.jobs.checkpoints())
 
     def _load_checkpoint(self) -> None:
@@ -526,9 +554,16 @@ class StudioView:
             self.plot.data = (np.array([m["session_t"] for m in history]),
                               np.array([m["keypoint_error_mm"] for m in history]),
                               np.array([m["velocity_error_mps"] for m in history]))
-        ids = ("(none)",) + tuple(e.id for e in self._checkpoints())
+        entries = self._checkpoints()
+        ids = ("(none)",) + tuple(e.id for e in entries)
         if tuple(self.checkpoint.options) != ids:
             self.checkpoint.options = ids
+        learned = ("(none)",) + tuple(e.id for e in residuals_for(entries, snap["clip"]))
+        if tuple(self.learned.options) != learned:
+            current = self.learned.value
+            self.learned.options = learned
+            newest = learned[min(1, len(learned) - 1)]
+            self.learned.value = current if current in learned[1:] else newest
 
     def _notify_events(self) -> None:
         """Unstable physics, errors and model changes as pop-ups (falls are on the status line)."""

@@ -8,7 +8,7 @@ async function api(path, options = {}) {
 }
 
 function header(here) {
-  const links = [["index.html", "Studio"], ["drive.html", "Drive"], ["jobs.html", "Jobs"], ["eval.html", "Evaluation"],
+  const links = [["index.html", "Studio"], ["drive.html", "Drive"], ["learn.html", "Learn a clip"], ["jobs.html", "Jobs"], ["eval.html", "Evaluation"],
                  ["/docs", "API docs"]];
   const nav = links.map(([href, label]) =>
     `<a href="${href}" class="${href === here ? "here" : ""}">${label}</a>`).join("");

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studio.testing import TEST_CLIPS, StudioProcess, wait_for
+from studio.testing import TEST_CLIPS, StudioProcess, save_untrained_bfm, wait_for
 
 CLIP = TEST_CLIPS[0]
 LONG_JOB = {"kind": "imitation", "params": {"clips": [CLIP], "steps": 100000, "batch": 4, "save_every": 5}}
@@ -21,19 +21,8 @@ LONG_JOB = {"kind": "imitation", "params": {"clips": [CLIP], "steps": 100000, "b
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory, assets):
     """A checkpoint folder with one (untrained) BFM, enough to exercise the latent paths."""
-    from bfm.foundation.config import BFMTrainConfig
-    from bfm.foundation.cvae import BFMCVAE
-    from bfm.foundation.policy import BFMPolicy
-    from bfm.robot import G1
-    from bfm.sim import observations as obs
-    from bfm.sim.env import EnvConfig
-
     root = tmp_path_factory.mktemp("checkpoints")
-    cfg = BFMTrainConfig()
-    nb, nj = len(G1.tracked_bodies), G1.num_joints
-    privileged = obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj)
-    model = BFMCVAE(EnvConfig().history_length * obs.real_proprio_frame_dim(nj), privileged, nj, cfg.cvae)
-    BFMPolicy(model, cfg).save(root / "bfm" / "untrained.pt")
+    save_untrained_bfm(root / "bfm" / "untrained.pt")
     return root
 
 
@@ -408,7 +397,11 @@ def test_job_submitted_progresses_finishes_and_loads(api, studio):
 
 
 def test_residual_fine_tuning_job_on_the_bfm(api):
+    """A residual job on a clip; its policy is then listed for that clip (and no other) and performs it."""
+    other = TEST_CLIPS[1]
     refused(api.post("/api/jobs", json={"kind": "residual", "params": {"clips": [CLIP], "iterations": 0}}), 422)
+    before = {p["id"] for p in ok(api.get(f"/api/clips/{CLIP}/residuals"))}
+    refused(api.get("/api/clips/nope/residuals"), 404)
     job = ok(api.post("/api/jobs", json={"kind": "residual", "params": {"clips": [CLIP], "iterations": 1,
                                                                         "num_envs": 4}}), 201)
     assert job["params"]["bfm_checkpoint"].endswith("bfm/untrained.pt")  # the newest BFM found
@@ -418,6 +411,31 @@ def test_residual_fine_tuning_job_on_the_bfm(api):
     assert ok(api.get(f"/api/jobs/{job['id']}/curve"))[0]["step"] == 1
     state = ok(api.post(f"/api/jobs/{job['id']}/load"))
     assert state["policy"]["kind"] == "residual" and not state["policy"]["latent"]
+    assert state["policy"]["clips"] == [CLIP] and CLIP in state["policy"]["label"]
+    ok(api.post("/api/checkpoints/unload"))
+
+    policy = f"job/{job['id']}"
+    listed = ok(api.get(f"/api/clips/{CLIP}/residuals"))
+    assert [p["id"] for p in listed if p["id"] not in before] == [policy]
+    assert listed[0]["id"] == policy and listed[0]["clips"] == [CLIP] and not listed[0]["loaded"]
+    assert policy not in {p["id"] for p in ok(api.get(f"/api/clips/{other}/residuals"))}
+    # refused, changing nothing: an unknown clip or policy, a BFM, a policy that learned another clip
+    ok(api.put("/api/goals/clip", json={"clip": other, "time": 0.5}))
+    refused(api.post("/api/clips/nope/perform", json={"policy": policy}), 404)
+    refused(api.post(f"/api/clips/{CLIP}/perform", json={"policy": "job/20990101-000000-abcdef"}), 404)
+    assert "not a residual" in refused(api.post(f"/api/clips/{CLIP}/perform", json={"policy": "bfm/untrained"}),
+                                       422)["detail"]
+    assert "learned" in refused(api.post(f"/api/clips/{other}/perform", json={"policy": policy}), 422)["detail"]
+    refused(api.post(f"/api/clips/{CLIP}/perform", json={"policy": 3}), 422)
+    refused(api.post(f"/api/clips/{CLIP}/perform", json={}), 422)
+    state = ok(api.get("/api/session"))
+    assert state["policy"]["kind"] == "none" and state["clip"] == other
+    # performed: the residual policy drives the robot on its clip, from the start, running
+    ok(api.post("/api/session/pause", json={"paused": True}))
+    state = ok(api.post(f"/api/clips/{CLIP}/perform", json={"policy": policy}))
+    assert state["policy"]["kind"] == "residual" and state["policy"]["path"] == done["result"]["checkpoint"]
+    assert state["clip"] == CLIP and state["time"] < 0.2 and not state["paused"]
+    assert ok(api.get(f"/api/clips/{CLIP}/residuals"))[0]["loaded"]
     ok(api.post("/api/checkpoints/unload"))
 
 

@@ -4,6 +4,7 @@ view, left of the panel, and moves smoothly; the status panel keeps its three li
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from studio.view import FOLLOW_TAU_S, GIZMO_SCALE, follow_step, status_lines
 
@@ -82,3 +83,51 @@ def test_vr_targets_start_apart_at_head_and_hands(assets):
     distances = [np.linalg.norm(targets[a] - targets[b]) for a, b in ((0, 1), (0, 2), (1, 2))]
     assert min(distances) > GIZMO_SCALE  # no gizmo's arrow reaches another's centre
     assert targets[0, 2] > 1.1  # the head, not the torso link at the waist
+
+
+def test_the_panel_learns_the_clip_and_performs_it(assets, tmp_path):
+    """The Play tab's "Learn this clip": refused with no BFM anywhere (no job queued); with a BFM loaded, a
+    residual job on the clip playing; once it ends its policy is offered for that clip, and "Perform with
+    it" runs BFM + residual on the clip from its start."""
+    import viser
+
+    from studio.jobs import JobManager
+    from studio.session import Session, SessionConfig, load_library
+    from studio.testing import TEST_CLIPS, save_untrained_bfm, wait_for
+    from studio.view import StudioView
+
+    clip = TEST_CLIPS[0]
+    session = Session(SessionConfig(clip=clip), library=load_library((clip,)))
+    jobs = JobManager(tmp_path / "state", max_workers=1)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    view = StudioView(server, session, jobs, None, 800, True)
+    jobs.start()
+    try:
+        with pytest.raises(ValueError, match="needs a BFM"):
+            view._learn_clip()
+        with pytest.raises(ValueError, match="no learned policy"):
+            view._perform_clip()
+        assert jobs.list() == [] and session.policy.kind == "none"
+
+        session.load_checkpoint("bfm", str(save_untrained_bfm(tmp_path / "bfm.pt")))
+        view.learn_iterations.value = 1
+        job = view._learn_clip()
+        assert job["kind"] == "residual" and job["params"]["clips"] == [clip] and job["params"]["iterations"] == 1
+        assert job["params"]["bfm_checkpoint"] == str(tmp_path / "bfm.pt")
+        done = wait_for(lambda: (j := jobs.get(job["id"]))["status"] not in ("queued", "running") and j, 240,
+                        what="the residual job")
+        assert done["status"] == "succeeded", done["error"]
+        view._refresh_gui()
+        assert view.learned.options == ("(none)", f"job/{job['id']}") and view.learned.value == f"job/{job['id']}"
+
+        session.set_paused(True)
+        session.seek(1.0)
+        view._perform_clip()
+        snap = session.snapshot()
+        assert snap["policy"]["kind"] == "residual" and snap["policy"]["path"] == done["result"]["checkpoint"]
+        assert snap["clip"] == clip and snap["time"] < 0.05 and not snap["paused"]
+        assert f"learned {clip}" in status_lines(snap)[0]
+    finally:
+        jobs.shutdown()
+        view.stop()
+        server.stop()

@@ -72,6 +72,8 @@ class PolicyState(Answer):
     path: str | None
     label: str
     latent: bool
+    clips: list[str] = Field([], description="the clips the model learned, as its file names them "
+                                             "(a residual policy: the clip it performs)")
 
 
 class Snapshot(Answer):

@@ -21,13 +21,14 @@ from studio.jobs import JobError
 from studio.policy import CheckpointError
 from studio.recording import RecordingError
 from studio.routes.common import NotFoundError
+from studio.routes.residuals import NotLearned
 from studio.session import ConflictError, SessionError
 from studio.uploads import LibraryFull, UploadBusy
 
 log = logging.getLogger("studio.api")
 STATUS = ((NotFoundError, 404), (KeyError, 404), (MaskError, 422), (JobKindError, 422), (ClipError, 422),
-          (CheckpointError, 409), (ConflictError, 409), (JobError, 409), (LibraryFull, 409), (RecordingError, 409),
-          (UploadBusy, 429), (SessionError, 400))
+          (NotLearned, 422), (CheckpointError, 409), (ConflictError, 409), (JobError, 409), (LibraryFull, 409),
+          (RecordingError, 409), (UploadBusy, 429), (SessionError, 400))
 _UNION_TAGS = {"MaskByNames", "MaskByBits", "imitation", "proxy", "tsne", "residual"}  # members named in locs
 _ABSOLUTE_PATH = re.compile(r"(?<![\w.])/(?:[^\s/'\"]+/)+([^\s/'\"]+)")
 
