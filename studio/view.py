@@ -166,6 +166,47 @@ def status_lines(snap: dict) -> list[str]:
     return [model, run, f"Falls: {snap['falls']} · {last}"]
 
 
+def _segment_source(segment) -> str:
+    """What a segment's goals come from, in a few words."""
+    if segment.compose is not None:
+        a, b, alpha = segment.compose
+        return f"{a} → {b} (α {alpha:.2f})"
+    if segment.velocity is not None:
+        vx, vy, yaw = segment.velocity
+        return f"velocity {vx:+.2f}, {vy:+.2f} m/s, {yaw:+.2f} rad/s"
+    if segment.vr is not None:
+        return "VR targets" + (" offset" if segment.vr else " on the robot")
+    return f"clip {segment.clip} from {segment.clip_time:.1f} s" if segment.clip else "the clip playing"
+
+
+def timeline_html(segments: list, playing: dict | None) -> str:
+    """The sequence as a compact timeline: a bar of segments proportional to their durations, then one row
+    each (mode, goal source, seconds, blend-in), the playing segment highlighted with its progress."""
+    e = html.escape
+    if not segments:
+        return '<div style="font-size:0.85em">No sequence loaded (PUT /api/sequence).</div>'
+    total = sum(seg.seconds for seg in segments)
+    current = playing["segment"] if playing else None
+    bar = "".join(
+        f'<div title="{k + 1}. {e(seg.mode)}" style="flex:{seg.seconds / total:.4f};height:0.6em;margin-right:1px;'
+        f'background:{"#2563eb" if k == current else "#cbd5e1"}"></div>' for k, seg in enumerate(segments))
+    rows = []
+    for k, seg in enumerate(segments):
+        here = k == current
+        clock = f"{playing['elapsed']:.1f} / " if here else ""
+        style = "background:#dbeafe;font-weight:600" if here else ""
+        rows.append(f'<tr data-segment="{k}" style="{style}"><td>{"▶" if here else k + 1}</td><td>{e(seg.mode)}'
+                    f'<div style="font-size:0.85em;opacity:0.7">{e(_segment_source(seg))}</div></td>'
+                    f'<td>{clock}{seg.seconds:.1f} s</td><td>{seg.blend_in:.1f} s</td></tr>')
+    state = (f"playing segment {current + 1} of {len(segments)}" if playing and current is not None and current >= 0
+             else "not playing")
+    return (f'<div style="font-size:0.85em"><div style="display:flex;margin:0.2em 0">{bar}</div>'
+            f'<div>{len(segments)} segments, {total:.1f} s · {state}</div>'
+            '<div style="max-height:14em;overflow:auto"><table style="width:100%;border-collapse:collapse">'
+            '<tr><th></th><th align="left">mode</th><th align="left">length</th><th align="left">blend-in</th></tr>'
+            f'{"".join(rows)}</table></div></div>')
+
+
 class StudioView:
     def __init__(self, server: viser.ViserServer, session, jobs, checkpoint_root=None,
                  faces_per_body: int = FACES_PER_BODY, lite: bool = False, recordings=None):
@@ -325,6 +366,15 @@ class StudioView:
                                  and self._call(s.set_blend, alpha=float(self.alpha.value)))
             self.lam = gui.add_slider("λ (modulation)", 0.0, 3.0, 0.05, snap["lambda"]["value"])
             self.lam.on_update(lambda e: self._from_person(e) and self._call(s.set_lambda, float(self.lam.value)))
+
+        with tabs.add_tab("Sequence"):
+            gui.add_markdown("The loaded sequence, segment by segment (PUT /api/sequence loads one): play it "
+                             "from a standing start, or stop it.")
+            self.sequence_view = gui.add_html(timeline_html([], None))
+            self.sequence_play = gui.add_button("Play sequence")
+            self.sequence_play.on_click(lambda e: self._call(s.play_sequence))
+            self.sequence_stop = gui.add_button("Stop sequence")
+            self.sequence_stop.on_click(lambda e: self._call(s.stop_sequence))
 
         self.latents_tab = tabs.add_tab("Latents")
         with self.latents_tab:
@@ -523,6 +573,7 @@ class StudioView:
             self.status.content = status
         self._push("on_fall", self.on_fall, FALL_LABELS[snap["on_fall"]])
         self._notify_events()
+        self._refresh_sequence()
         self._push("clip", self.clip, snap["clip"])
         if self._pushed.get("duration") != snap["duration"]:
             self._pushed["duration"] = snap["duration"]
@@ -564,6 +615,14 @@ class StudioView:
             self.learned.options = learned
             newest = learned[min(1, len(learned) - 1)]
             self.learned.value = current if current in learned[1:] else newest
+
+    def _refresh_sequence(self) -> None:
+        segments, playing = self.session.read(
+            lambda s: (list(s.sequence), None if s.sequence_run is None else s.sequence_run.state()))
+        content = timeline_html(segments, playing)
+        if self._pushed.get("sequence") != content:
+            self._pushed["sequence"] = content
+            self.sequence_view.content = content
 
     def _notify_events(self) -> None:
         """Unstable physics, errors and model changes as pop-ups (falls are on the status line)."""

@@ -131,3 +131,70 @@ def test_the_panel_learns_the_clip_and_performs_it(assets, tmp_path):
         jobs.shutdown()
         view.stop()
         server.stop()
+
+
+def _click(button) -> None:
+    """Press a panel button as a person's click does: viser runs its callbacks with the event."""
+    import viser
+
+    for callback in button._impl.update_cb:
+        callback(viser.GuiEvent(client=None, client_id=None, target=button))
+
+
+def test_the_sequence_timeline_lists_segments_and_follows_the_playing_one(assets, tmp_path):
+    """The Sequence tab: each segment in order with its mode, goal source, length and blend-in; "Play"
+    plays it and the segment playing is highlighted as it goes; "Stop" stops it."""
+    import re
+
+    import viser
+
+    from studio.jobs import JobManager
+    from studio.sequence import Segment
+    from studio.session import Session, SessionConfig, load_library
+    from studio.testing import TEST_CLIPS
+    from studio.view import StudioView
+
+    session = Session(SessionConfig(), library=load_library(TEST_CLIPS[:1]))
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    view = StudioView(server, session, JobManager(tmp_path / "state", max_workers=0), None, 800, True)
+    try:
+        view._refresh_gui()
+        assert "No sequence loaded" in view.sequence_view.content
+        _click(view.sequence_play)  # nothing to play: refused (a notification), nothing plays
+        assert session.sequence_run is None
+
+        session.set_sequence([Segment("tracking", seconds=0.2, blend_in=0.0),
+                              Segment("locomotion", seconds=0.4, blend_in=0.2, velocity=(0.5, 0.0, 0.0)),
+                              Segment("vr", seconds=0.3, blend_in=0.1, compose=("vr", "locomotion", 0.25))])
+        view._refresh_gui()
+        content = view.sequence_view.content
+
+        def rows(text: str) -> list[str]:
+            return re.findall(r'<tr data-segment="(\d)" style="([^"]*)">(.*?)</tr>', text)
+
+        listed = rows(content)
+        assert [r[0] for r in listed] == ["0", "1", "2"] and not any(r[1] for r in listed)
+        assert "3 segments, 0.9 s · not playing" in content
+        assert "tracking" in listed[0][2] and "the clip playing" in listed[0][2]
+        assert "velocity +0.50, +0.00 m/s" in listed[1][2] and "0.4 s" in listed[1][2] and "0.2 s" in listed[1][2]
+        assert "vr → locomotion (α 0.25)" in listed[2][2]
+
+        session.set_paused(True)
+        _click(view.sequence_play)
+        highlighted = []
+        for _ in range(40):  # 0.8 s at 50 Hz
+            session.step(1)
+            view._refresh_gui()
+            lit = [r[0] for r in rows(view.sequence_view.content) if r[1]]
+            assert len(lit) <= 1
+            if lit and (not highlighted or highlighted[-1] != lit[0]):
+                highlighted.append(lit[0])
+        assert highlighted == ["0", "1", "2"], highlighted
+        assert "playing segment 3 of 3" in view.sequence_view.content
+        _click(view.sequence_stop)
+        view._refresh_gui()
+        assert session.sequence_run is None and "not playing" in view.sequence_view.content
+        assert not any(r[1] for r in rows(view.sequence_view.content))
+    finally:
+        view.stop()
+        server.stop()
