@@ -21,6 +21,7 @@ import numpy as np
 from bfm.interface import INTERFACE
 from bfm.motion.clip import MotionClip
 from bfm.robot import G1, JOINT_NAMES_29
+from studio.session_errors import ConflictError
 
 MAX_FRAMES = 30_000  # ten minutes at 50 fps, about 30 MB in memory
 MAX_RECORDINGS = 50  # kept in the folder at once
@@ -105,6 +106,38 @@ def mjlab_bytes(clip: MotionClip) -> bytes:
 
     with tempfile.TemporaryDirectory() as folder:
         return export_mjlab_clip(clip, Path(folder) / "clip.npz").read_bytes()
+
+
+class SessionRecording:
+    """Recording in the session: start, stop (the recorder is handed back, to keep or drop) and one frame a
+    tick. Part of ``Session``: its methods act on the session's state under its lock."""
+
+    recorder: Recorder | None  # the recording in progress
+
+    def start_recording(self) -> None:
+        """Record every tick from the next one on (root pose, joints, goal, mask, latent)."""
+        with self.lock:
+            if self.recorder is not None:
+                raise ConflictError("already recording: stop the recording first")
+            self.recorder = Recorder(fps=1.0 / self.dt)
+            self._event("recording", "recording started")
+            self._changed()
+
+    def stop_recording(self) -> Recorder:
+        with self.lock:
+            if self.recorder is None:
+                raise ConflictError("not recording: start a recording first")
+            recorder, self.recorder = self.recorder, None
+            self._event("recording", f"recording stopped after {recorder.frames} frames")
+            self._changed()
+            return recorder
+
+    def _record(self) -> None:
+        recorder = self.recorder
+        recorder.add(self.env.backend.qpos[0], self.last_goal.numpy(), self.controls.mask, self.z)
+        if recorder.full and not recorder.told_full:
+            recorder.told_full = True
+            self._event("recording", f"the recording reached its {recorder.frames} frames: stop it to keep it")
 
 
 class RecordingStore:

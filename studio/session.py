@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import os
 import threading
 import time
 from pathlib import Path
@@ -31,24 +30,16 @@ from bfm.sim.env import EnvConfig, TrackingEnv
 from bfm.sim.randomization import RandomizationConfig
 from studio import control
 from studio.control import MODES, VR_TARGETS, Controls
+from studio.control_loop import ControlLoop, LoopTimers
 from studio.policy import NO_CHECKPOINT, NONE, CheckpointError, LoadedPolicy, load_policy, remember
-from studio.recording import Recorder
-from studio.sequence import Segment, SequenceRun, check_sequence
-
-_VR_BODIES = G1.tracked_index(G1.vr_bodies)
-
+from studio.recording import Recorder, SessionRecording
+from studio.sequence import Segment, SequenceRun
+from studio.sequence_playback import VR_BODIES, SequencePlayback
+from studio.session_errors import ConflictError, SessionError
 
 # After a fall: back onto the clip (in a mode with no clip: standing where the robot is), standing up
 # where it is, or pausing with the robot where it lies.
 FALL_ACTIONS = ("clip", "stand", "pause")
-
-
-class SessionError(ValueError):
-    """A request the session refuses (unknown clip, bad value, wrong state); nothing was changed."""
-
-
-class ConflictError(SessionError):
-    """A request that is valid but not now (e.g. headless stepping while the loop runs)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,24 +53,6 @@ class SessionConfig:
     loop_clip: bool = True
     history_s: float = 10.0  # live metrics kept for the plot
     realtime: bool = True  # try real-time scheduling for the control loop thread
-
-
-def _prioritise_this_thread(realtime: bool) -> str:
-    """Put the control loop ahead of other work on a busy 2-core machine (training runs, a browser
-    rendering in software): real-time FIFO scheduling where allowed (Linux throttles real-time threads,
-    and the loop sleeps most of each period), else nice -10, else nothing."""
-    tid = threading.get_native_id()
-    if realtime:
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
-            return "SCHED_FIFO 10"
-        except (OSError, AttributeError):
-            pass
-    try:
-        os.setpriority(os.PRIO_PROCESS, tid, -10)
-        return "nice -10"
-    except (OSError, AttributeError):
-        return "normal"
 
 
 def _env_config() -> EnvConfig:
@@ -102,7 +75,12 @@ def load_library(clips: tuple[str, ...] | None, upload_dir: Path | None = None) 
     return MotionLibrary.from_files(paths)
 
 
-class Session:
+class Session(SequencePlayback, SessionRecording):
+    """The coordinator: the sim, the model, the controls and the clip; the commands that change them, the
+    tick that acts on them, and what the adapters read. Sequence playback (``studio.sequence_playback``)
+    and recording (``studio.recording``) are its parts in their own modules; the loop thread and its
+    timers are ``studio.control_loop``'s."""
+
     def __init__(self, config: SessionConfig = SessionConfig(), library: MotionLibrary | None = None):
         self.config = config
         self.library = library if library is not None else load_library(config.clips, config.upload_dir)
@@ -123,20 +101,13 @@ class Session:
         self.ticks = 0
         self.events: collections.deque = collections.deque(maxlen=200)
         self.metrics: collections.deque = collections.deque(maxlen=int(config.history_s * config.rate_hz))
-        self.tick_ms: collections.deque = collections.deque(maxlen=5000)
-        self.tick_cpu_ms: collections.deque = collections.deque(maxlen=5000)  # CPU time of the loop thread
-        self.period_ms: collections.deque = collections.deque(maxlen=5000)
-        self.latency: collections.deque = collections.deque(maxlen=1000)  # (ms, ticks) change -> action
-        self.overruns = 0
-        self.scheduling = "not started"
+        self.timers = LoopTimers()
+        self.loop = ControlLoop(self.tick, config.rate_hz, config.realtime, self.timers)
         self.falls = 0
         self.version = 0
-        self._pending: list[tuple[int, float, int]] = []  # (version, time, tick) of unapplied changes
         self.z: np.ndarray | None = None
         self.last_goal = torch.zeros(INTERFACE.goal_dim)
         self.ref_qpos = np.zeros(7 + G1.num_joints)
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self.recorder: Recorder | None = None
         self.sequence: list[Segment] = []
         self.sequence_run: SequenceRun | None = None
@@ -158,7 +129,7 @@ class Session:
 
     def _changed(self) -> None:
         self.version += 1
-        self._pending = self._pending[-999:] + [(self.version, time.perf_counter(), self.ticks)]
+        self.timers.changed(self.version, self.ticks)
 
     @property
     def on_clip(self) -> bool:
@@ -240,7 +211,7 @@ class Session:
         """VR targets onto the robot's current head and hands."""
         with self.lock:
             robot = self.env.robot
-            self.controls.vr_targets = control.vr_targets_on_robot(robot.body_pos[0, _VR_BODIES].double().numpy(),
+            self.controls.vr_targets = control.vr_targets_on_robot(robot.body_pos[0, VR_BODIES].double().numpy(),
                                                                    robot.root_quat[0].double().numpy())
             self._changed()
 
@@ -299,75 +270,6 @@ class Session:
         with self.lock:
             self._stand("stand", "standing where the robot was")
             self._changed()
-
-    def start_recording(self) -> None:
-        """Record every tick from the next one on (root pose, joints, goal, mask, latent)."""
-        with self.lock:
-            if self.recorder is not None:
-                raise ConflictError("already recording: stop the recording first")
-            self.recorder = Recorder(fps=1.0 / self.dt)
-            self._event("recording", "recording started")
-            self._changed()
-
-    def stop_recording(self) -> Recorder:
-        with self.lock:
-            if self.recorder is None:
-                raise ConflictError("not recording: start a recording first")
-            recorder, self.recorder = self.recorder, None
-            self._event("recording", f"recording stopped after {recorder.frames} frames")
-            self._changed()
-            return recorder
-
-    def set_sequence(self, segments: list[Segment]) -> None:
-        with self.lock:
-            if self.sequence_run is not None:
-                raise ConflictError("a sequence is playing: stop it first")
-            try:
-                check_sequence(segments, self.library.names)  # an unknown clip: KeyError, a 404
-            except ValueError as exc:
-                raise SessionError(str(exc)) from None
-            self.sequence = list(segments)
-            self._changed()
-
-    def play_sequence(self, standing: bool = True) -> None:
-        """Play the sequence from the next tick, from the standing pose where the robot is by default."""
-        with self.lock:
-            if not self.sequence:
-                raise ConflictError("no sequence to play: PUT one first")
-            if standing:
-                self._stand("sequence", "standing for the sequence")
-            self.sequence_run = SequenceRun(self.sequence)
-            self._event("sequence", f"playing {len(self.sequence)} segments")
-            self._changed()
-
-    def stop_sequence(self) -> None:
-        with self.lock:
-            if self.sequence_run is not None:
-                self._event("sequence", f"stopped in segment {self.sequence_run.index + 1}")
-            self.sequence_run = None
-            self._changed()
-
-    def _advance_sequence(self) -> tuple[Controls, float] | None:
-        """Before a tick's decision: start the next segment when it is due; what to blend from."""
-        run = self.sequence_run
-        if run.due(self.dt):
-            run.previous, run.index, run.elapsed = self.controls.copy(), run.index + 1, 0.0
-            if run.finished:
-                self.sequence_run = None
-                self._event("sequence", "the sequence ended")
-                return None
-            self._start_segment(run.segments[run.index])
-        return None if run.previous is None else (run.previous, run.weight())
-
-    def _start_segment(self, segment: Segment) -> None:
-        robot = self.env.robot
-        on_robot = control.vr_targets_on_robot(robot.body_pos[0, _VR_BODIES].double().numpy(),
-                                               robot.root_quat[0].double().numpy())
-        self.controls = segment.controls(self.controls, on_robot, control.heading_rotation(robot.root_quat[0]))
-        if segment.clip is not None:
-            self.clip_id = self.library.clip_index(segment.clip)
-            self.env.move_reference(torch.tensor([self.clip_id]), torch.tensor([segment.clip_time]))
-        self._changed()
 
     def set_on_fall(self, action: str) -> None:
         with self.lock:
@@ -525,10 +427,7 @@ class Session:
             self._reset_on_clip(self.time, "error", f"{type(exc).__name__}: {exc}; reset onto the clip")
             return
         self.ticks += 1
-        for v, t_change, tick_change in self._pending:
-            if v <= version:
-                self.latency.append(((applied - t_change) * 1000.0, self.ticks - tick_change))
-        self._pending = [p for p in self._pending if p[0] > version]
+        self.timers.applied(version, applied, self.ticks)
         on_clip = self.on_clip
         if not on_clip:
             env.advance_time(-self.dt)  # no clip underneath: its clock stands still
@@ -554,15 +453,7 @@ class Session:
         else:
             metrics = control.live_metrics(env, result, decision.goal, self.controls, on_clip)
             self.metrics.append({"t": round(self.time, 3), "session_t": round(self.ticks * self.dt, 3), **metrics})
-        self.tick_ms.append((time.perf_counter() - start) * 1000.0)
-        self.tick_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
-
-    def _record(self) -> None:
-        recorder = self.recorder
-        recorder.add(self.env.backend.qpos[0], self.last_goal.numpy(), self.controls.mask, self.z)
-        if recorder.full and not recorder.told_full:
-            recorder.told_full = True
-            self._event("recording", f"the recording reached its {recorder.frames} frames: stop it to keep it")
+        self.timers.ticked(start, cpu_start)
 
     def _after_fall(self, on_clip: bool) -> None:
         fell = f"the robot fell ({self.falls} so far)"
@@ -575,34 +466,16 @@ class Session:
             self._stand("fall", f"{fell}; standing up where it was")
 
     def start(self) -> None:
-        if self._thread is None:
-            self._stop.clear()
-            self._pending.clear()  # changes made before the loop runs have no "next tick" to measure
-            self._thread = threading.Thread(target=self._run, name="studio-loop", daemon=True)
-            self._thread.start()
+        if not self.loop.running:
+            self.timers.forget_changes()  # changes made before the loop runs have no "next tick" to measure
+            self.loop.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        self.loop.stop()
 
-    def _run(self) -> None:
-        self.scheduling = _prioritise_this_thread(self.config.realtime)
-        period = 1.0 / self.config.rate_hz
-        deadline = last = time.perf_counter()
-        while not self._stop.is_set():
-            now = time.perf_counter()
-            self.period_ms.append((now - last) * 1000.0)
-            last = now
-            self.tick()
-            deadline += period
-            delay = deadline - time.perf_counter()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                self.overruns += 1
-                deadline = time.perf_counter()  # never try to catch up with a burst of ticks
+    @property
+    def scheduling(self) -> str:
+        return self.loop.scheduling
 
     # --- reading ----------------------------------------------------------------------------------
     def read(self, fn):
@@ -662,30 +535,13 @@ class Session:
 
     def stats(self) -> dict:
         with self.lock:
-            tick, period, cpu = np.array(self.tick_ms), np.array(self.period_ms), np.array(self.tick_cpu_ms)
-            lat = np.array(self.latency).reshape(-1, 2)
-
-        def pct(a: np.ndarray, q: float) -> float | None:
-            return round(float(np.percentile(a, q)), 3) if len(a) else None
-
-        return {
-            "ticks": self.ticks, "overruns": self.overruns, "rate_hz": self.config.rate_hz,
-            "scheduling": self.scheduling,
-            "tick_ms": {"p50": pct(tick, 50), "p99": pct(tick, 99), "max": pct(tick, 100), "n": len(tick)},
-            "tick_cpu_ms": {"p50": pct(cpu, 50), "p99": pct(cpu, 99), "max": pct(cpu, 100)},
-            "period_ms": {"p50": pct(period, 50), "p99": pct(period, 99), "n": len(period)},
-            "change_to_action_ms": {"p50": pct(lat[:, 0], 50), "p99": pct(lat[:, 0], 99), "n": len(lat)},
-            "change_to_action_ticks": {"max": int(lat[:, 1].max()) if len(lat) else None,
-                                       "p50": pct(lat[:, 1], 50)},
-        }
+            timers = self.timers.summary()
+        return {"ticks": self.ticks, "overruns": timers.pop("overruns"), "rate_hz": self.config.rate_hz,
+                "scheduling": self.scheduling, **timers}
 
     def clear_stats(self) -> None:
         with self.lock:
-            self.tick_ms.clear()
-            self.tick_cpu_ms.clear()
-            self.period_ms.clear()
-            self.latency.clear()
-            self.overruns = 0
+            self.timers.clear()
 
 
 __all__ = ["Session", "SessionConfig", "SessionError", "ConflictError", "CheckpointError", "ClipError"]

@@ -272,136 +272,176 @@ class StudioView:
 
     # --- the panel --------------------------------------------------------------------------------
     def _build_gui(self) -> None:
-        gui, s = self.server.gui, self.session
-        snap = s.snapshot()
+        """The status above the tabs, one tab per panel (each built by its own ``_build_*`` method), the
+        live metrics below."""
+        gui = self.server.gui
+        snap = self.session.snapshot()
         self.status = gui.add_html(_status_html(["", "", ""]))
         tabs = gui.add_tab_group()
-
-        with tabs.add_tab("Play"):
-            self.clip = gui.add_dropdown("Clip", tuple(s.library.names), initial_value=snap["clip"])
-            self.clip.on_update(lambda e: self._from_person(e) and self._call(s.set_clip, self.clip.value))
-            self.timeline = gui.add_slider("Time (s)", 0.0, max(snap["duration"], 0.1), 0.02, 0.0)
-            self.timeline.on_update(lambda e: self._from_person(e) and self._call(s.seek, float(self.timeline.value)))
-            self.play = gui.add_button("Pause" if not snap["paused"] else "Play")
-            self.play.on_click(lambda e: self._call(s.set_paused, not s.snapshot()["paused"]))
-            gui.add_markdown("Play a clip, scrub it, reset the robot, choose the model.")
-            reset = gui.add_button("Reset onto the clip")
-            reset.on_click(lambda e: self._call(s.reset))
-            stand = gui.add_button("Stand here")
-            stand.on_click(lambda e: self._call(s.stand))
-            self.on_fall = gui.add_dropdown("After a fall", tuple(FALL_LABELS.values()),
-                                            initial_value=FALL_LABELS[snap["on_fall"]])
-            self.on_fall.on_update(lambda e: self._from_person(e) and self._call(
-                s.set_on_fall, next(k for k, v in FALL_LABELS.items() if v == self.on_fall.value)))
-            look = gui.add_button("Look at the robot")
-            look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
-            self.follow = gui.add_checkbox("Camera follows the robot", True)
-            self.record = gui.add_button("Start recording")
-            self.record.on_click(lambda e: self._call(self._toggle_recording))
-            self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
-            self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
-            with gui.add_folder("Learn this clip", expand_by_default=False):
-                gui.add_markdown("When the BFM cannot track this clip: learn a residual on it (a job on the "
-                                 "loaded BFM), then perform the clip with what it learned.")
-                self.learn_iterations = gui.add_number("Iterations", 200, min=1, max=100_000, step=1)
-                learn = gui.add_button("Learn it")
-                learn.on_click(lambda e: self._call(self._learn_clip))
-                self.learned = gui.add_dropdown("Learned policy", ("(none)",), initial_value="(none)")
-                perform = gui.add_button("Perform with it")
-                perform.on_click(lambda e: self._call(self._perform_clip))
-            with gui.add_folder("Model", expand_by_default=False):
-                self.checkpoint = gui.add_dropdown("Checkpoint", ("(none)",), initial_value="(none)")
-                load = gui.add_button("Load checkpoint")
-                load.on_click(lambda e: self._load_checkpoint())
-                unload = gui.add_button("Unload (no model)")
-                unload.on_click(lambda e: self._call(s.unload_checkpoint))
-
-        with tabs.add_tab("Control"):
-            gui.add_markdown("Which goal elements the BFM sees: a mode preset, or element by element.")
-            self.mode = gui.add_dropdown("Mode preset", tuple(MODES) + ("custom",), initial_value=snap["mode"])
-            self.mode.on_update(lambda e: self._from_person(e) and self.mode.value != "custom"
-                                and self._call(s.set_mode, self.mode.value))
-            self.bits: dict[str, object] = {}
-            for group, names in INTERFACE.groups().items():
-                with gui.add_folder(f"Mask: {group}", expand_by_default=group == "root"):
-                    on = gui.add_button_group(f"{group}", ("all", "none"))
-                    on.on_click(lambda e, g=group: self._call(s.set_mask_bits, {g: e.target.value == "all"}))
-                    for name in names:
-                        box = gui.add_checkbox(name.split(".", 1)[1], name in snap["mask"], hint=name)
-                        box.on_update(lambda e, n=name, b=box: self._from_person(e)
-                                      and self._call(s.set_mask_bits, {n: bool(b.value)}))
-                        self.bits[name] = box
-
-        with tabs.add_tab("Goals"):
-            gui.add_markdown("Live goals with no clip underneath: drag the labelled head and hand gizmos "
-                             "(VR), or set a velocity command (locomotion).")
-            self.vr = gui.add_checkbox("VR targets on", snap["vr"]["enabled"])
-            self.vr.on_update(lambda e: self._from_person(e) and self._call(s.set_vr, bool(self.vr.value)))
-            snap_btn = gui.add_button("Snap targets to the robot")
-            snap_btn.on_click(lambda e: self._call(s.snap_vr))
-            gui.add_markdown("**Locomotion** command")
-            self.vel_on = gui.add_checkbox("Velocity command on", snap["velocity"]["enabled"])
-            self.vel_on.on_update(lambda e: self._from_person(e)
-                                  and self._call(s.set_velocity, bool(self.vel_on.value)))
-            self.vel = {}
-            commands = (("vx", "vx (m/s)", 1.5), ("vy", "vy (m/s)", 1.0), ("yaw_rate", "yaw rate (rad/s)", 1.5))
-            for key, label, lim in commands:
-                slider = gui.add_slider(label, -lim, lim, 0.05, snap["velocity"][key])
-                slider.on_update(lambda e, k=key, sl=slider: self._from_person(e)
-                                 and self._call(s.set_velocity, **{k: float(sl.value)}))
-                self.vel[key] = slider
-
-        with tabs.add_tab("Blend"):
-            gui.add_markdown("Compose two modes in the latent (α) and modulate it away from the goal-free prior (λ).")
-            self.latent_note = gui.add_markdown("")
-            self.blend_on = gui.add_checkbox("Compose two modes", snap["blend"]["enabled"])
-            self.blend_on.on_update(lambda e: self._from_person(e)
-                                    and self._call(s.set_blend, bool(self.blend_on.value)))
-            self.mode_a = gui.add_dropdown("Mode A", tuple(MODES), initial_value=snap["blend"]["mode_a"])
-            self.mode_a.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_a=self.mode_a.value))
-            self.mode_b = gui.add_dropdown("Mode B", tuple(MODES), initial_value=snap["blend"]["mode_b"])
-            self.mode_b.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_b=self.mode_b.value))
-            self.alpha = gui.add_slider("α (A → B)", 0.0, 1.0, 0.05, snap["blend"]["alpha"])
-            self.alpha.on_update(lambda e: self._from_person(e)
-                                 and self._call(s.set_blend, alpha=float(self.alpha.value)))
-            self.lam = gui.add_slider("λ (modulation)", 0.0, 3.0, 0.05, snap["lambda"]["value"])
-            self.lam.on_update(lambda e: self._from_person(e) and self._call(s.set_lambda, float(self.lam.value)))
-
-        with tabs.add_tab("Sequence"):
-            gui.add_markdown("The loaded sequence, segment by segment (PUT /api/sequence loads one): play it "
-                             "from a standing start, or stop it.")
-            self.sequence_view = gui.add_html(timeline_html([], None))
-            self.sequence_play = gui.add_button("Play sequence")
-            self.sequence_play.on_click(lambda e: self._call(s.play_sequence))
-            self.sequence_stop = gui.add_button("Stop sequence")
-            self.sequence_stop.on_click(lambda e: self._call(s.stop_sequence))
-
+        for title, build in (("Play", self._build_play_tab), ("Control", self._build_control_tab),
+                             ("Goals", self._build_goals_tab), ("Blend", self._build_blend_tab),
+                             ("Sequence", self._build_sequence_tab)):
+            with tabs.add_tab(title):
+                build(snap)
         self.latents_tab = tabs.add_tab("Latents")
         with self.latents_tab:
-            gui.add_markdown("Where the live latent sits among the latents of known behaviours.")
-            self.tsne_note = gui.add_markdown("No t-SNE yet.")
-            recompute = gui.add_button("Recompute t-SNE")
-            recompute.on_click(lambda e: self._call(self._submit_tsne))
-            self.tsne_plot = None
-            self._tsne_job = None
-
+            self._build_latents_tab()
         with tabs.add_tab("Jobs"):
-            gui.add_markdown("Train in the background (residual on the loaded BFM, proxy, imitation, t-SNE).")
-            self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="residual")
-            with gui.add_folder("Clips", expand_by_default=False):
-                self.job_clips = {n: gui.add_checkbox(n, k == 0) for k, n in enumerate(s.library.names)}
-            self.job_steps = gui.add_number("Steps / iterations", 200, min=1, max=100_000, step=1)
-            launch = gui.add_button("Launch job")
-            launch.on_click(lambda e: self._call(self._launch_job))
-            self.job_pick = gui.add_dropdown("Job", ("(none)",), initial_value="(none)")
-            self.job_bar = gui.add_progress_bar(0.0)
-            self.job_status = gui.add_markdown("")
-            cancel = gui.add_button("Cancel job")
-            cancel.on_click(lambda e: self._job_selected() and self._call(self.jobs.cancel, self._job_selected()))
-            load_job = gui.add_button("Load result into the session")
-            load_job.on_click(lambda e: self._call(self._load_job))
-            self.job_log = gui.add_markdown("")
+            self._build_jobs_tab()
+        self._build_live_metrics()
 
+    def _build_play_tab(self, snap: dict) -> None:
+        """The clip and its clock, resets, what a fall does, the camera, recording, speed; then learning the
+        clip and the model, each a folder."""
+        gui, s = self.server.gui, self.session
+        self.clip = gui.add_dropdown("Clip", tuple(s.library.names), initial_value=snap["clip"])
+        self.clip.on_update(lambda e: self._from_person(e) and self._call(s.set_clip, self.clip.value))
+        self.timeline = gui.add_slider("Time (s)", 0.0, max(snap["duration"], 0.1), 0.02, 0.0)
+        self.timeline.on_update(lambda e: self._from_person(e) and self._call(s.seek, float(self.timeline.value)))
+        self.play = gui.add_button("Pause" if not snap["paused"] else "Play")
+        self.play.on_click(lambda e: self._call(s.set_paused, not s.snapshot()["paused"]))
+        gui.add_markdown("Play a clip, scrub it, reset the robot, choose the model.")
+        reset = gui.add_button("Reset onto the clip")
+        reset.on_click(lambda e: self._call(s.reset))
+        stand = gui.add_button("Stand here")
+        stand.on_click(lambda e: self._call(s.stand))
+        self.on_fall = gui.add_dropdown("After a fall", tuple(FALL_LABELS.values()),
+                                        initial_value=FALL_LABELS[snap["on_fall"]])
+        self.on_fall.on_update(lambda e: self._from_person(e) and self._call(
+            s.set_on_fall, next(k for k, v in FALL_LABELS.items() if v == self.on_fall.value)))
+        look = gui.add_button("Look at the robot")
+        look.on_click(lambda e: e.client is not None and self.look_at_robot(e.client))
+        self.follow = gui.add_checkbox("Camera follows the robot", True)
+        self.record = gui.add_button("Start recording")
+        self.record.on_click(lambda e: self._call(self._toggle_recording))
+        self.speed = gui.add_slider("Speed", 0.0, 2.0, 0.05, snap["speed"])
+        self.speed.on_update(lambda e: self._from_person(e) and self._call(s.set_speed, float(self.speed.value)))
+        with gui.add_folder("Learn this clip", expand_by_default=False):
+            self._build_learn_folder()
+        with gui.add_folder("Model", expand_by_default=False):
+            self._build_model_folder()
+
+    def _build_learn_folder(self) -> None:
+        """Learn a residual on the clip playing, then perform it with what was learned."""
+        gui = self.server.gui
+        gui.add_markdown("When the BFM cannot track this clip: learn a residual on it (a job on the "
+                         "loaded BFM), then perform the clip with what it learned.")
+        self.learn_iterations = gui.add_number("Iterations", 200, min=1, max=100_000, step=1)
+        learn = gui.add_button("Learn it")
+        learn.on_click(lambda e: self._call(self._learn_clip))
+        self.learned = gui.add_dropdown("Learned policy", ("(none)",), initial_value="(none)")
+        perform = gui.add_button("Perform with it")
+        perform.on_click(lambda e: self._call(self._perform_clip))
+
+    def _build_model_folder(self) -> None:
+        """The checkpoint picker: load one, or unload (no model)."""
+        gui, s = self.server.gui, self.session
+        self.checkpoint = gui.add_dropdown("Checkpoint", ("(none)",), initial_value="(none)")
+        load = gui.add_button("Load checkpoint")
+        load.on_click(lambda e: self._load_checkpoint())
+        unload = gui.add_button("Unload (no model)")
+        unload.on_click(lambda e: self._call(s.unload_checkpoint))
+
+    def _build_control_tab(self, snap: dict) -> None:
+        """Mode presets and one toggle per mask element, grouped root / keypoints / joints."""
+        gui, s = self.server.gui, self.session
+        gui.add_markdown("Which goal elements the BFM sees: a mode preset, or element by element.")
+        self.mode = gui.add_dropdown("Mode preset", tuple(MODES) + ("custom",), initial_value=snap["mode"])
+        self.mode.on_update(lambda e: self._from_person(e) and self.mode.value != "custom"
+                            and self._call(s.set_mode, self.mode.value))
+        self.bits: dict[str, object] = {}
+        for group, names in INTERFACE.groups().items():
+            with gui.add_folder(f"Mask: {group}", expand_by_default=group == "root"):
+                on = gui.add_button_group(f"{group}", ("all", "none"))
+                on.on_click(lambda e, g=group: self._call(s.set_mask_bits, {g: e.target.value == "all"}))
+                for name in names:
+                    box = gui.add_checkbox(name.split(".", 1)[1], name in snap["mask"], hint=name)
+                    box.on_update(lambda e, n=name, b=box: self._from_person(e)
+                                  and self._call(s.set_mask_bits, {n: bool(b.value)}))
+                    self.bits[name] = box
+
+    def _build_goals_tab(self, snap: dict) -> None:
+        """VR targets (on, snap) and the velocity command."""
+        gui, s = self.server.gui, self.session
+        gui.add_markdown("Live goals with no clip underneath: drag the labelled head and hand gizmos "
+                         "(VR), or set a velocity command (locomotion).")
+        self.vr = gui.add_checkbox("VR targets on", snap["vr"]["enabled"])
+        self.vr.on_update(lambda e: self._from_person(e) and self._call(s.set_vr, bool(self.vr.value)))
+        snap_btn = gui.add_button("Snap targets to the robot")
+        snap_btn.on_click(lambda e: self._call(s.snap_vr))
+        gui.add_markdown("**Locomotion** command")
+        self.vel_on = gui.add_checkbox("Velocity command on", snap["velocity"]["enabled"])
+        self.vel_on.on_update(lambda e: self._from_person(e)
+                              and self._call(s.set_velocity, bool(self.vel_on.value)))
+        self.vel = {}
+        commands = (("vx", "vx (m/s)", 1.5), ("vy", "vy (m/s)", 1.0), ("yaw_rate", "yaw rate (rad/s)", 1.5))
+        for key, label, lim in commands:
+            slider = gui.add_slider(label, -lim, lim, 0.05, snap["velocity"][key])
+            slider.on_update(lambda e, k=key, sl=slider: self._from_person(e)
+                             and self._call(s.set_velocity, **{k: float(sl.value)}))
+            self.vel[key] = slider
+
+    def _build_blend_tab(self, snap: dict) -> None:
+        """Composition of two modes (α) and modulation (λ)."""
+        gui, s = self.server.gui, self.session
+        gui.add_markdown("Compose two modes in the latent (α) and modulate it away from the goal-free prior (λ).")
+        self.latent_note = gui.add_markdown("")
+        self.blend_on = gui.add_checkbox("Compose two modes", snap["blend"]["enabled"])
+        self.blend_on.on_update(lambda e: self._from_person(e)
+                                and self._call(s.set_blend, bool(self.blend_on.value)))
+        self.mode_a = gui.add_dropdown("Mode A", tuple(MODES), initial_value=snap["blend"]["mode_a"])
+        self.mode_a.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_a=self.mode_a.value))
+        self.mode_b = gui.add_dropdown("Mode B", tuple(MODES), initial_value=snap["blend"]["mode_b"])
+        self.mode_b.on_update(lambda e: self._from_person(e) and self._call(s.set_blend, mode_b=self.mode_b.value))
+        self.alpha = gui.add_slider("α (A → B)", 0.0, 1.0, 0.05, snap["blend"]["alpha"])
+        self.alpha.on_update(lambda e: self._from_person(e)
+                             and self._call(s.set_blend, alpha=float(self.alpha.value)))
+        self.lam = gui.add_slider("λ (modulation)", 0.0, 3.0, 0.05, snap["lambda"]["value"])
+        self.lam.on_update(lambda e: self._from_person(e) and self._call(s.set_lambda, float(self.lam.value)))
+
+    def _build_sequence_tab(self, snap: dict) -> None:
+        """The loaded sequence as a timeline, with play and stop."""
+        gui, s = self.server.gui, self.session
+        gui.add_markdown("The loaded sequence, segment by segment (PUT /api/sequence loads one): play it "
+                         "from a standing start, or stop it.")
+        self.sequence_view = gui.add_html(timeline_html([], None))
+        self.sequence_play = gui.add_button("Play sequence")
+        self.sequence_play.on_click(lambda e: self._call(s.play_sequence))
+        self.sequence_stop = gui.add_button("Stop sequence")
+        self.sequence_stop.on_click(lambda e: self._call(s.stop_sequence))
+
+    def _build_latents_tab(self) -> None:
+        """The latest t-SNE with the live point (drawn once there is one), and "Recompute"."""
+        gui = self.server.gui
+        gui.add_markdown("Where the live latent sits among the latents of known behaviours.")
+        self.tsne_note = gui.add_markdown("No t-SNE yet.")
+        recompute = gui.add_button("Recompute t-SNE")
+        recompute.on_click(lambda e: self._call(self._submit_tsne))
+        self.tsne_plot = None
+        self._tsne_job = None
+
+    def _build_jobs_tab(self) -> None:
+        """Launch a job, follow one (progress, status, log), cancel it, load its result."""
+        gui, s = self.server.gui, self.session
+        gui.add_markdown("Train in the background (residual on the loaded BFM, proxy, imitation, t-SNE).")
+        self.job_kind = gui.add_dropdown("Kind", tuple(JOB_KINDS), initial_value="residual")
+        with gui.add_folder("Clips", expand_by_default=False):
+            self.job_clips = {n: gui.add_checkbox(n, k == 0) for k, n in enumerate(s.library.names)}
+        self.job_steps = gui.add_number("Steps / iterations", 200, min=1, max=100_000, step=1)
+        launch = gui.add_button("Launch job")
+        launch.on_click(lambda e: self._call(self._launch_job))
+        self.job_pick = gui.add_dropdown("Job", ("(none)",), initial_value="(none)")
+        self.job_bar = gui.add_progress_bar(0.0)
+        self.job_status = gui.add_markdown("")
+        cancel = gui.add_button("Cancel job")
+        cancel.on_click(lambda e: self._job_selected() and self._call(self.jobs.cancel, self._job_selected()))
+        load_job = gui.add_button("Load result into the session")
+        load_job.on_click(lambda e: self._call(self._load_job))
+        self.job_log = gui.add_markdown("")
+
+    def _build_live_metrics(self) -> None:
+        """Keypoint error to the reference and velocity error to the goal, over the last seconds."""
+        gui = self.server.gui
         with gui.add_folder("Live metrics"):
             empty = np.zeros(1)
             self.plot = gui.add_uplot(
