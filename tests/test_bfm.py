@@ -280,8 +280,8 @@ def test_mining_logs_the_deployed_and_the_encoder_path(tiny_lib, proxy_checkpoin
     trainer.train(1, progress=False)
     record = json.loads((tmp_path / "mining.jsonl").read_text().splitlines()[-1])
     prior, posterior = record["eval"], record["eval_posterior"]
-    names = [*tiny_lib.names, "standing"]  # the split's clips and the standing clip, all evaluated
-    assert [c["clip"] for c in prior["clips"]] == [c["clip"] for c in posterior["clips"]] == names
+    # the split's clips (the standing clip is not mined: its share is fixed)
+    assert [c["clip"] for c in prior["clips"]] == [c["clip"] for c in posterior["clips"]] == list(tiny_lib.names)
     assert np.isfinite(prior["mean"]["mpkpe"]) and np.isfinite(posterior["mean"]["mpkpe"])
     assert prior["mean"]["mpkpe"] != posterior["mean"]["mpkpe"]
     assert learning_curve(tmp_path, tmp_path / "curve.png").stat().st_size > 0
@@ -419,37 +419,65 @@ def test_the_deployed_weights_are_an_average_of_the_trained_ones(tiny_lib, proxy
                       tmp_path / "x", library=MotionLibrary(tiny_lib.clips))
 
 
-def test_standing_episodes_get_their_share_of_starts(tiny_lib, proxy_checkpoint, tmp_path):
-    trainer = DAggerTrainer(tiny_config(standing_share=0.25), proxy_checkpoint, tmp_path,
-                            library=MotionLibrary(tiny_lib.clips))
-    assert trainer.library.names[-1] == "standing" and trainer.library.num_clips == tiny_lib.num_clips + 1
-    probs = trainer.library.weights / trainer.library.weights.sum()
-    assert float(probs[-1]) == pytest.approx(0.25)
-    # mining reweights the other clips; the standing share stays pinned
-    trainer.library.weights[0] = 5.0
-    trainer._pin_standing_weight()
-    probs = trainer.library.weights / trainer.library.weights.sum()
-    assert float(probs[-1]) == pytest.approx(0.25)
-    none = DAggerTrainer(tiny_config(standing_share=0.0), proxy_checkpoint, tmp_path / "none",
-                         library=MotionLibrary(tiny_lib.clips))
-    assert "standing" not in none.library.names
-    with pytest.raises(ValueError, match="standing_share"):
-        DAggerTrainer(tiny_config(standing_share=1.0), proxy_checkpoint, tmp_path / "bad",
-                      library=MotionLibrary(tiny_lib.clips))
+def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config(standing_share=0.2, standing_start_share=0.3, standing_start_category="all")
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert trainer.library.names == [*tiny_lib.names, "standing", "walk@from_standing", "stand@from_standing"]
+    assert trainer.mined.names == tiny_lib.names  # mining weighs the split's clips only
+
+    def shares():
+        return (trainer.library.weights / trainer.library.weights.sum()).tolist()
+
+    assert shares()[2:] == pytest.approx([0.2, 0.15, 0.15])
+    # mining reweights the split's clips; the added clips keep their shares
+    trainer.mined.weights = torch.tensor([5.0, 0.1])
+    trainer._sync_weights()
+    assert shares()[2:] == pytest.approx([0.2, 0.15, 0.15])
+    assert shares()[0] / shares()[1] == pytest.approx(50.0)
+    none = DAggerTrainer(tiny_config(standing_share=0.0, standing_start_share=0.0), proxy_checkpoint,
+                         tmp_path / "none", library=MotionLibrary(tiny_lib.clips))
+    assert none.library is none.mined and none.library.names == tiny_lib.names
+    # the default category (locomotion clips of motions/splits.json) has none of the synthetic clips
+    assert DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "d", library=MotionLibrary(tiny_lib.clips)
+                         ).library.names == [*tiny_lib.names, "standing"]
+    for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
+                {"standing_start_category": "dancing"}):
+        with pytest.raises(ValueError, match="standing|category"):
+            DAggerTrainer(tiny_config(**bad), proxy_checkpoint, tmp_path / "bad", library=MotionLibrary(tiny_lib.clips))
 
 
-def test_a_run_resumes_with_a_clip_added_to_its_library(tiny_lib, proxy_checkpoint, tmp_path):
-    """A run checkpointed on the split alone resumes with the standing clip appended: the stored clips keep
-    their mining weights, the new one starts fresh."""
-    old = DAggerTrainer(tiny_config(standing_share=0.0), proxy_checkpoint, tmp_path,
-                        library=MotionLibrary(tiny_lib.clips))
-    old.library.weights[:] = torch.tensor([3.0, 0.5])
-    old.save()
-    new = DAggerTrainer(tiny_config(standing_share=0.2), proxy_checkpoint, tmp_path,
-                        library=MotionLibrary(tiny_lib.clips))
-    assert new.resume_latest()
-    assert new.library.weights[:2].tolist() == [3.0, 0.5]
-    assert float(new.library.weights[-1] / new.library.weights.sum()) == pytest.approx(0.2)
+def test_a_run_whose_mining_covered_the_standing_clip_resumes(tiny_lib, proxy_checkpoint, tmp_path):
+    """Mining state stored with the standing clip among the mined ones: the split's clips keep their
+    weights, the standing clip takes its fixed share."""
+    from bfm.foundation.dagger import mined_clips_only
+
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    trainer.mined.weights = torch.tensor([3.0, 0.5])
+    state = trainer.miner.state_dict()
+    old = {**state, "clip_names": [*state["clip_names"], "standing"],
+           "weights": torch.tensor([3.0, 0.5, 0.1]), "consecutive_failures": torch.tensor([4, 0, 0])}
+    kept = mined_clips_only(old, trainer.mined.names)
+    assert kept["clip_names"] == tiny_lib.names and kept["weights"].tolist() == [3.0, 0.5]
+    assert kept["consecutive_failures"].tolist() == [4, 0]
+    assert mined_clips_only(state, trainer.mined.names) is state
+
+
+def test_a_clip_entered_from_standing_holds_blends_and_plays_on():
+    from bfm.motion.transitions import standing_start
+    from bfm.robot import STAND_ROOT_HEIGHT
+
+    walk = synthetic_clip("walk", seconds=4.0, speed=0.5, yaw_rate=0.0)
+    entered = standing_start(walk, hold_s=0.5, blend_s=1.0, after_s=1.0)
+    assert entered.name == "walk@from_standing" and entered.duration == pytest.approx(2.5)
+    hold = 25
+    np.testing.assert_allclose(entered.root_pos[:hold, 2], STAND_ROOT_HEIGHT)
+    assert np.abs(entered.root_lin_vel[: hold - 1]).max() < 1e-6  # still while holding
+    # the speed rises smoothly to the clip's, and the path then runs parallel to it
+    speed = entered.root_lin_vel[:, 0]
+    assert np.all(np.diff(speed[hold - 1 : hold + 50]) > -1e-6) and speed[-5] == pytest.approx(0.5, abs=1e-3)
+    np.testing.assert_allclose(entered.joint_pos[-1], walk.joint_pos[entered.num_frames - 1 - hold], atol=1e-9)
+    with pytest.raises(ValueError):
+        standing_start(synthetic_clip("short", seconds=0.5), blend_s=1.0)
 
 
 def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoint, tmp_path):

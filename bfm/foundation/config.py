@@ -120,4 +120,11 @@ class BFMTrainConfig:
     # start under every command, while the teacher stood 10 s on the same clip. Its sampling weight is
     # pinned to this share; hard-negative mining reweights the other clips.
     standing_share: float = 0.1
+    # Share of episode starts on the split's clips of this category (motions/splits.json; "all": every
+    # clip; "": none) entered from standing still (bfm.motion.transitions.standing_start), shared equally.
+    # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
+    # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
+    # all eleven such entries of the train split's moving clips, randomisation off and on.
+    standing_start_share: float = 0.15
+    standing_start_category: str = "locomotion"
     run: RunConfig = RunConfig()

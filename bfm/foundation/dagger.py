@@ -31,7 +31,8 @@ from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
 from bfm.motion.clip import standing_clip
-from bfm.motion.library import MotionLibrary
+from bfm.motion.library import MotionLibrary, load_splits
+from bfm.motion.transitions import standing_start
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
@@ -58,12 +59,11 @@ class DAggerTrainer(RunFolder):
         self.config = config
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        if not 0.0 <= config.standing_share < 1.0:
-            raise ValueError("standing_share must be in [0, 1)")
-        library = library if library is not None else MotionLibrary.from_split(config.split)
-        if config.standing_share > 0:
-            library = library.appended(standing_clip(STANDING_SECONDS))
-        self.library = library
+        # Hard-negative mining weighs the split's clips; the clips added to them (standing, standing
+        # starts) get fixed shares of the episode starts.
+        self.mined = library if library is not None else MotionLibrary.from_split(config.split)
+        added, self.pinned_shares = added_clips(config, self.mined)
+        self.library = MotionLibrary(self.mined.clips + added) if added else self.mined
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         if not 0.0 <= config.dagger.ema_decay < 1.0:
@@ -81,8 +81,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("prior_path_weight must be at least 0")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
-        self.miner = HardNegativeMiner(config.mining, self.library)
-        self._pin_standing_weight()
+        self.miner = HardNegativeMiner(config.mining, self.mined)
+        self._sync_weights()
         self._eval_env: TrackingEnv | None = None
         self.iteration = 0
         self.env_steps = 0
@@ -172,13 +172,15 @@ class DAggerTrainer(RunFolder):
         """The weights the BFM is evaluated and shipped with: the average when one is kept."""
         return self.ema if self.ema is not None else self.model
 
-    def _pin_standing_weight(self) -> None:
-        """The standing clip (last in the library) gets its configured share of episode starts."""
-        share = self.config.standing_share
-        if share <= 0:
+    def _sync_weights(self) -> None:
+        """The env's sampling weights: the mined clips' own, and each added clip its fixed share."""
+        if self.library is self.mined:
             return
-        weights = self.library.weights
-        weights[-1] = share / (1.0 - share) * weights[:-1].sum()
+        mined = self.mined.weights
+        k = self.mined.num_clips
+        self.library.weights[:k] = mined
+        rest = 1.0 - float(self.pinned_shares.sum())
+        self.library.weights[k:] = self.pinned_shares / rest * mined.sum()
 
     def train(self, iterations: int, progress: bool = True) -> None:
         cfg = self.config
@@ -228,7 +230,7 @@ class DAggerTrainer(RunFolder):
     @property
     def eval_env(self) -> TrackingEnv:
         if self._eval_env is None:
-            self._eval_env = make_eval_env(self.library, self.env.cfg, randomize=True, seed=self.config.run.seed + 7)
+            self._eval_env = make_eval_env(self.mined, self.env.cfg, randomize=True, seed=self.config.run.seed + 7)
         return self._eval_env
 
     def mine(self) -> None:
@@ -242,7 +244,7 @@ class DAggerTrainer(RunFolder):
         posterior = evaluate(self.policy(mode).with_latent("posterior"), self.eval_env, max_seconds=seconds)
         self.model.train()
         self.miner.update(result, self.iteration)
-        self._pin_standing_weight()
+        self._sync_weights()
         record = self.miner.history[-1]
         self.writer.add_scalar("mining/success_rate", record["success_rate"], self.iteration)
         self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
@@ -288,8 +290,8 @@ class DAggerTrainer(RunFolder):
             group["lr"] = self.config.dagger.learning_rate_at(self.iteration)
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
-        self.miner.load_state_dict(state["miner"])
-        self._pin_standing_weight()
+        self.miner.load_state_dict(mined_clips_only(state["miner"], self.mined.names))
+        self._sync_weights()
         self.env.curriculum.scale = state["curriculum_scale"]
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
@@ -326,3 +328,41 @@ class DAggerTrainer(RunFolder):
         if self.ema is None:
             return
         self.ema.load_state_dict(state if state is not None else self.model.state_dict())
+
+
+def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
+    """The clips appended to the split's (standing still; the chosen category entered from standing) and
+    each one's share of episode starts."""
+    if not 0.0 <= config.standing_share < 1.0 or not 0.0 <= config.standing_start_share < 1.0:
+        raise ValueError("standing_share and standing_start_share must be in [0, 1)")
+    if config.standing_share + config.standing_start_share >= 1.0:
+        raise ValueError("standing_share + standing_start_share must leave a share for the split's clips")
+    clips, shares = [], []
+    if config.standing_share > 0:
+        clips.append(standing_clip(STANDING_SECONDS))
+        shares.append(config.standing_share)
+    category = config.standing_start_category
+    if config.standing_start_share > 0 and category:
+        if category == "all":
+            names = set(split.names)
+        else:
+            categories = load_splits()["categories"]
+            if category not in categories:
+                raise ValueError(f"unknown clip category '{category}'; motions/splits.json has "
+                                 f"{sorted(categories)} (or 'all')")
+            names = set(categories[category])
+        entered = [standing_start(c) for c in split.clips if c.name in names]
+        clips += entered
+        shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
+    return clips, torch.tensor(shares, dtype=torch.float32)
+
+
+def mined_clips_only(state: dict, names: list[str]) -> dict:
+    """A miner's stored state less the clips that are no longer mined (a run whose mining once covered
+    the standing clip): their weights are fixed shares now."""
+    keep = [i for i, name in enumerate(state["clip_names"]) if name in names]
+    if len(keep) == len(state["clip_names"]):
+        return state
+    index = torch.tensor(keep, dtype=torch.long)
+    return {**state, "clip_names": [state["clip_names"][i] for i in keep], "weights": state["weights"][index],
+            "consecutive_failures": state["consecutive_failures"][index]}
