@@ -48,7 +48,7 @@ class TablesConfig:
     # reference state: the share of windows tracked to their end separates methods that all fall within
     # minutes of a whole clip. None: whole clips.
     heldout_windows: tuple[float, float] | None = (10.0, 5.0)
-    randomize: bool = False
+    randomize: bool = False  # Table II randomisation on in every evaluation
     max_seconds: float | None = None  # judge long clips on their first part only (quick tables)
 
 
@@ -256,11 +256,17 @@ def write_tables(builder: TableBuilder, output: Path, command: str = "") -> list
 
 
 # --- composition sweep ------------------------------------------------------------------------------
+# A world's score ends at its first frame past this mean link distance, as in the evaluation runner.
+COMPOSE_FAILURE_MM = 500.0
+
+
 @torch.no_grad()
-def composition_sweep(policy, library: MotionLibrary, clip: str, mode_a: str, mode_b: str,
-                      alphas: np.ndarray, seconds: float | None = None) -> dict:
-    """Track one clip from its start with z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), one world per
-    alpha (all in one batch), and report each alpha's tracking error and survival."""
+def composition_sweeps(policy, library: MotionLibrary, clips: list[str] | tuple[str, ...], mode_a: str, mode_b: str,
+                       alphas: np.ndarray, seconds: float | None = None) -> dict:
+    """Track each clip from its start with z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), one world per
+    (clip, alpha), all in one batch. Per clip and alpha: ``tracked``, the share of the clip's steps followed
+    before the first frame past 0.5 m mean link distance (1 when tracked to its end), and the paper's errors
+    averaged over those steps (randomisation off, no resets)."""
     from bfm.foundation.latent import LatentRule
     from bfm.foundation.modes import mode_mask
     from bfm.rollout import run_rollout
@@ -268,48 +274,73 @@ def composition_sweep(policy, library: MotionLibrary, clip: str, mode_a: str, mo
     from bfm.sim.randomization import RandomizationConfig
 
     alphas = np.asarray(alphas, dtype=np.float32)
-    if alphas.ndim != 1 or len(alphas) == 0:
+    if alphas.ndim != 1 or len(alphas) == 0 or (alphas < 0).any() or (alphas > 1).any():
         raise ValueError("alphas must be a non-empty list of numbers in [0, 1]")
-    c = library.clip_index(clip)
-    one = MotionLibrary([library.clips[c]])
-    cfg = dataclasses.replace(policy.config.env, num_envs=len(alphas), randomization=RandomizationConfig.off(),
+    clips = list(dict.fromkeys(clips))
+    if not clips:
+        raise ValueError("name at least one clip")
+    chosen = MotionLibrary([library.clips[library.clip_index(name)] for name in clips])
+    n_alpha, n = len(alphas), len(clips) * len(alphas)
+    cfg = dataclasses.replace(policy.config.env, num_envs=n, randomization=RandomizationConfig.off(),
                               termination_distance=1.0e9,
                               termination_curriculum=dataclasses.replace(policy.config.env.termination_curriculum,
                                                                          enabled=False))
-    env = TrackingEnv(cfg, one)
-    n = len(alphas)
-    env.reset_to(torch.arange(n), torch.zeros(n, dtype=torch.long), torch.zeros(n))
-    duration = float(one.duration[0]) if seconds is None else min(seconds, float(one.duration[0]))
-    steps = int(duration / env.dt)
-    rule = LatentRule(torch.as_tensor(mode_mask(mode_a)), torch.as_tensor(mode_mask(mode_b)), torch.as_tensor(alphas))
-    record = run_rollout(policy.model, env, rule, steps)
+    env = TrackingEnv(cfg, chosen)
+    clip_of_world = torch.arange(len(clips)).repeat_interleave(n_alpha)
+    env.reset_to(torch.arange(n), clip_of_world, torch.zeros(n))
+    durations = [float(d) if seconds is None else min(seconds, float(d)) for d in chosen.duration]
+    clip_steps = torch.tensor([max(1, int(d / env.dt)) for d in durations])  # (clips,)
+    rule = LatentRule(torch.as_tensor(mode_mask(mode_a)), torch.as_tensor(mode_mask(mode_b)),
+                      torch.as_tensor(alphas).repeat(len(clips)))
+    record = run_rollout(policy.model, env, rule, int(clip_steps.max()))
     env.close()
-    # failure as in the evaluation runner: the first frame past 0.5 m mean link distance ends a world's score
-    failed = record.errors["mpkpe"] > 500.0
-    alive = (torch.cumsum(failed.int(), 0) - failed.int()) == 0
+    steps = clip_steps[clip_of_world]  # (N,)
+    in_clip = torch.arange(len(record.terminated)).unsqueeze(1) < steps  # (T, N): worlds of shorter clips stop
+    failed = (record.errors["mpkpe"] > COMPOSE_FAILURE_MM) & in_clip
+    alive = ((torch.cumsum(failed.int(), 0) - failed.int()) == 0) & in_clip
     weights = alive.float()
-    out = {"clip": clip, "mode_a": mode_a, "mode_b": mode_b, "seconds": duration, "alphas": alphas.tolist()}
-    for name in METRIC_NAMES:
-        out[name] = ((record.errors[name] * weights).sum(0) / weights.sum(0).clamp_min(1)).tolist()
-    out["survival"] = weights.mean(0).tolist()
-    return out
+    per_clip = []
+    for c, name in enumerate(clips):
+        worlds = slice(c * n_alpha, (c + 1) * n_alpha)
+        w = weights[:, worlds]
+        entry = {"clip": name, "seconds": durations[c], "steps": int(clip_steps[c])}
+        for metric in METRIC_NAMES:
+            entry[metric] = ((record.errors[metric][:, worlds] * w).sum(0) / w.sum(0).clamp_min(1)).tolist()
+        entry["tracked"] = (w.sum(0) / clip_steps[c]).clamp(max=1.0).tolist()
+        per_clip.append(entry)
+    return {"mode_a": mode_a, "mode_b": mode_b, "alphas": alphas.tolist(), "failure_mm": COMPOSE_FAILURE_MM,
+            "clips": per_clip}
+
+
+def composition_sweep(policy, library: MotionLibrary, clip: str, mode_a: str, mode_b: str,
+                      alphas: np.ndarray, seconds: float | None = None) -> dict:
+    """``composition_sweeps`` on one clip, as one flat record (clip, modes, alphas, errors, tracked)."""
+    sweeps = composition_sweeps(policy, library, [clip], mode_a, mode_b, alphas, seconds)
+    return {"mode_a": mode_a, "mode_b": mode_b, "alphas": sweeps["alphas"], "failure_mm": sweeps["failure_mm"],
+            **sweeps["clips"][0]}
 
 
 def plot_sweep(sweep: dict, path: Path) -> Path:
+    """Tracking error (MPKPE) and share of the clip tracked against alpha, one line per clip, side by side;
+    ``sweep`` from ``composition_sweeps`` or ``composition_sweep``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot(sweep["alphas"], sweep["mpkpe"], "o-")
-    ax[0].set_xlabel(f"alpha ({sweep['mode_a']} -> {sweep['mode_b']})")
-    ax[0].set_ylabel("MPKPE (mm)")
-    ax[1].plot(sweep["alphas"], sweep["survival"], "o-", color="tab:green")
-    ax[1].set_xlabel("alpha")
-    ax[1].set_ylabel("share of the clip tracked (< 0.5 m)")
+    clips = sweep["clips"] if "clips" in sweep else [sweep]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    for entry in clips:
+        label = f"{entry['clip']} ({entry['seconds']:.1f} s)"
+        ax[0].plot(sweep["alphas"], entry["mpkpe"], "o-", ms=4, label=label)
+        ax[1].plot(sweep["alphas"], entry["tracked"], "o-", ms=4, label=label)
+    ax[0].set_xlabel(f"alpha (0: {sweep['mode_a']}, 1: {sweep['mode_b']})")
+    ax[0].set_ylabel("MPKPE (mm) over the steps tracked")
+    ax[1].set_xlabel(f"alpha (0: {sweep['mode_a']}, 1: {sweep['mode_b']})")
+    ax[1].set_ylabel(f"share of the clip tracked (< {sweep['failure_mm'] / 1000:g} m)")
     ax[1].set_ylim(0, 1.05)
-    fig.suptitle(f"Composition sweep on {sweep['clip']} ({sweep['seconds']:.1f} s)")
+    ax[1].legend(fontsize=7, loc="lower center")
+    fig.suptitle("Composition sweep: z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), each clip from its start")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -51,7 +51,7 @@ class DAggerConfig:
     # at a constant 6e-4 the deployed path's loss stopped falling (1.4-1.6 from 3.7 M to 6.8 M samples)
     # while its tracking swung between 0.36 and 0.79 of the clips from one evaluation to the next.
     learning_rate_final: float | None = None
-    lr_ramp: tuple[int, int] = (0, 0)
+    lr_ramp: tuple[int, int] = (0, 0)  # (start, end) iterations of the rate's ramp; (0, 0): no ramp
     # Polyak average of the weights kept beside the trained ones (0: none): the deployed BFM, the mining
     # evaluations and the exported file use it, the rollouts the trained weights. Per minibatch step;
     # 0.998 averages over ~500 steps (~40 iterations, ~250 k samples).
@@ -126,5 +126,5 @@ class BFMTrainConfig:
     # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
     # all eleven such entries of the train split's moving clips, randomisation off and on.
     standing_start_share: float = 0.15
-    standing_start_category: str = "locomotion"
+    standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
     run: RunConfig = RunConfig()
