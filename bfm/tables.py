@@ -329,7 +329,7 @@ def plot_sweep(sweep: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     clips = sweep["clips"] if "clips" in sweep else [sweep]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8 + 0.25 * ((len(clips) + 1) // 2)))
     for entry in clips:
         label = f"{entry['clip']} ({entry['seconds']:.1f} s)"
         ax[0].plot(sweep["alphas"], entry["mpkpe"], "o-", ms=4, label=label)
@@ -339,9 +339,10 @@ def plot_sweep(sweep: dict, path: Path) -> Path:
     ax[1].set_xlabel(f"alpha (0: {sweep['mode_a']}, 1: {sweep['mode_b']})")
     ax[1].set_ylabel(f"share of the clip tracked (< {sweep['failure_mm'] / 1000:g} m)")
     ax[1].set_ylim(0, 1.05)
-    ax[1].legend(fontsize=7, loc="lower center")
+    handles, labels = ax[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(len(clips), 2), frameon=False)
     fig.suptitle("Composition sweep: z = (1 - alpha) mu(s, g m_A) + alpha mu(s, g m_B), each clip from its start")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 * ((len(clips) + 1) // 2), 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -12,7 +12,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BFM_FILE=${BFM:-checkpoints/bfm/bfm.pt}
 PROXY_FILE=${PROXY:-checkpoints/proxy/proxy.pt}
-COMPOSE_CLIP=${COMPOSE_CLIP:-jog_forward_loop_003__A021}
+# COMPOSE_CLIPS: the composition sweep's clips, names separated by spaces (default: training clips, a jog,
+# a walk, a sidestep and a turn on the spot)
+COMPOSE_DEFAULT="jog_forward_loop_003__A021 walk_forward_loop_002__A022 walk_sideway_left_loop_002__A021"
+COMPOSE_DEFAULT+=" idle_turn_360_001__A047"
+read -r -a COMPOSE_CLIPS <<< "${COMPOSE_CLIPS:-$COMPOSE_DEFAULT}"
 RESIDUAL_CLIP=${RESIDUAL_CLIP:-jog_backward_loop_003__A023}  # test split: never seen in training
 RESIDUAL_ITERATIONS=${RESIDUAL_ITERATIONS:-300}
 RUNS=${RUNS:-runs}
@@ -33,7 +37,7 @@ for step in "${STEPS[@]}"; do
       done
       "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --output "$TABLES_OUT" ;;
     compose)
-      "$B" eval compose "$BFM_FILE" --clip "$COMPOSE_CLIP" --output reports/composition ;;
+      "$B" eval compose "$BFM_FILE" --clips "${COMPOSE_CLIPS[@]}" --output reports/composition ;;
     tsne)
       "$B" tsne --checkpoint "$BFM_FILE" --output reports/tsne ;;
     residual)

@@ -120,14 +120,52 @@ def test_composition_sweep_one_point_per_alpha(libraries, policy_files, tmp_path
     policy = BFMPolicy.load(bfm)
     alphas = np.linspace(0, 1, 5)
     sweep = composition_sweep(policy, libraries["train"], "walk", "root_only", "keypoints_only", alphas, seconds=0.4)
-    assert sweep["alphas"] == pytest.approx(alphas.tolist())
-    assert len(sweep["mpkpe"]) == 5 and all(0 <= s <= 1 for s in sweep["survival"])
+    assert sweep["alphas"] == pytest.approx(alphas.tolist()) and sweep["clip"] == "walk" and sweep["steps"] == 20
+    assert len(sweep["mpkpe"]) == 5 and all(0 <= s <= 1 for s in sweep["tracked"])
     assert sweep["mpkpe"][0] != sweep["mpkpe"][-1]  # the two modes differ
     assert plot_sweep(sweep, tmp_path / "c.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="alpha"):
         composition_sweep(policy, libraries["train"], "walk", "root_only", "keypoints_only", np.array([0.5, 1.5]))
 
 
+def test_composition_sweeps_batch_clips_of_different_lengths_as_one_sweep_each(policy_files, tmp_path):
+    """Clips swept in one batch score as each swept alone; a shorter clip is judged on its own length."""
+    from bfm.tables import composition_sweeps
+
+    _, bfm = policy_files
+    policy = BFMPolicy.load(bfm)
+    library = MotionLibrary([synthetic_clip("walk", seconds=1.0), synthetic_clip("short", seconds=0.3, speed=0.6)])
+    alphas = np.array([0.0, 0.5, 1.0])
+    sweeps = composition_sweeps(policy, library, ["short", "walk"], "root_only", "keypoints_only", alphas, seconds=0.6)
+    assert [e["clip"] for e in sweeps["clips"]] == ["short", "walk"] and sweeps["failure_mm"] == 500.0
+    short, walk = sweeps["clips"]
+    assert (short["steps"], walk["steps"]) == (15, 30) and short["seconds"] == pytest.approx(0.3)
+    for entry in sweeps["clips"]:
+        alone = composition_sweep(policy, library, entry["clip"], "root_only", "keypoints_only", alphas,
+                                  seconds=0.6)
+        assert entry["mpkpe"] == pytest.approx(alone["mpkpe"], rel=1e-4)
+        assert entry["tracked"] == pytest.approx(alone["tracked"])
+        assert all(0 <= t <= 1 for t in entry["tracked"]) and len(entry["mpjpe"]) == 3
+    json.dumps(sweeps)  # the command writes it as it is
+    assert plot_sweep(sweeps, tmp_path / "sweeps.png").stat().st_size > 1000
+    with pytest.raises(KeyError):
+        composition_sweeps(policy, library, ["walk", "nope"], "root_only", "keypoints_only", alphas)
+
+
+def test_compose_command_writes_one_record_per_clip(policy_files, tmp_path, capsys):
+    from bfm.commands.eval_cmd import eval_compose
+
+    _, bfm = policy_files
+    clips = ("walk_forward_loop_002__A022", "walk_sideway_left_loop_002__A021")
+    assert eval_compose(bfm, clips=clips, steps=2, seconds=0.2, output=tmp_path) == 0
+    data = json.loads((tmp_path / "composition.json").read_text())
+    assert [e["clip"] for e in data["clips"]] == list(clips) and data["alphas"] == [0.0, 1.0]
+    assert all(len(e["mpkpe"]) == len(e["tracked"]) == 2 for e in data["clips"])
+    assert (tmp_path / "composition.png").stat().st_size > 1000
+    printed = capsys.readouterr().out
+    assert all(c in printed for c in clips)
+    with pytest.raises(SystemExit, match="unknown clips"):
+        eval_compose(bfm, clips=("nope",), output=tmp_path)
 def test_the_held_out_set_is_judged_in_windows(tmp_path):
     from bfm.tables import set_library
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
+import tyro
 from tyro.conf import Positional
 
 from bfm.tables import TablesConfig
@@ -153,36 +154,53 @@ def eval_tables(config: TablesConfig = TablesConfig(), output: Path = Path("repo
     return 0
 
 
-def eval_compose(checkpoint: Positional[Path], clip: str, mode_a: str = "root_only", mode_b: str = "keypoints_only",
-                 steps: int = 11, seconds: float | None = None, output: Path = Path("reports/composition")) -> int:
-    """Composition sweep: alpha from 0 to 1 between two control modes on one clip; PNG and JSON.
+# Training clips the composition sweep tracks by default: a jog, a walk, a sidestep and a turn on the spot.
+COMPOSE_CLIPS = ("jog_forward_loop_003__A021", "walk_forward_loop_002__A022", "walk_sideway_left_loop_002__A021",
+                 "idle_turn_360_001__A047")
+
+
+def eval_compose(checkpoint: Positional[Path],
+                 clips: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--clip",))] = COMPOSE_CLIPS,
+                 mode_a: str = "root_only", mode_b: str = "keypoints_only", steps: int = 11,
+                 seconds: float | None = None, output: Path = Path("reports/composition")) -> int:
+    """Composition sweep: alpha from 0 to 1 between two control modes on several clips; one PNG and JSON.
 
     Args:
         checkpoint: A BFM policy file.
-        clip: A clip name of the fetched set (see `bfm motions list`).
+        clips: Clip names of the fetched set (see `bfm motions list`), each tracked from its start.
         mode_a: The mode at alpha = 0.
         mode_b: The mode at alpha = 1.
         steps: Number of alphas, evenly from 0 to 1.
-        seconds: Track only the clip's first SECONDS.
+        seconds: Track only each clip's first SECONDS.
         output: Folder for composition.png and composition.json.
     """
     import numpy as np
 
     from bfm.foundation.policy import BFMPolicy
     from bfm.motion.library import MotionLibrary
-    from bfm.tables import composition_sweep, plot_sweep
+    from bfm.tables import composition_sweeps, plot_sweep
 
     if steps < 2:
         raise SystemExit("--steps must be at least 2")
+    if not clips:
+        raise SystemExit("--clips needs at least one clip")
+    library = MotionLibrary.from_split("all")
+    unknown = [c for c in clips if c not in library.names]
+    if unknown:
+        raise SystemExit(f"unknown clips {unknown}; see `bfm motions list`")
     policy = BFMPolicy.load(checkpoint)
-    sweep = composition_sweep(policy, MotionLibrary.from_split("all"), clip, mode_a, mode_b,
-                              np.linspace(0.0, 1.0, steps), seconds)
+    sweep = composition_sweeps(policy, library, clips, mode_a, mode_b, np.linspace(0.0, 1.0, steps), seconds)
+    sweep["checkpoint"] = str(checkpoint)
     output.mkdir(parents=True, exist_ok=True)
     (output / "composition.json").write_text(json.dumps(sweep, indent=2))
     png = plot_sweep(sweep, output / "composition.png")
-    for a, e, s in zip(sweep["alphas"], sweep["mpkpe"], sweep["survival"], strict=True):
-        print(f"alpha {a:.2f}: MPKPE {e:7.1f} mm, tracked {s:.2f} of the clip")
-    print(f"wrote {png}")
+    print(f"alpha from {mode_a} (0) to {mode_b} (1); MPKPE in mm over the steps tracked, tracked = share of the clip")
+    width = max(len(e["clip"]) for e in sweep["clips"])
+    print(f"{'alpha':>{width}s}  " + " ".join(f"{a:>11.2f}" for a in sweep["alphas"]))
+    for e in sweep["clips"]:
+        print(f"{e['clip']:>{width}s}  " + " ".join(f"{m:6.0f} {t:4.2f}" for m, t in zip(e["mpkpe"], e["tracked"],
+                                                                                      strict=True)))
+    print(f"wrote {png} and {output / 'composition.json'}")
     return 0
 
 

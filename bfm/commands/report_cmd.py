@@ -97,6 +97,10 @@ def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path(
          seconds: float = 4.0, perplexity: float = 30.0) -> int:
     """t-SNE of BFM latents for standing, walking forward/backward and sidesteps; writes PNG and JSON.
 
+    Beside the picture, on the latents and on the 2-D points: the silhouette score of the five groups, how
+    near the left and right sidesteps are to mirror images about the forward-backward axis through
+    standing, and more (defined in ``bfm.tsne``); printed, in the JSON under ``structure`` and on the PNG.
+
     Args:
         checkpoint: A BFM policy file.
         output: Folder for tsne.png and tsne.json.
@@ -109,8 +113,12 @@ def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path(
     policy = BFMPolicy.load(checkpoint)
     latents, labels = tsne_lib.collect_latents(policy, seconds=seconds)
     points = tsne_lib.project(latents, perplexity=perplexity)
-    png, js = tsne_lib.save(points, labels, output)
-    print(f"{len(labels)} latents -> {png}, {js}")
+    numbers = tsne_lib.structure(latents, points, labels)
+    png, js = tsne_lib.save(points, labels, output, numbers=numbers)
+    print(f"{len(labels)} latents ({', '.join(f'{g} {n}' for g, n in numbers['counts'].items())})")
+    for line in tsne_lib.summary_lines(numbers):
+        print("  " + line)
+    print(f"wrote {png}, {js}")
     return 0
 
 
