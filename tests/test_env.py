@@ -351,7 +351,7 @@ def test_a_reference_placed_at_the_robot_keeps_its_motion(small_lib):
                        quat_mul(turn, ref.root_quat), ref.joint_pos), -1)
     env.place(torch.arange(2), moved.double().numpy(), np.zeros((2, env.backend.model.nv)))
     before = env.control_goal()
-    env.place_reference_at_robot(torch.arange(2))
+    env.keep_reference_near_robot(torch.arange(2))
     now = env.reference()
     assert torch.allclose(now.root_pos[:, :2], env.robot.root_pos[:, :2], atol=1e-4)
     assert torch.allclose(quat_to_rpy(now.root_quat)[:, 2], quat_to_rpy(env.robot.root_quat)[:, 2], atol=1e-4)
@@ -378,3 +378,25 @@ def test_which_masks_say_where_the_robot_should_be():
     masks = torch.stack([torch.as_tensor(mode_mask(m)) for m in ("tracking", "vr", "locomotion", "joints_only",
                                                                   "none", "root_only")])
     assert INTERFACE.places(masks).tolist() == [True, True, False, False, False, True]
+
+
+def test_a_leashed_reference_keeps_its_lead_up_to_the_leash(small_lib):
+    from bfm.rotations import quat_from_yaw, quat_mul, quat_to_rpy, wrap_angle
+
+    env = make_env(small_lib, n=3)
+    env.reset_to(torch.arange(3), torch.zeros(3, dtype=torch.long), torch.tensor([1.0, 1.0, 1.0]))
+    ref = env.library.state(env.clip_ids, env.times)
+    # robots 0.05, 0.5 and 1.0 m behind their clips, the last also turned by 0.6 rad
+    turn = quat_from_yaw(torch.tensor([0.0, 0.0, 0.6]))
+    moved = torch.cat((ref.root_pos - torch.tensor([[0.05, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+                       quat_mul(turn, ref.root_quat), ref.joint_pos), -1)
+    env.place(torch.arange(3), moved.double().numpy(), np.zeros((3, env.backend.model.nv)))
+    env.keep_reference_near_robot(torch.arange(3), max_distance=0.2, max_yaw=0.25)
+    now = env.reference()
+    gap = (now.root_pos[:, :2] - env.robot.root_pos[:, :2]).norm(dim=-1)
+    assert gap[0] == pytest.approx(0.05, abs=2e-3)  # inside the leash: left where it was
+    assert gap[1:].tolist() == pytest.approx([0.2, 0.2], abs=2e-3)  # pulled in to the leash, no further
+    heading = wrap_angle(quat_to_rpy(now.root_quat)[:, 2] - quat_to_rpy(env.robot.root_quat)[:, 2])
+    assert heading[:2].abs().max() < 1e-3 and float(heading[2].abs()) == pytest.approx(0.25, abs=1e-3)
+    assert torch.allclose(now.joint_pos, ref.joint_pos)
+    env.close()

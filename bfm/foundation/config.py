@@ -76,13 +76,16 @@ class DAggerConfig:
     # trains only through z ~ q; the deployed path it adds is the paper's (prior mean, then decoder).
     prior_path_weight: float = 1.0
     # Worlds whose mask says nothing of where the robot should be (a velocity command, joints only, the
-    # empty mask) have their clip moved onto the robot's root place and heading before every step
-    # (TrackingEnv.place_reference_at_robot), so the teacher's label is the clip's motion from where the
-    # robot is rather than a catch-up to where the clip is, which such a goal cannot tell the student, and
-    # their episodes end on a wrong pose or a fall rather than on drifting 0.3 m from the clip's place.
-    # Without it, locomotion mode fell on 57% of the training clips while the same clips in tracking mode
-    # fell on 29%. MaskedMimic-style distillations keep the reference fixed; a choice of this project.
+    # empty mask) keep their clip's root within reference_leash (m, rad) of the robot's root place and
+    # heading before every step (TrackingEnv.keep_reference_near_robot). Without it, locomotion mode fell
+    # on 57% of the training clips where tracking mode fell on 29%: the teacher's label is a catch-up to
+    # wherever the clip has gone, which such a goal cannot tell the student, and episodes ended on the
+    # drift. With the clip put exactly on the robot every step no command made it fall, but a standing
+    # robot stayed standing at 0.5 m/s (the teacher walks by catching up, and there was nothing to catch up
+    # to); the leash leaves it the catching up of ordinary tracking. A choice of this project: MaskedMimic-
+    # style distillations keep the reference where it is.
     place_reference: bool = True
+    reference_leash: tuple[float, float] = (0.15, 0.25)
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

@@ -97,7 +97,8 @@ class DAggerTrainer(RunFolder):
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
             if self.config.dagger.place_reference:
-                env.place_reference_at_robot(torch.nonzero(~env.interface.places(self.masks)).squeeze(-1))
+                env.keep_reference_near_robot(torch.nonzero(~env.interface.places(self.masks)).squeeze(-1),
+                                              *self.config.dagger.reference_leash)
             proprio, goal, privileged = env.real_proprio(), env.control_goal(), env.privileged_observation()
             teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
             mu_p, _ = model.encode_prior(proprio, goal, self.masks)

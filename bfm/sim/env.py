@@ -18,7 +18,7 @@ import torch
 from bfm.interface import INTERFACE, ControlInterface
 from bfm.motion.library import MotionLibrary, ReferenceState
 from bfm.robot import G1
-from bfm.rotations import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse, quat_to_rpy
+from bfm.rotations import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse, quat_to_rpy, wrap_angle
 from bfm.sim import observations as obs_terms
 from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
 from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
@@ -131,7 +131,7 @@ class TrackingEnv:
         self.frame_dim = obs_terms.real_proprio_frame_dim(nj)
         self.history = torch.zeros(n, config.history_length, self.frame_dim, **f32)
         # Where each world plays its clip: the clip's frames turned by ref_yaw about the vertical and
-        # shifted by ref_shift (identity until ``place_reference_at_robot``).
+        # shifted by ref_shift (identity until ``keep_reference_near_robot``).
         self.ref_yaw = torch.zeros(n, **f32)
         self.ref_shift = torch.zeros(n, 3, **f32)
         self._reference_moved = False
@@ -202,22 +202,34 @@ class TrackingEnv:
             body_lin_vel=quat_rotate(qb, ref.body_lin_vel), body_ang_vel=quat_rotate(qb, ref.body_ang_vel),
         )
 
-    def place_reference_at_robot(self, env_ids: torch.Tensor) -> None:
-        """Move these worlds' clips so that the reference's root, now, stands where the robot's root is and
-        faces its heading (height, tilt and everything else of the clip unchanged); the clip plays on from
-        there. Goals that say nothing of place (velocities, height, joints) are unchanged by this; the
-        reference's place is then the robot's own, so tracking it asks for the clip's motion, not a return
-        to where the clip is."""
+    def keep_reference_near_robot(self, env_ids: torch.Tensor, max_distance: float = 0.0,
+                                  max_yaw: float = 0.0) -> None:
+        """Move these worlds' clips as little as needed for the reference's root, now, to lie within
+        ``max_distance`` (m, on the floor) of the robot's root and within ``max_yaw`` (rad) of its heading
+        (0, 0: exactly on it); the clip plays on from there, its height, tilt and everything else unchanged.
+        Goals that say nothing of place (velocities, height, joints) do not change; tracking the
+        reference then asks for the clip's motion with at most that much catching up, never a walk back
+        to wherever the clip has gone."""
         env_ids = torch.as_tensor(env_ids, device=self.device).long()
         if len(env_ids) == 0:
             return
         raw = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
-        root_pos, root_quat = self.robot.root_pos[env_ids], self.robot.root_quat[env_ids]
-        yaw = quat_to_rpy(root_quat)[:, 2] - quat_to_rpy(raw.root_quat)[:, 2]
-        shift = root_pos - quat_rotate(quat_from_yaw(yaw), raw.root_pos)
+        yaw, shift = self.ref_yaw[env_ids], self.ref_shift[env_ids]
+        robot_pos, robot_yaw = self.robot.root_pos[env_ids], quat_to_rpy(self.robot.root_quat[env_ids])[:, 2]
+        robot_xy = torch.cat((robot_pos[:, :2], torch.zeros_like(robot_pos[:, :1])), -1)
+        # heading: turn the clip about the robot's root by the excess over max_yaw
+        error = wrap_angle(yaw + quat_to_rpy(raw.root_quat)[:, 2] - robot_yaw)
+        turn = error - error.clamp(-max_yaw, max_yaw)
+        yaw = yaw - turn
+        shift = quat_rotate(quat_from_yaw(-turn), shift - robot_xy) + robot_xy
+        # place: pull the clip's root towards the robot's by the excess over max_distance
+        offset = quat_rotate(quat_from_yaw(yaw), raw.root_pos) + shift - robot_pos
+        offset[:, 2] = 0.0
+        distance = offset.norm(dim=-1, keepdim=True)
+        excess = (distance - max_distance).clamp_min(0.0) / distance.clamp_min(1e-9)
+        shift = shift - offset * excess
         shift[:, 2] = 0.0
-        self.ref_yaw[env_ids] = yaw
-        self.ref_shift[env_ids] = shift
+        self.ref_yaw[env_ids], self.ref_shift[env_ids] = yaw, shift
         self._reference_moved = True
         self._refresh_reference()
 
