@@ -484,7 +484,9 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
     """A velocity command says nothing of place: those worlds' clips follow the robot; tracking's do not."""
     def shifts(mode: str, place: bool) -> torch.Tensor:
         cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode=mode), standing_share=0.0)
-        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, place_reference=place))
+        # a leash of zero: the clip on the robot at every step (the default leash lets a few steps' drift be)
+        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, place_reference=place,
+                                                                  reference_leash=(0.0, 0.0)))
         trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / f"{mode}{place}",
                                 library=MotionLibrary(tiny_lib.clips))
         trainer.collect()

@@ -85,7 +85,7 @@ class DAggerConfig:
     # to); the leash leaves it the catching up of ordinary tracking. A choice of this project: MaskedMimic-
     # style distillations keep the reference where it is.
     place_reference: bool = True
-    reference_leash: tuple[float, float] = (0.15, 0.25)
+    reference_leash: tuple[float, float] = (0.15, 0.25)  # (m, rad) a placeless clip's root may lead the robot's
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"
