@@ -1,7 +1,7 @@
 """The studio in a real browser (Debian's chromium through playwright): the viser page says there is no
 checkpoint, a mask toggle, the λ slider and a dragged VR gizmo each reach the session (checked through
-the API), the web pages show the session, a job's live log and an evaluation table; the screenshot of
-the 3D studio goes to docs/screenshot.png for the README. Then, on a running studio: the follow camera
+the API), the web pages show the session, a job's live log and an evaluation table; a screenshot of
+the 3D studio is taken. Then, on a running studio: the follow camera
 keeps the robot in the middle half of the view for 20 s and the status never moves the tabs; the drive
 page's keyboard ramps the velocity command, sent at 20 Hz or more; a 10 s recording downloads as npz,
 CSV and BVH."""
@@ -20,7 +20,6 @@ from studio.testing import StudioProcess, wait_for
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "screenshot.png"
 
 pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists(),
                                 reason="Debian chromium is not installed (scripts/setup.sh installs it as root)")
@@ -132,8 +131,7 @@ def test_studio_in_a_browser(studio, browser, tmp_path):
         page.get_by_role("button", name="Look at the robot").click()  # a drag may have turned the camera
         page.get_by_role("tab", name="Blend").click()
         page.wait_for_timeout(1500)
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SCREENSHOT))
+        page.screenshot(path=str(tmp_path / "studio.png"))  # the README's is scripts/screenshot.py's
         page.close()
 
         mark('# The web pages beside')
