@@ -512,3 +512,17 @@ def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients()
         grads.append([p.grad.clone() for p in model.decoder.parameters()])
     for together, apart in zip(*grads, strict=True):
         torch.testing.assert_close(together, apart)
+
+
+def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config(standing_share=0.0, standing_start_share=0.9, standing_start_category="all",
+                      standing_start_locomotion_prob=1.0)
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    entries = trainer.entries.nonzero().squeeze(-1)
+    assert [trainer.library.names[i] for i in entries] == ["walk@from_standing", "stand@from_standing"]
+    clips = entries.repeat(8)
+    assert (trainer.library.sample_times(clips) == 0).all()  # their first frame: standing
+    assert (trainer.library.sample_times(torch.zeros(64, dtype=torch.long)) > 0).any()  # the others anywhere
+    on_entry = trainer.entries[trainer.env.clip_ids]
+    locomotion = torch.as_tensor(mode_mask("locomotion"))
+    assert on_entry.any() and (trainer.masks[on_entry] == locomotion).all()

@@ -130,4 +130,8 @@ class BFMTrainConfig:
     # all eleven such entries of the train split's moving clips, randomisation off and on.
     standing_start_share: float = 0.15
     standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
+    # Episodes on those entries start standing (their first frame) and take the locomotion mode's mask with
+    # this probability (else the curriculum's): drawn like any episode, a standing robot under a velocity
+    # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s.
+    standing_start_locomotion_prob: float = 0.5
     run: RunConfig = RunConfig()

@@ -32,7 +32,7 @@ from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
 from bfm.motion.clip import standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
-from bfm.motion.transitions import standing_start
+from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
@@ -64,6 +64,8 @@ class DAggerTrainer(RunFolder):
         self.mined = library if library is not None else MotionLibrary.from_split(config.split)
         added, self.pinned_shares = added_clips(config, self.mined)
         self.library = MotionLibrary(self.mined.clips + added) if added else self.mined
+        self.entries = torch.tensor([c.name.endswith(ENTRY_SUFFIX) for c in self.library.clips], dtype=torch.bool)
+        self.library.from_start = self.entries.clone()
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         if not 0.0 <= config.dagger.ema_decay < 1.0:
@@ -74,7 +76,7 @@ class DAggerTrainer(RunFolder):
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.run.seed + 1)
-        self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
+        self.masks = self._episode_masks(torch.arange(self.env.num_envs))
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
@@ -111,7 +113,7 @@ class DAggerTrainer(RunFolder):
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
                 done = torch.nonzero(result.done).squeeze(-1)
-                self.masks[done] = self.masks_curriculum.sample(len(done), env.interface, self.generator)
+                self.masks[done] = self._episode_masks(done)
         return {k: torch.cat(v) for k, v in store.items()}
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -157,6 +159,17 @@ class DAggerTrainer(RunFolder):
                     totals[key] = totals.get(key, 0.0) + value
                 count += 1
         return {k: v / count for k, v in totals.items()}
+
+    def _episode_masks(self, worlds: torch.Tensor) -> torch.Tensor:
+        """New episodes' masks: the curriculum's; on an entry from standing, the locomotion mode's with
+        ``standing_start_locomotion_prob``."""
+        masks = self.masks_curriculum.sample(len(worlds), self.env.interface, self.generator)
+        entry = self.entries[self.env.clip_ids[worlds]]
+        if entry.any():
+            walk = entry & (torch.rand(len(worlds), generator=self.generator)
+                            < self.config.standing_start_locomotion_prob)
+            masks[walk] = torch.as_tensor(mode_mask("locomotion", self.env.interface))
+        return masks
 
     @torch.no_grad()
     def _update_ema(self) -> None:
@@ -315,7 +328,7 @@ class DAggerTrainer(RunFolder):
         restored = ["weights and normalisers"]
         if "mask_p" in card:
             self.masks_curriculum.p = float(card["mask_p"])
-            self.masks = self.masks_curriculum.sample(self.env.num_envs, self.env.interface, self.generator)
+            self.masks = self._episode_masks(torch.arange(self.env.num_envs))
             restored.append(f"mask p {self.masks_curriculum.p:.3f}")
         counters = [key for key in ("iteration", "env_steps", "wall_time") if key in card]
         for key in counters:

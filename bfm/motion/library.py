@@ -131,6 +131,9 @@ class MotionLibrary:
         self.fps = torch.as_tensor([c.fps for c in clips], dtype=torch.float32, device=self.device)
         self.duration = torch.as_tensor([c.duration for c in clips], dtype=torch.float32, device=self.device)
         self.weights = torch.ones(len(clips), dtype=torch.float32, device=self.device)
+        # Clips whose episodes always start at their first frame (an entry from standing is there to show
+        # its start); the others start anywhere (reference state initialisation).
+        self.from_start = torch.zeros(len(clips), dtype=torch.bool, device=self.device)
 
     # --- growing and shrinking (an interactive library: only the changed clip costs anything) -------
     def appended(self, clip: MotionClip, frames: FrameTables | None = None, kinematics=None) -> MotionLibrary:
@@ -200,9 +203,11 @@ class MotionLibrary:
 
     def sample_times(self, clip_ids: torch.Tensor, generator: torch.Generator | None = None,
                      end_margin: float = 0.0) -> torch.Tensor:
-        """Uniform start times in [0, duration - end_margin] (reference state initialisation)."""
+        """Uniform start times in [0, duration - end_margin] (reference state initialisation); 0 for the
+        clips marked ``from_start``."""
         u = torch.rand(clip_ids.shape, generator=generator, device=self.device)
-        return u * (self.duration[clip_ids] - end_margin).clamp_min(0.0)
+        times = u * (self.duration[clip_ids] - end_margin).clamp_min(0.0)
+        return torch.where(self.from_start[clip_ids], torch.zeros_like(times), times)
 
     def state(self, clip_ids: torch.Tensor, times: torch.Tensor) -> ReferenceState:
         """Reference at continuous times (clamped to each clip's end), interpolated between frames."""

@@ -16,6 +16,8 @@ from bfm.motion.clip import MotionClip
 from bfm.robot import G1, STAND_ROOT_HEIGHT
 from bfm.rotations import quat_slerp, yaw_quat
 
+ENTRY_SUFFIX = "@from_standing"  # appended to the name of a clip entered from standing
+
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
@@ -60,5 +62,5 @@ def standing_start(clip: MotionClip, hold_s: float = 0.5, blend_s: float = 1.0, 
     xy = clip.root_pos[0, :2] + np.cumsum(np.concatenate([np.zeros((1, 2)), velocity[1:] / fps]), axis=0)
     height = (1.0 - alpha) * STAND_ROOT_HEIGHT + alpha * clip.root_pos[tau, 2]
     root_pos = np.concatenate([xy, height[:, None]], axis=1)
-    return MotionClip(name=f"{clip.name}@from_standing", fps=fps, root_pos=root_pos, root_quat=root_quat,
+    return MotionClip(name=clip.name + ENTRY_SUFFIX, fps=fps, root_pos=root_pos, root_quat=root_quat,
                       joint_pos=joint_pos, source=f"{clip.source} [entered from standing]")
