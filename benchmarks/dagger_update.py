@@ -19,7 +19,7 @@ import tyro
 from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
 from bfm.interface import INTERFACE
 
-PROPRIO_DIM, PRIVILEGED_DIM, ACTION_DIM = 1925, 1104, 23  # the G1 env's sizes (25-step history)
+PROPRIO_DIM, PRIVILEGED_DIM, ACTION_DIM = 1875, 1104, 23  # the G1 env's sizes (25-step history)
 
 
 def main(batch: int = 1536, threads: int = 1, repeats: int = 12) -> None:

@@ -115,7 +115,7 @@ class BFMCVAE(nn.Module):
 
     def decode_latents(self, proprio: torch.Tensor, latents: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         """Mean actions for several latents on the same proprioception, as ``decode`` gives each: the
-        proprioception's share of the first layer (most of the decoder's work: 1925 of its 1989 inputs) is
+        proprioception's share of the first layer (most of the decoder's work: 1875 of its 1939 inputs) is
         computed once, and the rest of the network runs on all latents as one batch."""
         first = self.decoder[0]
         p = self.proprio_dim
