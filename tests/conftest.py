@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -52,3 +55,34 @@ def train_library(assets):
 def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
+
+
+# --- a real browser: Debian's chromium through playwright -----------------------------------------
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+needs_chromium = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists(),
+                                    reason="Debian chromium is not installed (scripts/setup.sh installs it as root)")
+
+
+class SlowMachinePages:
+    """Pages with a 60 s default wait: the 3D view renders in software on the same two cores as the studio,
+    so a panel element can take longer than playwright's 30 s to appear (seen once in a full run)."""
+
+    def __init__(self, chromium):
+        self.chromium = chromium
+
+    def new_page(self, **kwargs):
+        page = self.chromium.new_page(**kwargs)
+        page.set_default_timeout(60_000)
+        return page
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield SlowMachinePages(chromium)
+        chromium.close()

@@ -482,14 +482,19 @@ def test_trainer_keeps_checkpoints_scored_on_the_acceptance_clips(tiny_lib, tmp_
     assert again.iteration == 2
 
 
+def _clip_folder_and_proxy(tmp_path, name: str, seconds: float):
+    """A folder holding one synthetic clip, and a tiny untrained proxy policy file beside it."""
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    synthetic_clip(name, seconds=seconds).save(clips / f"{name}.npz")
+    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip(name, seconds=seconds)]))
+    return clips, ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+
+
 def test_eval_proxy_cli_writes_reproducible_tables_on_one_torch_thread(tmp_path):
     from bfm.commands.eval_cmd import eval_proxy
 
-    clips = tmp_path / "clips"
-    clips.mkdir()
-    synthetic_clip("walk", seconds=1.0).save(clips / "walk.npz")
-    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("walk", seconds=1.0)]))
-    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    clips, path = _clip_folder_and_proxy(tmp_path, "walk", 1.0)
     threads = torch.get_num_threads()
     try:
         for name in ("a", "b"):
@@ -571,11 +576,7 @@ def test_score_snapshots_scores_the_acceptance_clips_per_seed_and_resumes_from_i
 def test_eval_in_windows_judges_each_part_of_long_clips_from_its_reference_state(tmp_path):
     from bfm.commands.eval_cmd import eval_proxy
 
-    clips = tmp_path / "clips"
-    clips.mkdir()
-    synthetic_clip("long", seconds=2.0).save(clips / "long.npz")
-    trainer = ProxyTrainer(TINY, tmp_path / "run", library=MotionLibrary([synthetic_clip("long", seconds=2.0)]))
-    path = ProxyPolicy(trainer.policy().actor, TINY, trainer.obs_dim).save(tmp_path / "proxy.pt")
+    clips, path = _clip_folder_and_proxy(tmp_path, "long", 2.0)
     assert eval_proxy(path, randomize="off", motion_dir=clips, windows=(1.0, 0.5), output=tmp_path / "w.json") == 0
     result = json.loads((tmp_path / "w.json").read_text())["off"]
     assert [c["clip"] for c in result["clips"]] == ["long@0s", "long@0.5s", "long@1s"]

@@ -8,21 +8,16 @@ CSV and BVH."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import needs_chromium
 
 from studio.testing import StudioProcess, wait_for
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-
-pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists(),
-                                reason="Debian chromium is not installed (scripts/setup.sh installs it as root)")
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
@@ -31,29 +26,6 @@ def studio(tmp_path_factory, assets):
     with StudioProcess(tmp_path_factory.mktemp("state"), *flags, viewer=True,
                        checkpoints=tmp_path_factory.mktemp("empty")) as proc:
         yield proc
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield _SlowMachinePages(chromium)
-        chromium.close()
-
-
-class _SlowMachinePages:
-    """Pages with a 60 s default wait: the 3D view renders in software on the same two cores as the studio,
-    so a panel element can take longer than playwright's 30 s to appear (seen once in a full run)."""
-
-    def __init__(self, chromium):
-        self.chromium = chromium
-
-    def new_page(self, **kwargs):
-        page = self.chromium.new_page(**kwargs)
-        page.set_default_timeout(60_000)
-        return page
 
 
 def _topmost_gizmo_arrow(png: Path, panel_x: int) -> tuple[int, int]:

@@ -5,19 +5,14 @@ runs that residual policy on that clip."""
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 import pytest
-from conftest import synthetic_clip
-from test_studio_browser import ARGS, CHROMIUM, _SlowMachinePages
+from conftest import needs_chromium, synthetic_clip
 
 from studio.testing import TEST_CLIPS, StudioProcess, save_untrained_bfm, wait_for
 
 CLIP = "short_sway"
 
-pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists(),
-                                reason="Debian chromium is not installed (scripts/setup.sh installs it as root)")
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
@@ -29,16 +24,6 @@ def studio(tmp_path_factory, assets):
                        checkpoints=checkpoints) as proc:
         yield proc
         print("\n".join(proc.output[-40:]))  # shown when the test failed
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield _SlowMachinePages(chromium)
-        chromium.close()
 
 
 def test_upload_learn_and_perform_a_clip(studio, browser, tmp_path):
