@@ -55,6 +55,12 @@ def _status_html(lines: list[str]) -> str:
     return f'<div style="height:4.2em;line-height:1.4em;font-size:0.85em;overflow:hidden">{rows}</div>'
 
 
+LOOK_HEIGHT = 0.75  # m: the camera looks at the robot's waist
+# A new page's camera is placed again until it reports the placement (at most this long): a placement sent
+# before the page's scene is ready is lost, and the follow camera keeps the height it finds.
+PLACE_NEW_CAMERA_S = 5.0
+
+
 def follow_step(position: np.ndarray, look_at: np.ndarray, robot: np.ndarray, dt: float,
                 velocity: np.ndarray | None = None, tau: float = FOLLOW_TAU_S) -> tuple[np.ndarray, np.ndarray]:
     """One step of the follow camera: the look-at point eases towards the robot (at waist height, shifted
@@ -65,7 +71,7 @@ def follow_step(position: np.ndarray, look_at: np.ndarray, robot: np.ndarray, dt
     right = np.cross(view, [0.0, 0.0, 1.0])
     norm = np.linalg.norm(right)
     right = right / norm if norm > 1e-6 else np.zeros(3)
-    goal = np.array([robot[0], robot[1], 0.75]) + PANEL_SHIFT * np.linalg.norm(view) * right
+    goal = np.array([robot[0], robot[1], LOOK_HEIGHT]) + PANEL_SHIFT * np.linalg.norm(view) * right
     if velocity is not None:
         goal[:2] += tau * np.asarray(velocity)[:2]
     delta = goal - look_at
@@ -220,6 +226,7 @@ class StudioView:
         self._dragging: set[str] = set()  # gizmos held by a person right now: the camera holds still
         self._robot_xy: np.ndarray | None = None  # where the robot was at the last pose step
         self._robot_velocity = np.zeros(2)  # smoothed, for the follow camera's lead
+        self._unplaced: dict[int, float] = {}  # new clients whose camera has not taken its place yet
         self._ghost_shown = True
         self._seen_event = 0
         model = build_model(PhysicsConfig(), keep_visual_geoms=True)
@@ -526,7 +533,18 @@ class StudioView:
 
     # --- refresh ----------------------------------------------------------------------------------
     def _on_connect(self, client) -> None:
+        self._unplaced[client.client_id] = time.time()
         self.look_at_robot(client)
+
+    def _place_new_cameras(self) -> None:
+        for client in self.server.get_clients().values():
+            since = self._unplaced.get(client.client_id)
+            if since is None:
+                continue
+            if abs(client.camera.look_at[2] - LOOK_HEIGHT) < 0.05 or time.time() - since > PLACE_NEW_CAMERA_S:
+                del self._unplaced[client.client_id]
+            else:
+                self.look_at_robot(client)
 
     def look_at_robot(self, client) -> None:
         """Camera in front of the robot and to its left, looking at its waist."""
@@ -535,7 +553,7 @@ class StudioView:
         yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         offset = np.array([1.9 * np.cos(yaw) - 1.3 * np.sin(yaw), 1.9 * np.sin(yaw) + 1.3 * np.cos(yaw), 0.5])
         client.camera.position = tuple(qpos[:3] + offset)
-        client.camera.look_at = (float(qpos[0]), float(qpos[1]), 0.75)
+        client.camera.look_at = (float(qpos[0]), float(qpos[1]), LOOK_HEIGHT)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="viser-view", daemon=True)
@@ -566,6 +584,7 @@ class StudioView:
         if not self.server.get_clients():
             return
         state = self.session.render_state()
+        self._place_new_cameras()
         self._follow_robot(state["robot_qpos"], 1.0 / POSE_HZ)
         key = (state["ticks"], state["robot_qpos"][:3].tobytes(), state["vr_targets"].tobytes(),
                len(self.server.get_clients()))
