@@ -1,8 +1,10 @@
 """The README's screenshot: the studio in chromium with the shipped BFM loaded, tracking a clip, the robot
 upright beside its translucent reference.
 
-    python scripts/screenshot.py [--checkpoint checkpoints/bfm/bfm.pt] [--clip walk_forward_loop_002__A022]
-        [--output docs/screenshot.png] [--seconds 6]
+    python scripts/screenshot.py [--clip walk_forward_loop_002__A022] [--output docs/screenshot.png]
+        [--seconds 6]
+
+The studio starts as `./run-studio` does on a fresh clone, so it loads `checkpoints/bfm/bfm.pt`.
 
 Refuses to write the picture when the model is not loaded or the robot is down at the moment it is taken.
 """
@@ -21,12 +23,12 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"]
 
 
-def main(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), clip: str = "walk_forward_loop_002__A022",
-         output: Path = Path("docs/screenshot.png"), seconds: float = 6.0) -> int:
+def main(clip: str = "walk_forward_loop_002__A022", output: Path = Path("docs/screenshot.png"),
+         seconds: float = 6.0) -> int:
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory() as state, StudioProcess(
-            Path(state), "--checkpoint", str(checkpoint.resolve()), "--lite-render", clips=(clip,), viewer=True,
+            Path(state), "--lite-render", clips=(clip,), viewer=True,
     ) as studio, studio.client() as api, sync_playwright() as p:
         session = wait_for(lambda: (s := api.get("/api/session").json())["policy"]["kind"] == "bfm" and s, 120,
                            what="the BFM loaded")
