@@ -231,7 +231,10 @@ class TrackingEnv:
         shift[:, 2] = 0.0
         self.ref_yaw[env_ids], self.ref_shift[env_ids] = yaw, shift
         self._reference_moved = True
-        self._refresh_reference()
+        # only the moved worlds' next reference changes: one lookup for them, not the whole batch again
+        moved = self._placed(self.library.state(self.clip_ids[env_ids], self.times[env_ids] + self.dt), yaw, shift)
+        for field in dataclasses.fields(ReferenceState):
+            getattr(self.ref_next, field.name)[env_ids] = getattr(moved, field.name)
 
     def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
         """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
