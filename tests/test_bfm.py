@@ -334,11 +334,16 @@ def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_che
     first = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "run", library=tiny_lib)
     first.train(2, progress=False)
     first.masks_curriculum.p = 0.8
+    first.miner.library.weights = torch.linspace(0.5, 2.0, len(first.miner.library.weights))
+    first.env.curriculum.scale = 0.7
     first.save()
     export_bfm(tmp_path / "run", output=tmp_path / "bfm.pt")
     fresh = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "new", library=MotionLibrary(tiny_lib.clips))
     restored = fresh.init_from_policy(tmp_path / "bfm.pt")
     assert "mask p 0.800" in restored and fresh.iteration == 2 and fresh.env_steps == first.env_steps
+    # the clips' mining weights and the env's curriculum go on from the file too
+    assert "mining weights" in restored and fresh.env.curriculum.scale == pytest.approx(0.7)
+    assert torch.allclose(fresh.miner.library.weights, first.miner.library.weights)
     # the file holds the deployed (averaged) weights: training continues from them
     for a, b in zip(first.deployed_model.state_dict().values(), fresh.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)

@@ -210,8 +210,13 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
     path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
     state = load_checkpoint(path, (CHECKPOINT_KIND + ".train",), "BFM training")
     policy = BFMPolicy.from_data(state)
-    # What `bfm train bfm --init-from` carries on from (older checkpoints have no wall time or mask p).
-    card = {key: state[key] for key in ("iteration", "env_steps", "wall_time", "mask_p") if key in state}
+    # What `bfm train bfm --init-from` carries on from (older checkpoints have no wall time or mask p): the
+    # counters, the mask p, the clips' mining weights and the env's curriculum, so that a run whose folder
+    # is gone goes on from its last exported file much as if resumed (Adam's moments are left out).
+    card = {key: state[key] for key in ("iteration", "env_steps", "wall_time", "mask_p", "curriculum_scale")
+            if key in state}
+    if "miner" in state:
+        card["miner"] = {key: state["miner"][key] for key in ("clip_names", "weights", "consecutive_failures")}
     if state.get("teacher"):
         card["teacher"] = state["teacher"]
     policy.save(output, card=card, half=half)

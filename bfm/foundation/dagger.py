@@ -330,6 +330,13 @@ class DAggerTrainer(RunFolder):
             self.masks_curriculum.p = float(card["mask_p"])
             self.masks = self._episode_masks(torch.arange(self.env.num_envs))
             restored.append(f"mask p {self.masks_curriculum.p:.3f}")
+        if "miner" in card:
+            self.miner.restore_weights(mined_clips_only(card["miner"], self.mined.names))
+            self._sync_weights()
+            restored.append("mining weights")
+        if "curriculum_scale" in card:
+            self.env.curriculum.scale = float(card["curriculum_scale"])
+            restored.append("curriculum scale")
         counters = [key for key in ("iteration", "env_steps", "wall_time") if key in card]
         for key in counters:
             setattr(self, key, type(getattr(self, key))(card[key]))

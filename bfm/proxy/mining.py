@@ -121,7 +121,9 @@ class HardNegativeMiner:
             "filtered": [dataclasses.asdict(f) for f in self.filtered], "clip_names": list(self.library.names),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def restore_weights(self, state: dict) -> None:
+        """The clips' sampling weights and failure streaks from a stored state (``clip_names``, ``weights``,
+        ``consecutive_failures``): all a policy file's card keeps of the mining."""
         stored = list(state["clip_names"])
         missing = [name for name in stored if name not in self.library.names]
         if missing:
@@ -129,12 +131,15 @@ class HardNegativeMiner:
         # Clips the library has gained since (a standing clip) start at weight 1 with no failures.
         index = torch.tensor([self.library.clip_index(name) for name in stored], dtype=torch.long)
         weights = torch.ones_like(self.library.weights)
-        weights[index] = state["weights"].to(weights.dtype)
+        weights[index] = torch.as_tensor(state["weights"]).to(weights.dtype)
         failures = torch.zeros_like(self.consecutive_failures)
-        failures[index] = state["consecutive_failures"].to(failures.dtype)
+        failures[index] = torch.as_tensor(state["consecutive_failures"]).to(failures.dtype)
         # clamped: a resumed run may have been given new bounds
         self.library.weights = weights.clamp(self.config.min_weight, self.config.max_weight)
         self.consecutive_failures = failures
+
+    def load_state_dict(self, state: dict) -> None:
+        self.restore_weights(state)
         self.history = list(state["history"])
         self.best_success = state["best_success"]
         self.evals_since_best = state["evals_since_best"]
