@@ -159,3 +159,14 @@ def test_windows_of_a_clip_start_from_its_own_frames():
         clip.window(11.99, 1.0)
     with pytest.raises(ClipError):
         clip.windows(10.0, 0.0)
+
+
+def test_a_retimed_clip_plays_the_same_poses_faster():
+    clip = MotionClip("walk", 50.0, np.c_[np.linspace(0, 1, 51), np.zeros((51, 2))],
+                      np.tile([1.0, 0, 0, 0], (51, 1)), np.zeros((51, 29)))
+    fast = clip.retimed(1.25)
+    assert fast.name == "walk@x1.25" and fast.fps == 62.5 and fast.duration == pytest.approx(0.8)
+    assert np.array_equal(fast.root_pos, clip.root_pos)
+    assert np.allclose(fast.root_lin_vel[:, 0], 1.25 * clip.root_lin_vel[:, 0])
+    with pytest.raises(ClipError, match="positive"):
+        clip.retimed(0.0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -352,12 +353,14 @@ class DAggerTrainer(RunFolder):
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
-    """The clips appended to the split's (standing still; the chosen category entered from standing) and
-    each one's share of episode starts."""
-    if not 0.0 <= config.standing_share < 1.0 or not 0.0 <= config.standing_start_share < 1.0:
-        raise ValueError("standing_share and standing_start_share must be in [0, 1)")
-    if config.standing_share + config.standing_start_share >= 1.0:
-        raise ValueError("standing_share + standing_start_share must leave a share for the split's clips")
+    """The clips appended to the split's (standing still; the chosen category entered from standing; the
+    named clips played faster) and each one's share of episode starts."""
+    added_shares = (config.standing_share, config.standing_start_share, config.retimed_share)
+    if not all(0.0 <= share < 1.0 for share in added_shares):
+        raise ValueError("standing_share, standing_start_share and retimed_share must be in [0, 1)")
+    if sum(added_shares) >= 1.0:
+        raise ValueError("standing_share + standing_start_share + retimed_share must leave a share for the "
+                         "split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -375,7 +378,26 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
         entered = [standing_start(c) for c in split.clips if c.name in names]
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
+    retimed = retimed_clips(config, split)
+    clips += retimed
+    shares += [config.retimed_share / len(retimed)] * len(retimed) if retimed else []
     return clips, torch.tensor(shares, dtype=torch.float32)
+
+
+def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The named clips of the split, played ``retime_factor`` times as fast. A fetched clip of another split
+    is left out (the default names train clips); a name no clip has is an error."""
+    names = [name for name in config.retimed_clips if name]
+    if config.retimed_share <= 0 or not names:
+        return []
+    if not (config.retime_factor > 0 and math.isfinite(config.retime_factor)):
+        raise ValueError(f"retime_factor must be a positive number, got {config.retime_factor}")
+    splits = load_splits()
+    known = set(split.names) | set(splits["test"]) | {n for clips in splits["categories"].values() for n in clips}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise ValueError(f"unknown clip(s) {unknown} in retimed_clips; the split has {split.names}")
+    return [c.retimed(config.retime_factor) for c in split.clips if c.name in names]
 
 
 def mined_clips_only(state: dict, names: list[str]) -> dict:

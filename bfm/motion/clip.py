@@ -108,6 +108,16 @@ class MotionClip:
         count = max(int(np.floor((self.duration - seconds) / stride + 1e-9)) + 1, 1)
         return [self.window(k * stride, seconds) for k in range(count)]
 
+    def retimed(self, factor: float) -> MotionClip:
+        """The same motion played ``factor`` times as fast (the same poses, a higher frame rate, velocities
+        scaled), named ``<name>@x<factor>``: a faster or slower take of the same gait."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise ClipError(f"clip '{self.name}': a retiming factor must be a positive number, got {factor}")
+        return MotionClip(name=f"{self.name}@x{factor:g}", fps=self.fps * factor, root_pos=self.root_pos,
+                          root_quat=self.root_quat, joint_pos=self.joint_pos,
+                          root_lin_vel=self.root_lin_vel * factor, root_ang_vel=self.root_ang_vel * factor,
+                          joint_vel=self.joint_vel * factor, source=f"{self.source} [x{factor:g}]")
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
