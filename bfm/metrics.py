@@ -30,8 +30,13 @@ def planar_velocity(root_quat: torch.Tensor, root_lin_vel: torch.Tensor) -> torc
     return quat_rotate_inverse(yaw_quat(root_quat), root_lin_vel)[:, :2]
 
 
+def link_errors(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
+    """(N, links) distance of each tracked link to the reference's, m; their mean is MPKPE."""
+    return (robot.body_pos - ref.body_pos).norm(dim=-1)
+
+
 def frame_errors(robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
-    link_error = (robot.body_pos - ref.body_pos).norm(dim=-1)
+    link_error = link_errors(robot, ref)
     vel_xy = planar_velocity(robot.root_quat, robot.root_lin_vel)
     ref_vel_xy = planar_velocity(ref.root_quat, ref.root_lin_vel)
     return {

@@ -22,7 +22,7 @@ from bfm.foundation.modes import MODES as MODE_PATTERNS
 from bfm.foundation.modes import mode_mask, mode_of
 from bfm.goals import velocity_goal, vr_goal
 from bfm.interface import INTERFACE
-from bfm.metrics import MetricAccumulator, command_errors, frame_errors
+from bfm.metrics import MetricAccumulator, command_errors, frame_errors, link_errors
 from bfm.robot import G1
 from bfm.rotations import projected_gravity
 from bfm.sim.env import TrackingEnv
@@ -211,7 +211,8 @@ def live_metrics(env: TrackingEnv, result, goal: torch.Tensor, controls: Control
     robot = result.robot
     to_command = command_errors(robot, goal[:, _VEL])
     out = {
-        "keypoint_error_mm": float(frame_errors(robot, result.ref)["mpkpe"][0]) if on_clip else float("nan"),
+        # MPKPE alone: the loop's budget has no room for the other frame errors
+        "keypoint_error_mm": float(link_errors(robot, result.ref)[0].mean() * 1000.0) if on_clip else float("nan"),
         "velocity_error_mps": float(to_command["speed"][0]),
         "yaw_rate_error": float(to_command["yaw_rate"][0]),
     }

@@ -36,6 +36,39 @@ def prioritise_this_thread(realtime: bool) -> str:
         return "normal"
 
 
+def prioritise_the_server(realtime: bool) -> str:
+    """For the server's other threads (the 3D view, the API), set before they start and inherited by them:
+    real-time FIFO below the loop's priority where allowed, else nice -5. A thread holding the GIL or the
+    session lock and preempted by a browser rendering in software stalls the loop behind it, and at nice
+    -5 a time-sharing thread is still preempted (the loop waited 25-32 ms at p99 with the drive page
+    open, where its own CPU time was 13 ms). These threads sleep most of the time, and Linux throttles
+    real-time threads, so a browser keeps its share."""
+    if realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            return "SCHED_FIFO 1"
+        except (OSError, AttributeError):
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -5)
+        return "nice -5"
+    except (OSError, AttributeError):
+        return "normal"
+
+
+def background_priority(nice: int = 10) -> None:
+    """In a child process (a training job, the upload worker): back to time-sharing at ``nice``, behind
+    the studio, whatever scheduling it inherited from the server."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except (OSError, AttributeError):
+        pass
+
+
 def _percentile(a: np.ndarray, q: float) -> float | None:
     return round(float(np.percentile(a, q)), 3) if len(a) else None
 

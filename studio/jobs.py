@@ -23,6 +23,7 @@ import time
 import uuid
 from pathlib import Path
 
+from studio.control_loop import background_priority
 from studio.job_kinds import JOB_KINDS, JobKindError, validate_params
 
 ACTIVE = ("queued", "running")
@@ -126,7 +127,7 @@ def _worker_alive(pid: int | None, job_id: str) -> bool:
 
 def _background() -> None:
     """In a worker before exec: training is best-effort work, behind the studio's control loop."""
-    os.setpriority(os.PRIO_PROCESS, 0, 10)
+    background_priority(10)
 
 
 def log_tail(path: Path, lines: int = 40) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from bfm.interface import INTERFACE
-from bfm.motion.clip import MotionClip
+from bfm.motion.clip import MotionClip, rotate_np
 from bfm.robot import G1, JOINT_NAMES_29
 from studio.session_errors import ConflictError
 
@@ -41,6 +41,10 @@ class Recorder:
     fps: float
     started: float = dataclasses.field(default_factory=time.time)
     qpos: list = dataclasses.field(default_factory=list)  # root pose (7) and controlled joints (23)
+    # the simulator's velocities (root linear in the world, angular in the root's frame, joints): a reset
+    # within the take (a fall, a stand) jumps the pose, and differencing across it gave velocities that no
+    # loader accepts (a quarter turn in one frame is 78 rad/s)
+    qvel: list = dataclasses.field(default_factory=list)
     goal: list = dataclasses.field(default_factory=list)
     mask: list = dataclasses.field(default_factory=list)
     latent: list = dataclasses.field(default_factory=list)
@@ -55,10 +59,12 @@ class Recorder:
     def full(self) -> bool:
         return self.frames >= MAX_FRAMES
 
-    def add(self, qpos: np.ndarray, goal: np.ndarray, mask: np.ndarray, latent: np.ndarray | None) -> None:
+    def add(self, qpos: np.ndarray, qvel: np.ndarray, goal: np.ndarray, mask: np.ndarray,
+            latent: np.ndarray | None) -> None:
         if self.full:
             return
         self.qpos.append(np.asarray(qpos, dtype=np.float32).copy())
+        self.qvel.append(np.asarray(qvel, dtype=np.float32).copy())
         self.goal.append(np.asarray(goal, dtype=np.float32).copy())
         self.mask.append(np.asarray(mask, dtype=bool).copy())
         if latent is not None:
@@ -69,11 +75,14 @@ class Recorder:
         """The recorded motion as a clip, and the control arrays that drove it (per frame)."""
         if self.frames < 2:
             raise RecordingError("a recording needs at least two frames (record a little longer)")
-        qpos = np.stack(self.qpos).astype(np.float64)
-        joints = np.zeros((self.frames, len(JOINT_NAMES_29)))
+        qpos, qvel = np.stack(self.qpos).astype(np.float64), np.stack(self.qvel).astype(np.float64)
+        joints, joint_vel = np.zeros((self.frames, len(JOINT_NAMES_29))), np.zeros((self.frames, len(JOINT_NAMES_29)))
         joints[:, G1.controlled_in_29] = qpos[:, 7:]
-        clip = MotionClip(name=name, fps=self.fps, root_pos=qpos[:, :3], root_quat=qpos[:, 3:7], joint_pos=joints,
-                          source="recorded in BFM Studio")
+        joint_vel[:, G1.controlled_in_29] = qvel[:, 6:]
+        root_quat = qpos[:, 3:7] / np.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True)
+        clip = MotionClip(name=name, fps=self.fps, root_pos=qpos[:, :3], root_quat=root_quat, joint_pos=joints,
+                          root_lin_vel=qvel[:, :3], root_ang_vel=rotate_np(root_quat, qvel[:, 3:6]),
+                          joint_vel=joint_vel, source="recorded in BFM Studio")
         empty = np.full(max(self.latent_dim, 1), np.nan, dtype=np.float32)
         controls = {"goal": np.stack(self.goal), "mask": np.stack(self.mask),
                     "latent": np.stack([empty if z is None else z for z in self.latent])}
@@ -134,7 +143,8 @@ class SessionRecording:
 
     def _record(self) -> None:
         recorder = self.recorder
-        recorder.add(self.env.backend.qpos[0], self.last_goal.numpy(), self.controls.mask, self.z)
+        backend = self.env.backend
+        recorder.add(backend.qpos[0], backend.qvel[0], self.last_goal.numpy(), self.controls.mask, self.z)
         if recorder.full and not recorder.told_full:
             recorder.told_full = True
             self._event("recording", f"the recording reached its {recorder.frames} frames: stop it to keep it")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import signal
 import socket
 import sys
@@ -71,16 +70,6 @@ def _free_port(host: str, start: int) -> int:
     return port
 
 
-def _raise_priority() -> None:
-    """Threads started from here inherit nice -5 (the control loop takes -10): a thread holding the GIL is
-    then not preempted by a browser or a training run, which would stall the loop behind it. Workers drop
-    back to nice 10. Without the right to do so, everything runs at normal priority."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, -5)
-    except (OSError, AttributeError):
-        pass
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import torch
@@ -88,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from bfm.assets import AssetError, require_assets
     from studio.api import create_app
+    from studio.control_loop import prioritise_the_server
     from studio.jobs import JobManager
     from studio.policy import NO_CHECKPOINT, CheckpointError, preferred, recalled, scan_checkpoints
     from studio.recording import RecordingStore
@@ -96,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # the loop's tensors are tiny; threads would only fight the physics
     sys.setswitchinterval(0.001)  # the control loop waits at most ~1 ms for the GIL, not the default 5
-    _raise_priority()
+    prioritise_the_server(realtime=not args.no_realtime)
     try:
         require_assets()
     except AssetError as exc:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from bfm.motion.clip import ClipError, MotionClip, load_clip
 from bfm.motion.library import FrameTables
+from studio.control_loop import background_priority
 
 MAX_UPLOADED_CLIPS = 64
 MAX_UPLOADED_FRAMES = 200_000  # about 67 minutes at 50 fps, ~80 MB of library tables
@@ -84,7 +85,7 @@ def _worker_kinematics():
 
 
 def _worker_start() -> None:
-    os.nice(10)
+    background_priority(10)
     import torch
 
     torch.set_num_threads(1)

@@ -86,6 +86,17 @@ def test_modulation_at_zero_is_plain_tracking(model):
         modulate(model, proprio, goal, full, -1.0)
 
 
+def test_a_modulated_blend_from_one_prior_pass_equals_the_formula(model):
+    """The studio's tick takes the prior means of both modes and of the empty mask in one stacked pass."""
+    proprio, goal = torch.randn(3, P), torch.randn(3, INTERFACE.goal_dim)
+    a, b = torch.as_tensor(mode_mask("root_only")), torch.as_tensor(mode_mask("vr"))
+    mu = [model.encode_prior(proprio, goal, m.expand(3, -1))[0] for m in (a, b, torch.zeros_like(a))]
+    z = LatentRule(a, b, 0.25, 1.5).latent(model, proprio, goal)
+    torch.testing.assert_close(z, 2.5 * (0.75 * mu[0] + 0.25 * mu[1]) - 1.5 * mu[2])
+    per_world = LatentRule(a, b, torch.tensor([0.0, 0.5, 1.0])).latent(model, proprio, goal)
+    torch.testing.assert_close(per_world[2], mu[1][2])
+
+
 def test_rollout_records_states_actions_latents_and_metrics(model, env):
     env.reset_to(torch.arange(3), torch.zeros(3, dtype=torch.long), torch.zeros(3))
     rule = LatentRule(torch.as_tensor(mode_mask("tracking")))

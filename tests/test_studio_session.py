@@ -350,6 +350,23 @@ def test_a_recording_keeps_the_motion_and_what_drove_it(tmp_path, session, monke
     assert rows[0].startswith("time,root_x") and len(rows) == 31 and len(rows[1].split(",")) == 8 + 29
     with pytest.raises(RecordingError):
         store.save(recorder, "walk_a_bit")  # the name is taken
+    # a take across a reset (here: laid on its side, then stood up where it was) keeps the simulator's
+    # velocities, so it still passes the checks of a clip that joins the library
+    from studio.routes.clip_checks import check_clip
+
+    session.start_recording()
+    session.tick()
+    with session.lock:
+        qpos = session.env.backend.qpos[0].copy()
+        qpos[3:7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)
+        session.env.backend.set_state(np.array([0]), qpos[None], np.zeros((1, session.env.backend.model.nv)))
+    session.tick()
+    session.stand()
+    for _ in range(3):
+        session.tick()
+    across, _ = session.stop_recording().to_clip("across_a_stand")
+    assert np.abs(across.root_ang_vel).max() < 50.0
+    check_clip(across)
     monkeypatch.setattr(recording, "MAX_FRAMES", 5)
     session.start_recording()
     for _ in range(10):

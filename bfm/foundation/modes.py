@@ -10,6 +10,8 @@ Any custom mask: ``mode_mask(["root.lin_vel.xy", "keypoints.left_hand"])``.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from bfm.interface import INTERFACE, ControlInterface, MaskError
@@ -32,8 +34,14 @@ def mode_mask(mode: str | list[str] | tuple[str, ...], interface: ControlInterfa
             return np.zeros(interface.num_elements, dtype=bool)
         if mode not in MODES:
             raise MaskError(f"unknown control mode '{mode}'; modes are {sorted(MODES)} (or give element names)")
-        return interface.select(MODES[mode])
+        return _named_mask(mode, interface).copy()
     return interface.select(list(mode))
+
+
+@functools.lru_cache(maxsize=64)
+def _named_mask(mode: str, interface: ControlInterface) -> np.ndarray:
+    """A named mode's mask, matched once: the studio's tick asks for its modes' masks every step."""
+    return interface.select(MODES[mode])
 
 
 def mode_of(mask: np.ndarray, interface: ControlInterface = INTERFACE) -> str:
