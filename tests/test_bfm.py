@@ -448,11 +448,11 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     # named clips played faster take their own share
     fast = DAggerTrainer(tiny_config(standing_start_share=0.0, retimed_clips=("walk",), retimed_share=0.1),
                          proxy_checkpoint, tmp_path / "fast", library=MotionLibrary(tiny_lib.clips))
-    assert fast.library.names == [*tiny_lib.names, "standing", "walk@x1.1"]
-    assert (fast.library.weights / fast.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.1])
+    assert fast.library.names == [*tiny_lib.names, "standing", "walk@x1.1", "walk@x1.2"]
+    assert (fast.library.weights / fast.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
-                {"retimed_clips": ("walk",), "retime_factor": 0.0}, {"retimed_share": 0.9}):
+                {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9}):
         with pytest.raises(ValueError, match="standing|category|retime|clip"):
             DAggerTrainer(tiny_config(**bad), proxy_checkpoint, tmp_path / "bad", library=MotionLibrary(tiny_lib.clips))
 

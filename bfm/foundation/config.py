@@ -134,13 +134,13 @@ class BFMTrainConfig:
     # this probability (else the curriculum's): drawn like any episode, a standing robot under a velocity
     # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s.
     standing_start_locomotion_prob: float = 0.5
-    # Share of episode starts on these clips of the split played retime_factor times as fast
+    # Share of episode starts on these clips of the split played faster, once at each of retime_factors
     # (MotionClip.retimed), shared equally ("" entries or no clips: none). The train split's jogs run at
-    # 0.93-0.96 m/s and the held-out takes of the same styles at 1.07-1.09: the prior, distilled on the
-    # train takes alone, tracked the held-out forward jog at 129 mm and lost the backward one, where the
-    # teacher tracks both. The teacher tracks these two at x1.1 (66 and 72 mm, randomisation off; 74 and
-    # 71 on) and loses them at x1.3.
+    # 0.93-0.96 m/s and the held-out takes of the same styles at 1.07-1.09 (x1.1-1.17): the prior, distilled
+    # on the train takes alone, tracked the held-out forward jog at 129 mm and lost the backward one, where
+    # the teacher tracks both. The teacher tracks these two at x1.1 (66 and 72 mm, randomisation off; 74
+    # and 71 on) and x1.2 (100 and 99 mm off), and loses them at x1.3.
     retimed_clips: tuple[str, ...] = ("jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
-    retime_factor: float = 1.1  # how many times as fast the retimed clips play
-    retimed_share: float = 0.06  # their share of episode starts, all together
+    retime_factors: tuple[float, ...] = (1.1, 1.2)  # how many times as fast each retimed take plays
+    retimed_share: float = 0.08  # their share of episode starts, all together
     run: RunConfig = RunConfig()

@@ -385,19 +385,20 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
 
 
 def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
-    """The named clips of the split, played ``retime_factor`` times as fast. A fetched clip of another split
+    """The named clips of the split, played at each of ``retime_factors``. A fetched clip of another split
     is left out (the default names train clips); a name no clip has is an error."""
     names = [name for name in config.retimed_clips if name]
-    if config.retimed_share <= 0 or not names:
+    if config.retimed_share <= 0 or not names or not config.retime_factors:
         return []
-    if not (config.retime_factor > 0 and math.isfinite(config.retime_factor)):
-        raise ValueError(f"retime_factor must be a positive number, got {config.retime_factor}")
+    bad = [f for f in config.retime_factors if not (f > 0 and math.isfinite(f))]
+    if bad:
+        raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
     splits = load_splits()
     known = set(split.names) | set(splits["test"]) | {n for clips in splits["categories"].values() for n in clips}
     unknown = sorted(set(names) - known)
     if unknown:
         raise ValueError(f"unknown clip(s) {unknown} in retimed_clips; the split has {split.names}")
-    return [c.retimed(config.retime_factor) for c in split.clips if c.name in names]
+    return [c.retimed(f) for c in split.clips if c.name in names for f in config.retime_factors]
 
 
 def mined_clips_only(state: dict, names: list[str]) -> dict:
