@@ -6,7 +6,7 @@ interface and returns the goal with its matching element mask.
   relative to the robot's current root in its heading frame, which stands in for the reference root a
   teleoperator does not provide (OmniH2O does the same).
 - ``velocity_goal``: a command (vx, vy, yaw rate) in the heading frame, plus the base height and a level
-  trunk that a locomotion command implies.
+  trunk that a locomotion command implies; ``clip_command`` the steady command a clip implies.
 """
 
 from __future__ import annotations
@@ -50,6 +50,15 @@ def vr_goal(robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor, head_po
         goal[:, interface.element(f"keypoints.{short_body_name(body)}").slice] = local
     mask = torch.as_tensor(mode_mask("vr", interface)).expand(n, -1)
     return goal, mask
+
+
+def clip_command(clip) -> torch.Tensor:
+    """The steady velocity command a clip implies: its root's mean (vx, vy) in the heading frame and its
+    mean yaw rate, as ``velocity_goal`` takes them (a straight walk: its speed; an arc: speed and turn)."""
+    quat = torch.as_tensor(clip.root_quat, dtype=torch.float32)
+    planar = quat_rotate_inverse(yaw_quat(quat), torch.as_tensor(clip.root_lin_vel, dtype=torch.float32))[:, :2]
+    yaw_rate = torch.as_tensor(clip.root_ang_vel[:, 2], dtype=torch.float32)
+    return torch.cat((planar.mean(0), yaw_rate.mean().reshape(1)))
 
 
 def velocity_goal(n: int, vx: float, vy: float, yaw_rate: float, base_height: float = STAND_ROOT_HEIGHT,

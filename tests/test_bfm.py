@@ -328,6 +328,40 @@ def test_a_run_checkpointed_in_the_old_layout_resumes(tiny_lib, proxy_checkpoint
     assert BFMPolicy.load(latest).config.cvae == TINY_CVAE  # the policy loader reads it too
 
 
+def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.foundation.dagger import COMMAND_ELEMENTS
+    from bfm.goals import clip_command
+
+    cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
+                      command_goal_category="all")
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert trainer.command_worlds.all()  # every world is in the locomotion mode, every clip has a command
+    walk = tiny_lib.clips[tiny_lib.clip_index("walk")]
+    assert torch.allclose(trainer.clip_commands[trainer.library.clip_index("walk")], clip_command(walk))
+    assert torch.equal(trainer.clip_commands[trainer.library.clip_index("standing")], torch.zeros(3))
+    batch = trainer.collect()
+    assert batch["goal"].shape[0] == trainer.env.num_envs * 4
+    # the command worlds' velocity goal is the clip's steady command, not the reference's of the moment
+    trainer.clip_commands = trainer.clip_commands + torch.tensor([0.3, -0.1, 0.2])  # unlike any reference's
+    reference, goal = trainer.env.control_goal(), trainer._goals()
+    assert torch.allclose(goal[:, COMMAND_ELEMENTS], trainer.clip_commands[trainer.env.clip_ids])
+    others = torch.ones(goal.shape[1], dtype=torch.bool)
+    others[COMMAND_ELEMENTS] = False
+    assert torch.equal(goal[:, others], reference[:, others])
+    # only worlds in the locomotion mode's mask are command worlds
+    mixed = DAggerTrainer(tiny_config(command_goal_prob=1.0, command_goal_category="all"), proxy_checkpoint,
+                          tmp_path / "b", library=MotionLibrary(tiny_lib.clips))
+    locomotion = (mixed.masks == torch.as_tensor(mode_mask("locomotion"))).all(-1)
+    assert torch.equal(mixed.command_worlds, locomotion)
+    other = DAggerTrainer(dataclasses.replace(cfg, command_goal_category="locomotion"), proxy_checkpoint,
+                          tmp_path / "c", library=MotionLibrary(tiny_lib.clips))
+    standing = other.library.clip_index("standing")
+    assert torch.equal(other.command_worlds, other.env.clip_ids == standing)
+    with pytest.raises(ValueError, match="command_goal_prob"):
+        DAggerTrainer(tiny_config(command_goal_prob=1.5), proxy_checkpoint, tmp_path / "d",
+                      library=MotionLibrary(tiny_lib.clips))
+
+
 def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_checkpoint, tmp_path):
     from bfm.commands.train_cmd import export_bfm
 

@@ -134,6 +134,16 @@ class BFMTrainConfig:
     # this probability (else the curriculum's): drawn like any episode, a standing robot under a velocity
     # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s.
     standing_start_locomotion_prob: float = 0.5
+    # Share of locomotion-mode episodes whose velocity goal is the clip's steady command (bfm.goals.
+    # clip_command: its mean heading-frame velocity and yaw rate, held from the first step) instead of the
+    # reference's velocity of the moment; the teacher's labels still follow the clip. That is what a user's
+    # command is: constant, and given to a standing robot at once. Trained only on the reference's
+    # velocities, which rise over an entry's blend and swing within each stride, the prior stood still
+    # under a 0.5 m/s command from standing, or fell starting (27 falls a minute at 0.5 m/s).
+    command_goal_prob: float = 0.5
+    # whose clips (motions/splits.json; "all": every clip) get steady commands, with the standing clip and
+    # the entries and retimed takes of those clips: a turn in place idles, then turns, and has no steady one
+    command_goal_category: str = "locomotion"
     # Share of episode starts on these clips of the split played faster, once at each of retime_factors
     # (MotionClip.retimed), shared equally ("" entries or no clips: none). The train split's jogs run at
     # 0.93-0.96 m/s and the held-out takes of the same styles at 1.07-1.09 (x1.1-1.17): the prior, distilled

@@ -31,7 +31,9 @@ from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
-from bfm.motion.clip import standing_clip
+from bfm.goals import clip_command
+from bfm.interface import INTERFACE
+from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
@@ -40,6 +42,9 @@ from bfm.proxy.policy import ProxyPolicy
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv
 
+# the goal's velocity-command elements, in clip_command's order (vx, vy, yaw rate)
+COMMAND_ELEMENTS = torch.tensor([INTERFACE.element(name).start
+                                 for name in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")])
 STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
 
 
@@ -78,6 +83,10 @@ class DAggerTrainer(RunFolder):
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.run.seed + 1)
         self.masks = self._episode_masks(torch.arange(self.env.num_envs))
+        if not 0.0 <= config.command_goal_prob <= 1.0:
+            raise ValueError("command_goal_prob must be in [0, 1]")
+        self.clip_commands, self.steady_clips = clip_commands(self.library, self.mined, config.command_goal_category)
+        self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
@@ -102,7 +111,7 @@ class DAggerTrainer(RunFolder):
             if self.config.dagger.place_reference:
                 env.keep_reference_near_robot(torch.nonzero(~env.interface.places(self.masks)).squeeze(-1),
                                               *self.config.dagger.reference_leash)
-            proprio, goal, privileged = env.real_proprio(), env.control_goal(), env.privileged_observation()
+            proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
             teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
             mu_p, _ = model.encode_prior(proprio, goal, self.masks)
             mu_q, sigma_q = model.encode_posterior(privileged, self.masks, mu_p)
@@ -115,7 +124,24 @@ class DAggerTrainer(RunFolder):
             if result.done.any():
                 done = torch.nonzero(result.done).squeeze(-1)
                 self.masks[done] = self._episode_masks(done)
+                self.command_worlds[done] = self._command_flags(done)
         return {k: torch.cat(v) for k, v in store.items()}
+
+    def _goals(self) -> torch.Tensor:
+        """The worlds' goals from their references; a command world's velocity elements are its clip's
+        steady command (``command_goal_prob``)."""
+        goal = self.env.control_goal()
+        worlds = torch.nonzero(self.command_worlds).squeeze(-1)
+        if len(worlds):
+            goal[worlds[:, None], COMMAND_ELEMENTS] = self.clip_commands[self.env.clip_ids[worlds]]
+        return goal
+
+    def _command_flags(self, worlds: torch.Tensor) -> torch.Tensor:
+        """Which of these worlds, in the locomotion mode's mask on a clip with a steady command, are given
+        that command."""
+        locomotion = torch.as_tensor(mode_mask("locomotion", self.env.interface))
+        chosen = torch.rand(len(worlds), generator=self.generator) < self.config.command_goal_prob
+        return (self.masks[worlds] == locomotion).all(-1) & chosen & self.steady_clips[self.env.clip_ids[worlds]]
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         model = self.model
@@ -305,6 +331,7 @@ class DAggerTrainer(RunFolder):
             group["lr"] = self.config.dagger.learning_rate_at(self.iteration)
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
+        self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
         self.miner.load_state_dict(mined_clips_only(state["miner"], self.mined.names))
         self._sync_weights()
         self.env.curriculum.scale = state["curriculum_scale"]
@@ -330,6 +357,7 @@ class DAggerTrainer(RunFolder):
         if "mask_p" in card:
             self.masks_curriculum.p = float(card["mask_p"])
             self.masks = self._episode_masks(torch.arange(self.env.num_envs))
+            self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
             restored.append(f"mask p {self.masks_curriculum.p:.3f}")
         if "miner" in card:
             self.miner.restore_weights(mined_clips_only(card["miner"], self.mined.names))
@@ -350,6 +378,27 @@ class DAggerTrainer(RunFolder):
         if self.ema is None:
             return
         self.ema.load_state_dict(state if state is not None else self.model.state_dict())
+
+
+def clip_commands(library: MotionLibrary, split: MotionLibrary, category: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(clips, 3) each clip's steady command (``bfm.goals.clip_command``; an entry from standing takes its
+    source clip's, which it reaches after the blend), and (clips,) whether it has one: the clips of
+    ``category`` (motions/splits.json, or "all"), their entries and retimed takes, and the standing clip."""
+    def source(clip):
+        name = clip.name.removesuffix(ENTRY_SUFFIX)
+        return split.clips[split.clip_index(name)] if clip.name.endswith(ENTRY_SUFFIX) else clip
+
+    if category == "all":
+        steady_names = set(split.names)
+    else:
+        categories = load_splits()["categories"]
+        if category not in categories:
+            raise ValueError(f"unknown clip category '{category}'; motions/splits.json has {sorted(categories)} "
+                             "(or 'all')")
+        steady_names = set(categories[category])
+    steady = [c.name == STANDING_NAME or c.name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0] in steady_names
+              for c in library.clips]
+    return torch.stack([clip_command(source(c)) for c in library.clips]), torch.tensor(steady, dtype=torch.bool)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:

@@ -24,6 +24,10 @@ class ClipError(ValueError):
     """A clip file or array that cannot be used; the message names the problem and the clip."""
 
 
+STANDING_NAME = "standing"  # the clip of standing still in the default pose (``standing_clip``)
+RETIMED_MARK = "@x"  # a retimed take's name: <clip>@x<factor>
+
+
 @dataclasses.dataclass
 class MotionClip:
     name: str
@@ -113,7 +117,7 @@ class MotionClip:
         scaled), named ``<name>@x<factor>``: a faster or slower take of the same gait."""
         if not (np.isfinite(factor) and factor > 0):
             raise ClipError(f"clip '{self.name}': a retiming factor must be a positive number, got {factor}")
-        return MotionClip(name=f"{self.name}@x{factor:g}", fps=self.fps * factor, root_pos=self.root_pos,
+        return MotionClip(name=f"{self.name}{RETIMED_MARK}{factor:g}", fps=self.fps * factor, root_pos=self.root_pos,
                           root_quat=self.root_quat, joint_pos=self.joint_pos,
                           root_lin_vel=self.root_lin_vel * factor, root_ang_vel=self.root_ang_vel * factor,
                           joint_vel=self.joint_vel * factor, source=f"{self.source} [x{factor:g}]")
@@ -237,7 +241,7 @@ def standing_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
     frames = int(seconds * fps) + 1
     joints = np.zeros((frames, 29))
     joints[:, G1.controlled_in_29] = G1.default_joint_pos
-    return MotionClip(name="standing", fps=fps, root_pos=np.tile([0.0, 0.0, STAND_ROOT_HEIGHT], (frames, 1)),
+    return MotionClip(name=STANDING_NAME, fps=fps, root_pos=np.tile([0.0, 0.0, STAND_ROOT_HEIGHT], (frames, 1)),
                       root_quat=np.tile([1.0, 0.0, 0.0, 0.0], (frames, 1)), joint_pos=joints,
                       source="default pose")
 
