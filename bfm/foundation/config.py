@@ -144,13 +144,14 @@ class BFMTrainConfig:
     # whose clips (motions/splits.json; "all": every clip) get steady commands, with the standing clip and
     # the entries and retimed takes of those clips: a turn in place idles, then turns, and has no steady one
     command_goal_category: str = "locomotion"
-    # Share of episode starts on these clips of the split played faster, once at each of retime_factors
-    # (MotionClip.retimed), shared equally ("" entries or no clips: none). The train split's jogs run at
-    # 0.93-0.96 m/s and the held-out takes of the same styles at 1.07-1.09 (x1.1-1.17): the prior, distilled
-    # on the train takes alone, tracked the held-out forward jog at 129 mm and lost the backward one, where
-    # the teacher tracks both. The teacher tracks these two at x1.1 (66 and 72 mm, randomisation off; 74
-    # and 71 on) and x1.2 (100 and 99 mm off), and loses them at x1.3.
-    retimed_clips: tuple[str, ...] = ("jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
-    retime_factors: tuple[float, ...] = (1.1, 1.2)  # how many times as fast each retimed take plays
-    retimed_share: float = 0.08  # their share of episode starts, all together
+    # Share of episode starts on these clips of the split played faster and slower, once at each of
+    # retime_factors (MotionClip.retimed), shared equally ("" entries or no clips: none). The held-out takes
+    # of the train split's styles differ from theirs mostly in speed: forward walk x1.19, backward walk
+    # x0.85, the jogs x1.11-1.17. The prior, distilled on the train takes alone, tracked the held-out walks
+    # at 67-75 mm where the teacher does 33-57, tracked the forward jog at 129 mm and lost the backward one.
+    # The teacher tracks these four at x0.85 and x1.15 (33-92 mm, randomisation off) and the walks to x1.25.
+    retimed_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
+                                      "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
+    retime_factors: tuple[float, ...] = (0.85, 1.15)  # how many times as fast each retimed take plays
+    retimed_share: float = 0.12  # their share of episode starts, all together
     run: RunConfig = RunConfig()
