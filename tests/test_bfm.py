@@ -482,7 +482,7 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     # named clips played faster take their own share
     fast = DAggerTrainer(tiny_config(standing_start_share=0.0, retimed_clips=("walk",), retimed_share=0.1),
                          proxy_checkpoint, tmp_path / "fast", library=MotionLibrary(tiny_lib.clips))
-    assert fast.library.names == [*tiny_lib.names, "standing", "walk@x1.1", "walk@x1.2"]
+    assert fast.library.names == [*tiny_lib.names, "standing", "walk@x0.85", "walk@x1.15"]
     assert (fast.library.weights / fast.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
