@@ -380,6 +380,17 @@ class DAggerTrainer(RunFolder):
         self.ema.load_state_dict(state if state is not None else self.model.state_dict())
 
 
+def category_names(category: str, split: MotionLibrary) -> set[str]:
+    """The clip names of a category of motions/splits.json ("all": every clip of the split)."""
+    if category == "all":
+        return set(split.names)
+    categories = load_splits()["categories"]
+    if category not in categories:
+        raise ValueError(f"unknown clip category '{category}'; motions/splits.json has {sorted(categories)} "
+                         "(or 'all')")
+    return set(categories[category])
+
+
 def clip_commands(library: MotionLibrary, split: MotionLibrary, category: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(clips, 3) each clip's steady command (``bfm.goals.clip_command``; an entry from standing takes its
     source clip's, which it reaches after the blend), and (clips,) whether it has one: the clips of
@@ -388,14 +399,7 @@ def clip_commands(library: MotionLibrary, split: MotionLibrary, category: str) -
         name = clip.name.removesuffix(ENTRY_SUFFIX)
         return split.clips[split.clip_index(name)] if clip.name.endswith(ENTRY_SUFFIX) else clip
 
-    if category == "all":
-        steady_names = set(split.names)
-    else:
-        categories = load_splits()["categories"]
-        if category not in categories:
-            raise ValueError(f"unknown clip category '{category}'; motions/splits.json has {sorted(categories)} "
-                             "(or 'all')")
-        steady_names = set(categories[category])
+    steady_names = category_names(category, split)
     steady = [c.name == STANDING_NAME or c.name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0] in steady_names
               for c in library.clips]
     return torch.stack([clip_command(source(c)) for c in library.clips]), torch.tensor(steady, dtype=torch.bool)
@@ -416,14 +420,7 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
         shares.append(config.standing_share)
     category = config.standing_start_category
     if config.standing_start_share > 0 and category:
-        if category == "all":
-            names = set(split.names)
-        else:
-            categories = load_splits()["categories"]
-            if category not in categories:
-                raise ValueError(f"unknown clip category '{category}'; motions/splits.json has "
-                                 f"{sorted(categories)} (or 'all')")
-            names = set(categories[category])
+        names = category_names(category, split)
         entered = [standing_start(c) for c in split.clips if c.name in names]
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
