@@ -348,6 +348,16 @@ def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy
     others = torch.ones(goal.shape[1], dtype=torch.bool)
     others[COMMAND_ELEMENTS] = False
     assert torch.equal(goal[:, others], reference[:, others])
+    # on an entry from standing the command is zero while the clip stands still, then the steady one
+    entering = DAggerTrainer(dataclasses.replace(cfg, standing_start_share=0.5, standing_start_category="all"),
+                             proxy_checkpoint, tmp_path / "e", library=MotionLibrary(tiny_lib.clips))
+    entry = entering.library.clip_index("walk@from_standing")
+    env, n = entering.env, entering.env.num_envs
+    entering.clip_commands[entry] = torch.tensor([0.5, 0.0, 0.1])
+    for t, expected in ((0.0, [0.0, 0.0, 0.0]), (0.6, [0.5, 0.0, 0.1])):
+        env.reset_to(torch.arange(n), torch.full((n,), entry), torch.full((n,), t))
+        entering.command_worlds[:] = True
+        assert torch.allclose(entering._goals()[:, COMMAND_ELEMENTS], torch.tensor(expected).expand(n, -1))
     # only worlds in the locomotion mode's mask are command worlds
     mixed = DAggerTrainer(tiny_config(command_goal_prob=1.0, command_goal_category="all"), proxy_checkpoint,
                           tmp_path / "b", library=MotionLibrary(tiny_lib.clips))

@@ -35,7 +35,7 @@ from bfm.goals import clip_command
 from bfm.interface import INTERFACE
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
-from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
+from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
@@ -129,11 +129,16 @@ class DAggerTrainer(RunFolder):
 
     def _goals(self) -> torch.Tensor:
         """The worlds' goals from their references; a command world's velocity elements are its clip's
-        steady command (``command_goal_prob``)."""
+        steady command (``command_goal_prob``). On an entry from standing the command is zero while the
+        clip stands still and steps to the steady one as its blend begins: a standing robot told to go, and
+        the teacher's labels start to move at that step (with the command given during the stillness too,
+        the labels said "stand" to a command to walk)."""
         goal = self.env.control_goal()
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
-            goal[worlds[:, None], COMMAND_ELEMENTS] = self.clip_commands[self.env.clip_ids[worlds]]
+            clips = self.env.clip_ids[worlds]
+            still = self.entries[clips] & (self.env.times[worlds] + self.env.dt < ENTRY_HOLD_S)
+            goal[worlds[:, None], COMMAND_ELEMENTS] = self.clip_commands[clips] * (~still).float()[:, None]
         return goal
 
     def _command_flags(self, worlds: torch.Tensor) -> torch.Tensor:

@@ -17,6 +17,7 @@ from bfm.robot import G1, STAND_ROOT_HEIGHT
 from bfm.rotations import quat_slerp, yaw_quat
 
 ENTRY_SUFFIX = "@from_standing"  # appended to the name of a clip entered from standing
+ENTRY_HOLD_S = 0.5  # how long an entry stands still before its blend into the clip begins
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -29,7 +30,8 @@ def mean_speed(clip: MotionClip) -> float:
     return float(np.linalg.norm(clip.root_lin_vel[:, :2], axis=1).mean())
 
 
-def standing_start(clip: MotionClip, hold_s: float = 0.5, blend_s: float = 1.0, after_s: float = 2.5) -> MotionClip:
+def standing_start(clip: MotionClip, hold_s: float = ENTRY_HOLD_S, blend_s: float = 1.0,
+                   after_s: float = 2.5) -> MotionClip:
     """``clip`` entered from standing: ``hold_s`` in the default pose facing the clip's first heading,
     ``blend_s`` of blending into the clip from its first frame, then ``after_s`` more of the clip. Named
     ``<clip>@from_standing``."""
