@@ -385,6 +385,14 @@ def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_che
     fresh = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "new", library=MotionLibrary(tiny_lib.clips))
     restored = fresh.init_from_policy(tmp_path / "bfm.pt")
     assert "mask p 0.800" in restored and fresh.iteration == 2 and fresh.env_steps == first.env_steps
+    # the same as a learner file: continued from the same way, and not a model the studio lists
+    from studio.policy import stored_kind
+
+    export_bfm(tmp_path / "run", output=tmp_path / "bfm_learner.pt", learner=True)
+    assert stored_kind(tmp_path / "bfm_learner.pt") is None and stored_kind(tmp_path / "bfm.pt") == "bfm"
+    assert "mining weights" in DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path / "l",
+                                             library=MotionLibrary(tiny_lib.clips)
+                                             ).init_from_policy(tmp_path / "bfm_learner.pt")
     # the clips' mining weights and the env's curriculum go on from the file too
     assert "mining weights" in restored and fresh.env.curriculum.scale == pytest.approx(0.7)
     assert torch.allclose(fresh.miner.library.weights, first.miner.library.weights)

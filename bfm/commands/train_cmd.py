@@ -194,7 +194,7 @@ def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig
 
 
 def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.pt"), onnx: Path | None = None,
-               half: bool = False) -> int:
+               half: bool = False, learner: bool = False) -> int:
     """Write the BFM policy file (and optionally its prior + decoder as ONNX) from a run's latest checkpoint.
 
     Args:
@@ -202,9 +202,11 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
         output: The policy file to write.
         onnx: Also export the deployable prior + decoder to this ONNX file.
         half: Store the network weights as fp16 (half the size; they load as fp32, results move by ~0.1 mm).
+        learner: Write it as the run's state to continue from (e.g. checkpoints/bfm/bfm_learner.pt, which
+            ``bfm train bfm --init-from`` takes and the studio does not list) rather than a model to ship.
     """
     from bfm.checkpoints import load_checkpoint
-    from bfm.foundation.policy import CHECKPOINT_KIND, BFMPolicy
+    from bfm.foundation.policy import CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy
     from bfm.onnx_export import export_onnx
 
     path = run / "checkpoints" / "latest.pt" if run.is_dir() else run
@@ -219,7 +221,7 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
         card["miner"] = {key: state["miner"][key] for key in ("clip_names", "weights", "consecutive_failures")}
     if state.get("teacher"):
         card["teacher"] = state["teacher"]
-    policy.save(output, card=card, half=half)
+    policy.save(output, card=card, half=half, kind=LEARNER_KIND if learner else CHECKPOINT_KIND)
     print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB)")
     if onnx is not None:
         export_onnx(policy.model, onnx)

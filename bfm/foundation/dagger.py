@@ -30,7 +30,7 @@ from bfm.foundation.config import BFMTrainConfig
 from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
-from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, BFMPolicy, model_dims
+from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
 from bfm.goals import clip_command
 from bfm.interface import INTERFACE
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
@@ -347,7 +347,7 @@ class DAggerTrainer(RunFolder):
         """Start from a BFM policy file (a run whose folder is gone): its weights and normalisers, and from
         its card the mask-curriculum p and the counters when it records them; Adam starts fresh. The card's
         teacher fingerprint must be this teacher's: DAgger labels would otherwise come from other weights."""
-        data = load_checkpoint(path, (CHECKPOINT_KIND,), "BFM policy")
+        data = load_checkpoint(path, (CHECKPOINT_KIND, LEARNER_KIND), "BFM policy")
         card = data.get("card") or {}
         teacher = card.get("teacher")
         stored = teacher.get("fingerprint") if isinstance(teacher, dict) else None

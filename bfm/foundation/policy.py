@@ -24,6 +24,9 @@ from bfm.foundation.modes import mode_mask
 from bfm.sim.env import TrackingEnv
 
 CHECKPOINT_KIND = "bfm.cvae"
+# A run's latest iteration kept to continue from (``bfm train bfm --init-from``): a policy file under its own
+# kind, so that the studio does not list it beside the shipped model.
+LEARNER_KIND = CHECKPOINT_KIND + ".learner"
 # The BFM has no reference to anchor on when deployed: its actions are targets around the standing pose.
 ACTION_ANCHOR = "default"
 
@@ -101,14 +104,16 @@ class BFMPolicy:
         """Joint targets for the env's clip reference as the goal."""
         return self.act(env, env.control_goal())
 
-    def save(self, path: str | Path, card: dict | None = None, half: bool = False) -> Path:
-        """The deployable file: the whole CVAE's weights (small) and the config that made it."""
-        return save_policy_file(path, CHECKPOINT_KIND, self.config, card, dims=model_dims(self.model),
+    def save(self, path: str | Path, card: dict | None = None, half: bool = False,
+             kind: str = CHECKPOINT_KIND) -> Path:
+        """The deployable file: the whole CVAE's weights (small) and the config that made it (``kind``
+        LEARNER_KIND: the same, as a run's state to continue from)."""
+        return save_policy_file(path, kind, self.config, card, dims=model_dims(self.model),
                                 model=half_precision(self.model) if half else self.model.state_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> BFMPolicy:
-        return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train"), "BFM"))
+        return cls.from_data(load_checkpoint(path, (CHECKPOINT_KIND, CHECKPOINT_KIND + ".train", LEARNER_KIND), "BFM"))
 
     @classmethod
     def from_data(cls, data: dict) -> BFMPolicy:
