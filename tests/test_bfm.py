@@ -579,7 +579,7 @@ def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients()
 
 def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, proxy_checkpoint, tmp_path):
     cfg = tiny_config(standing_share=0.0, standing_start_share=0.9, standing_start_category="all",
-                      standing_start_locomotion_prob=1.0)
+                      standing_start_locomotion_prob=1.0, retimed_share=0.0)
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     entries = trainer.entries.nonzero().squeeze(-1)
     assert [trainer.library.names[i] for i in entries] == ["walk@from_standing", "stand@from_standing"]
