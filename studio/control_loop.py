@@ -36,19 +36,12 @@ def prioritise_this_thread(realtime: bool) -> str:
         return "normal"
 
 
-def prioritise_the_server(realtime: bool) -> str:
+def prioritise_the_server() -> str:
     """For the server's other threads (the 3D view, the API), set before they start and inherited by them:
-    real-time FIFO below the loop's priority where allowed, else nice -5. A thread holding the GIL or the
-    session lock and preempted by a browser rendering in software stalls the loop behind it, and at nice
-    -5 a time-sharing thread is still preempted (the loop waited 25-32 ms at p99 with the drive page
-    open, where its own CPU time was 13 ms). These threads sleep most of the time, and Linux throttles
-    real-time threads, so a browser keeps its share."""
-    if realtime:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            return "SCHED_FIFO 1"
-        except (OSError, AttributeError):
-            pass
+    nice -5, so that a thread holding the GIL or the session lock is rarely preempted by a browser or a
+    training run while the loop waits behind it. Not real-time: these threads serve requests from outside,
+    and at a real-time priority a busy one would starve the browser on the same machine (a drive-page
+    recording meant to last 10 s took 15 with them at FIFO). Without the right to do so, normal priority."""
     try:
         os.setpriority(os.PRIO_PROCESS, 0, -5)
         return "nice -5"

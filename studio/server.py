@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # the loop's tensors are tiny; threads would only fight the physics
     sys.setswitchinterval(0.001)  # the control loop waits at most ~1 ms for the GIL, not the default 5
-    prioritise_the_server(realtime=not args.no_realtime)
+    prioritise_the_server()
     try:
         require_assets()
     except AssetError as exc:
