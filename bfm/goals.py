@@ -19,6 +19,10 @@ from bfm.motion.library import ReferenceState
 from bfm.robot import G1, STAND_ROOT_HEIGHT, short_body_name
 from bfm.rotations import quat_rotate_inverse, yaw_quat
 
+# the goal's velocity-command elements (of INTERFACE), in clip_command's order (vx, vy, yaw rate)
+COMMAND_ELEMENTS = torch.tensor([INTERFACE.element(name).start
+                                 for name in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")])
+
 
 def _as_batch(x, n: int, dim: int) -> torch.Tensor:
     t = torch.as_tensor(x, dtype=torch.float32)

@@ -329,8 +329,7 @@ def test_a_run_checkpointed_in_the_old_layout_resumes(tiny_lib, proxy_checkpoint
 
 
 def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy_checkpoint, tmp_path):
-    from bfm.foundation.dagger import COMMAND_ELEMENTS
-    from bfm.goals import clip_command
+    from bfm.goals import COMMAND_ELEMENTS, clip_command
 
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
                       command_goal_category="all")

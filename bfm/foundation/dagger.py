@@ -31,8 +31,7 @@ from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
-from bfm.goals import clip_command
-from bfm.interface import INTERFACE
+from bfm.goals import COMMAND_ELEMENTS, clip_command
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, standing_start
@@ -42,9 +41,6 @@ from bfm.proxy.policy import ProxyPolicy
 from bfm.robot import G1
 from bfm.sim.env import TrackingEnv
 
-# the goal's velocity-command elements, in clip_command's order (vx, vy, yaw rate)
-COMMAND_ELEMENTS = torch.tensor([INTERFACE.element(name).start
-                                 for name in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")])
 STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
 
 
@@ -123,8 +119,7 @@ class DAggerTrainer(RunFolder):
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
                 done = torch.nonzero(result.done).squeeze(-1)
-                self.masks[done] = self._episode_masks(done)
-                self.command_worlds[done] = self._command_flags(done)
+                self._start_episodes(done)
         return {k: torch.cat(v) for k, v in store.items()}
 
     def _goals(self) -> torch.Tensor:
@@ -140,6 +135,11 @@ class DAggerTrainer(RunFolder):
             still = self.entries[clips] & (self.env.times[worlds] + self.env.dt < ENTRY_HOLD_S)
             goal[worlds[:, None], COMMAND_ELEMENTS] = self.clip_commands[clips] * (~still).float()[:, None]
         return goal
+
+    def _start_episodes(self, worlds: torch.Tensor) -> None:
+        """New episodes in these worlds: their masks, then which of them are command worlds."""
+        self.masks[worlds] = self._episode_masks(worlds)
+        self.command_worlds[worlds] = self._command_flags(worlds)
 
     def _command_flags(self, worlds: torch.Tensor) -> torch.Tensor:
         """Which of these worlds, in the locomotion mode's mask on a clip with a steady command, are given
@@ -361,8 +361,7 @@ class DAggerTrainer(RunFolder):
         restored = ["weights and normalisers"]
         if "mask_p" in card:
             self.masks_curriculum.p = float(card["mask_p"])
-            self.masks = self._episode_masks(torch.arange(self.env.num_envs))
-            self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
+            self._start_episodes(torch.arange(self.env.num_envs))
             restored.append(f"mask p {self.masks_curriculum.p:.3f}")
         if "miner" in card:
             self.miner.restore_weights(mined_clips_only(card["miner"], self.mined.names))
