@@ -50,12 +50,7 @@ def prioritise_the_server() -> str:
 
 
 def background_priority(nice: int = 10) -> None:
-    """In a child process (a training job, the upload worker): back to time-sharing at ``nice``, behind
-    the studio, whatever scheduling it inherited from the server."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
+    """In a child process (a training job, the upload worker): ``nice``, behind the studio."""
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
     except (OSError, AttributeError):

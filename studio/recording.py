@@ -17,10 +17,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from bfm.interface import INTERFACE
-from bfm.motion.clip import MotionClip, rotate_np
+from bfm.motion.clip import MotionClip
 from bfm.robot import G1, JOINT_NAMES_29
+from bfm.rotations import quat_rotate
 from studio.session_errors import ConflictError
 
 MAX_FRAMES = 30_000  # ten minutes at 50 fps, about 30 MB in memory
@@ -80,8 +82,10 @@ class Recorder:
         joints[:, G1.controlled_in_29] = qpos[:, 7:]
         joint_vel[:, G1.controlled_in_29] = qvel[:, 6:]
         root_quat = qpos[:, 3:7] / np.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True)
+        # the free joint's angular velocity is in the root's frame; a clip's is in the world
+        ang_vel = quat_rotate(torch.from_numpy(root_quat), torch.from_numpy(qvel[:, 3:6])).numpy()
         clip = MotionClip(name=name, fps=self.fps, root_pos=qpos[:, :3], root_quat=root_quat, joint_pos=joints,
-                          root_lin_vel=qvel[:, :3], root_ang_vel=rotate_np(root_quat, qvel[:, 3:6]),
+                          root_lin_vel=qvel[:, :3], root_ang_vel=ang_vel,
                           joint_vel=joint_vel, source="recorded in BFM Studio")
         empty = np.full(max(self.latent_dim, 1), np.nan, dtype=np.float32)
         controls = {"goal": np.stack(self.goal), "mask": np.stack(self.mask),

@@ -271,13 +271,6 @@ def quat_finite_difference(q: np.ndarray, fps: float) -> np.ndarray:
     return axis * angle * fps / steps
 
 
-def rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(T, 3) vectors ``v`` rotated by unit quaternions ``q`` (T, 4, wxyz)."""
-    w, u = q[:, :1], q[:, 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def _quat_conj_np(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
