@@ -45,6 +45,16 @@ class EvalResult:
         (MPKPE alone favours one that fails early, before its error grows)."""
         return sum(c.tracked for c in self.clips) / max(len(self.clips), 1)
 
+    def worst_of(self, other: EvalResult) -> EvalResult:
+        """Per clip, the lower success and tracked share of the two evaluations (of the same clips), with
+        this one's metrics: a clip counts as tracked only where it is tracked in both."""
+        by_name = {c.clip: c for c in other.clips}
+        if set(by_name) != {c.clip for c in self.clips}:
+            raise ValueError("worst_of needs two evaluations of the same clips")
+        return EvalResult([dataclasses.replace(c, success=min(c.success, by_name[c.clip].success),
+                                               tracked=min(c.tracked, by_name[c.clip].tracked))
+                           for c in self.clips])
+
     def subset(self, names: set[str]) -> EvalResult:
         return EvalResult([c for c in self.clips if c.clip in names])
 

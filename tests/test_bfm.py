@@ -588,3 +588,30 @@ def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, prox
     on_entry = trainer.entries[trainer.env.clip_ids]
     locomotion = torch.as_tensor(mode_mask("locomotion"))
     assert on_entry.any() and (trainer.masks[on_entry] == locomotion).all()
+
+
+def test_mining_also_judges_a_masked_mode_by_falling(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.4),
+                              mining_masked_modes=("vr", "locomotion"))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
+    trainer.train(2, progress=False)
+    records = [json.loads(line) for line in (tmp_path / "mining.jsonl").read_text().splitlines()]
+    assert sorted(r["masked_mode"] for r in records) == ["locomotion", "vr"]  # the modes in turn
+    for r in records:
+        masked = {c["clip"]: c["success"] for c in r["eval_masked"]["clips"]}
+        tracked = {c["clip"]: c["success"] for c in r["eval"]["clips"]}
+        assert set(masked) == set(tiny_lib.names)
+        # a clip is a hard negative if either evaluation lost it
+        assert set(r["failed"]) == {n for n in tiny_lib.names if min(masked[n], tracked[n]) < 0.5}
+
+
+def test_worst_of_two_evaluations():
+    from bfm.evaluation import ClipResult, EvalResult
+
+    a = EvalResult([ClipResult("x", 1.0, 10, {"mpkpe": 1.0}, 1.0), ClipResult("y", 0.0, 3, {"mpkpe": 2.0}, 0.3)])
+    b = EvalResult([ClipResult("y", 1.0, 10, {"mpkpe": 9.0}, 1.0), ClipResult("x", 0.0, 5, {"mpkpe": 9.0}, 0.5)])
+    worst = a.worst_of(b)
+    assert [(c.clip, c.success, c.tracked, c.metrics["mpkpe"]) for c in worst.clips] == [
+        ("x", 0.0, 0.5, 1.0), ("y", 0.0, 0.3, 2.0)]
+    with pytest.raises(ValueError, match="same clips"):
+        a.worst_of(EvalResult(a.clips[:1]))

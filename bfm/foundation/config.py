@@ -34,7 +34,10 @@ class MaskCurriculumConfig:
     # full-mask states: prior-path loss 6.6 -> 2.6 in 600 minibatch steps, below the encoder path's 3.5).
     named_mode_prob: float = 0.5
     named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")  # the modes drawn
-    named_mode_weights: tuple[float, ...] = (4.0, 1.0, 1.0, 1.0, 1.0)  # their relative odds
+    # Their relative odds. VR and locomotion weigh 2: at 1 each, their shares of clips done without a fall
+    # went from 0.86 to 0.57 (VR) and 0.79 (locomotion) as standing, entry and retimed takes came to 37% of
+    # the episode starts, while full tracking held.
+    named_mode_weights: tuple[float, ...] = (4.0, 2.0, 2.0, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,4 +157,9 @@ class BFMTrainConfig:
                                       "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
     retime_factors: tuple[float, ...] = (0.85, 1.15)  # how many times as fast each retimed take plays
     retimed_share: float = 0.12  # their share of episode starts, all together
+    # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
+    # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
+    # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and
+    # straight walks in VR and locomotion), which all tracked with the full mask. "" entries or (): none.
+    mining_masked_modes: tuple[str, ...] = ("vr", "locomotion")
     run: RunConfig = RunConfig()

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from bfm.checkpoints import RunFolder, load_checkpoint, save_rotating
 from bfm.configs import to_dict
-from bfm.evaluation import evaluate, make_eval_env
+from bfm.evaluation import evaluate, fallen, make_eval_env
 from bfm.foundation.config import BFMTrainConfig
 from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
@@ -92,6 +92,7 @@ class DAggerTrainer(RunFolder):
         self.miner = HardNegativeMiner(config.mining, self.mined)
         self._sync_weights()
         self._eval_env: TrackingEnv | None = None
+        self._falling_eval_env: TrackingEnv | None = None
         self.iteration = 0
         self.env_steps = 0
         self.wall_time = 0.0
@@ -279,28 +280,54 @@ class DAggerTrainer(RunFolder):
             self._eval_env = make_eval_env(self.mined, self.env.cfg, randomize=True, seed=self.config.run.seed + 7)
         return self._eval_env
 
+    @property
+    def falling_eval_env(self) -> TrackingEnv:
+        """The mining worlds for the masked modes: no distance termination, a world ends when it falls."""
+        if self._falling_eval_env is None:
+            self._falling_eval_env = make_eval_env(self.mined, self.env.cfg, randomize=True,
+                                                   seed=self.config.run.seed + 7, success_distance=float("inf"))
+        return self._falling_eval_env
+
+    def masked_mining_mode(self) -> str | None:
+        """The masked mode this mining evaluation also runs (config.mining_masked_modes in turn), or None."""
+        modes = [m for m in self.config.mining_masked_modes if m]
+        if self.config.masks.strategy == "fixed" or not modes:
+            return None
+        return modes[(self.iteration // max(self.config.mining.interval, 1)) % len(modes)]
+
     def mine(self) -> None:
         """Hard-negative mining as for the proxy, on the deployed BFM (prior mean, then decoder) in
-        motion-tracking mode (a specialist: its mode). The encoder's path is evaluated beside it on the same
-        worlds and logged: the gap between the two is what the distillation still has to close."""
+        motion-tracking mode (a specialist: its mode), and in one masked mode judged by falling (a clip
+        fails if it fails in either). The encoder's path is evaluated beside it on the same worlds and
+        logged: the gap between the two is what the distillation still has to close."""
         masks = self.config.masks
         mode = masks.mode if masks.strategy == "fixed" else "tracking"
         seconds = self.config.mining.max_eval_seconds
         result = evaluate(self.policy(mode), self.eval_env, max_seconds=seconds)
         posterior = evaluate(self.policy(mode).with_latent("posterior"), self.eval_env, max_seconds=seconds)
+        masked_mode = self.masked_mining_mode()
+        masked = None
+        if masked_mode is not None:
+            masked = evaluate(self.policy(masked_mode), self.falling_eval_env, max_seconds=seconds, failure=fallen)
         self.model.train()
-        self.miner.update(result, self.iteration)
+        self.miner.update(result if masked is None else result.worst_of(masked), self.iteration)
         self._sync_weights()
         record = self.miner.history[-1]
         self.writer.add_scalar("mining/success_rate", record["success_rate"], self.iteration)
         self.writer.add_scalar("mining/mpkpe_mm", result.mean("mpkpe"), self.iteration)
         self.writer.add_scalar("mining/posterior_success_rate", posterior.success_rate, self.iteration)
         self.writer.add_scalar("mining/posterior_mpkpe_mm", posterior.mean("mpkpe"), self.iteration)
+        extra = {}
+        if masked is not None:
+            self.writer.add_scalar(f"mining/{masked_mode}_no_fall", masked.success_rate, self.iteration)
+            extra = {"masked_mode": masked_mode, "eval_masked": masked.to_dict()}
         with open(self.log_dir / "mining.jsonl", "a") as f:
-            f.write(json.dumps({**record, "eval": result.to_dict(), "eval_posterior": posterior.to_dict()}) + "\n")
+            f.write(json.dumps({**record, "eval": result.to_dict(), "eval_posterior": posterior.to_dict(),
+                                **extra}) + "\n")
+        masked_text = "" if masked is None else f"; {masked_mode}: no fall {masked.success_rate:.2f}"
         tqdm.write(f"[mining it {self.iteration}] prior: success {result.success_rate:.2f}, MPKPE "
                    f"{result.mean('mpkpe'):.1f} mm; posterior: success {posterior.success_rate:.2f}, "
-                   f"MPKPE {posterior.mean('mpkpe'):.1f} mm")
+                   f"MPKPE {posterior.mean('mpkpe'):.1f} mm{masked_text}")
 
     # --- checkpoints ------------------------------------------------------------------------------
     def save(self) -> Path:
