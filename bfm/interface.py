@@ -180,26 +180,25 @@ class ControlInterface:
 
     # --- goals ------------------------------------------------------------------------------------
     def goal_from_reference(self, ref, robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor) -> torch.Tensor:
-        """Full goal (N, goal_dim) for a reference state, as seen from the robot's current root."""
+        """Full goal (N, goal_dim) for a reference state, as seen from the robot's current root.
+
+        One concatenation in the elements' order (``_element_specs``): no indexing, so torch.compile
+        traces it as one graph."""
         n = ref.root_pos.shape[0]
-        goal = torch.zeros((n, self.goal_dim), dtype=ref.root_pos.dtype, device=ref.root_pos.device)
         robot_heading = yaw_quat(robot_root_quat)
         ref_heading = yaw_quat(ref.root_quat)
         delta = quat_rotate_inverse(robot_heading, ref.root_pos - robot_root_pos)
-        goal[:, self._by_name["root.pos.x"].start] = delta[:, 0]
-        goal[:, self._by_name["root.pos.y"].start] = delta[:, 1]
-        goal[:, self._by_name["root.pos.z"].start] = ref.root_pos[:, 2]
         ref_rpy = quat_to_rpy(ref.root_quat)
         robot_yaw = quat_to_rpy(robot_root_quat)[:, 2]
-        rpy = self.segment("root.rpy")
-        goal[:, rpy] = torch.stack((ref_rpy[:, 0], ref_rpy[:, 1], wrap_angle(ref_rpy[:, 2] - robot_yaw)), -1)
-        goal[:, self.segment("root.lin_vel")] = quat_rotate_inverse(ref_heading, ref.root_lin_vel)
-        goal[:, self.segment("root.ang_vel")] = quat_rotate_inverse(ref_heading, ref.root_ang_vel)
         keypoints = ref.body_pos[:, 1:] - robot_root_pos[:, None]
         keypoints = quat_rotate_inverse(robot_heading[:, None].expand(-1, keypoints.shape[1], -1), keypoints)
-        goal[:, self.segment("keypoints")] = keypoints.reshape(n, -1)
-        goal[:, self.segment("joints")] = ref.joint_pos
-        return goal
+        return torch.cat((
+            delta[:, :2], ref.root_pos[:, 2:3],  # root.pos: x, y from the robot's root; z absolute
+            ref_rpy[:, :2], wrap_angle(ref_rpy[:, 2:3] - robot_yaw[:, None]),  # root.rpy: yaw from the robot's
+            quat_rotate_inverse(ref_heading, ref.root_lin_vel),  # root.lin_vel, heading frame
+            quat_rotate_inverse(ref_heading, ref.root_ang_vel),  # root.ang_vel, heading frame
+            keypoints.reshape(n, -1), ref.joint_pos,
+        ), dim=-1)
 
     def masked(self, goal: torch.Tensor, element_mask: torch.Tensor) -> torch.Tensor:
         """Goal with masked-out dimensions set to zero."""
