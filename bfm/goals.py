@@ -71,11 +71,16 @@ def velocity_goal(n: int, vx: float, vy: float, yaw_rate: float, base_height: fl
     values = torch.tensor([vx, vy, yaw_rate, base_height], dtype=torch.float32)
     if not torch.isfinite(values).all():
         raise ValueError("velocity command must be finite")
-    goal = torch.zeros(n, interface.goal_dim)
-    goal[:, interface.element("root.lin_vel.x").start] = vx
-    goal[:, interface.element("root.lin_vel.y").start] = vy
-    goal[:, interface.element("root.ang_vel.z").start] = yaw_rate
-    goal[:, interface.element("root.pos.z").start] = base_height
-    # roll and pitch targets stay zero: level trunk
+    goal = command_goals(values[:3].expand(n, 3), base_height, interface)
     mask = torch.as_tensor(mode_mask("locomotion", interface)).expand(n, -1)
     return goal, mask
+
+
+def command_goals(commands: torch.Tensor, base_height: float = STAND_ROOT_HEIGHT,
+                  interface: ControlInterface = INTERFACE) -> torch.Tensor:
+    """Goals (N, goal_dim) of per-world commands (N, 3: vx, vy, yaw rate): each command's velocity
+    elements, the base height and a level trunk (roll and pitch targets zero); the rest zero."""
+    goal = torch.zeros(commands.shape[0], interface.goal_dim)
+    goal[:, COMMAND_ELEMENTS] = commands.to(goal.dtype)
+    goal[:, interface.element("root.pos.z").start] = base_height
+    return goal

@@ -329,7 +329,7 @@ def test_a_run_checkpointed_in_the_old_layout_resumes(tiny_lib, proxy_checkpoint
 
 
 def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy_checkpoint, tmp_path):
-    from bfm.goals import COMMAND_ELEMENTS, clip_command
+    from bfm.goals import COMMAND_ELEMENTS, clip_command, velocity_goal
 
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
                       command_goal_category="all")
@@ -340,13 +340,14 @@ def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy
     assert torch.equal(trainer.clip_commands[trainer.library.clip_index("standing")], torch.zeros(3))
     batch = trainer.collect()
     assert batch["goal"].shape[0] == trainer.env.num_envs * 4
-    # the command worlds' velocity goal is the clip's steady command, not the reference's of the moment
+    # the command worlds' goal is the clip's steady command as the studio sends it (velocity_goal: base
+    # height, level trunk), not the reference's velocity, height and tilt of the moment
     trainer.clip_commands = trainer.clip_commands + torch.tensor([0.3, -0.1, 0.2])  # unlike any reference's
-    reference, goal = trainer.env.control_goal(), trainer._goals()
+    goal = trainer._goals()
     assert torch.allclose(goal[:, COMMAND_ELEMENTS], trainer.clip_commands[trainer.env.clip_ids])
-    others = torch.ones(goal.shape[1], dtype=torch.bool)
-    others[COMMAND_ELEMENTS] = False
-    assert torch.equal(goal[:, others], reference[:, others])
+    for world in range(trainer.env.num_envs):
+        deployed, _ = velocity_goal(1, *trainer.clip_commands[trainer.env.clip_ids[world]].tolist())
+        assert torch.allclose(goal[world], deployed[0])
     # on an entry from standing the command is zero while the clip stands still, then the steady one
     entering = DAggerTrainer(dataclasses.replace(cfg, standing_start_share=0.5, standing_start_category="all"),
                              proxy_checkpoint, tmp_path / "e", library=MotionLibrary(tiny_lib.clips))

@@ -31,7 +31,7 @@ from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
-from bfm.goals import COMMAND_ELEMENTS, clip_command
+from bfm.goals import clip_command, command_goals
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, standing_start
@@ -124,17 +124,20 @@ class DAggerTrainer(RunFolder):
         return {k: torch.cat(v) for k, v in store.items()}
 
     def _goals(self) -> torch.Tensor:
-        """The worlds' goals from their references; a command world's velocity elements are its clip's
-        steady command (``command_goal_prob``). On an entry from standing the command is zero while the
-        clip stands still and steps to the steady one as its blend begins: a standing robot told to go, and
-        the teacher's labels start to move at that step (with the command given during the stillness too,
+        """The worlds' goals from their references; a command world's goal is its clip's steady command
+        (``command_goal_prob``) as ``velocity_goal`` sends it: the deployed goal exactly, its base height
+        and level trunk too (the reference's height and tilt swing with the gait phase, a clock that no
+        user's command carries). On an entry from standing the command is zero while the clip stands
+        still and steps to the steady one as its blend begins: a standing robot told to go, and the
+        teacher's labels start to move at that step (with the command given during the stillness too,
         the labels said "stand" to a command to walk)."""
         goal = self.env.control_goal()
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
             clips = self.env.clip_ids[worlds]
             still = self.entries[clips] & (self.env.times[worlds] + self.env.dt < ENTRY_HOLD_S)
-            goal[worlds[:, None], COMMAND_ELEMENTS] = self.clip_commands[clips] * (~still).float()[:, None]
+            goal[worlds] = command_goals(self.clip_commands[clips] * (~still).float()[:, None],
+                                         interface=self.env.interface)
         return goal
 
     def _start_episodes(self, worlds: torch.Tensor) -> None:
