@@ -66,10 +66,12 @@ _LOCOMOTION_DIMS = INTERFACE.expand(torch.as_tensor(MODES["locomotion"]))
 
 def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> torch.Tensor:
     """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied: VR targets
-    (``bfm.goals.vr_goal``) and the velocity command (``bfm.goals.velocity_goal``) replace their elements."""
-    goal = env.control_goal()
+    (``bfm.goals.vr_goal``) and the velocity command (``bfm.goals.velocity_goal``) replace their elements.
+    When the overrides supply every element in use, the reference's goal is not computed (zeros instead):
+    driving and VR have no clip to read, and the loop's budget is tight."""
     if not overrides:
-        return goal
+        return env.control_goal()
+    goal = env.control_goal() if uses_clip(controls) else torch.zeros(env.num_envs, INTERFACE.goal_dim)
     robot = env.robot
     if controls.vr_enabled:
         vr, _ = vr_goal(robot.root_pos, robot.root_quat, *tracked_vr_points(controls.vr_targets, robot.root_quat[0]))
