@@ -4,11 +4,12 @@ The env runs first (zero actions on reference-anchored targets, so worlds fall a
 early in training); every physics call's start states and controls are recorded, then bare
 mujoco.rollout replays exactly those calls. Same model, N, steps and process; the ratio is env / raw.
 
-    python benchmarks/sim_throughput.py [--num-envs 64 256] [--steps 200] [--no-compile]
+    python benchmarks/sim_throughput.py [--num-envs 64 256] [--steps 200] [--rounds 3] [--no-compile]
 
 Two envs per N: eager tensor ops, and with ``compile_tensor_ops`` (torch.compile of the full-batch
 observation, goal, reference and history functions; its compilation happens in warm-up steps that are
-not timed). Raw physics replays the eager env's calls.
+not timed), as the train commands run it. Raw physics replays the eager env's calls. The last line,
+``env/raw: N=64 R1 N=256 R2``, is the compiled env's ratio (the eager one's with --no-compile).
 """
 
 from __future__ import annotations
@@ -72,37 +73,54 @@ def env_steps(env: TrackingEnv, steps: int) -> float:
     return env.num_envs * steps / elapsed
 
 
-def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, randomize: bool = False,
+def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 3, randomize: bool = False,
          no_compile: bool = False) -> None:
     """Control steps per second of the env against raw mujoco.rollout, for each world count.
 
     Args:
         num_envs: World counts to measure.
         steps: Control steps per run.
+        rounds: Rounds of (eager env, raw replay, compiled env) per N, interleaved so that a slow spell of
+            the machine hits all three; the ratios printed are the medians over rounds.
         randomize: Domain randomisation on in the env.
         no_compile: Measure the eager env only.
     """
     torch.set_num_threads(1)  # the physics threads own the cores; tensor ops are small
     lib = MotionLibrary.from_split("train")
-    print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {steps} steps per run")
+    print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {steps} steps per run, "
+          f"median of {rounds} rounds")
     print(f"{'N':>5s} {'raw rollout steps/s':>20s} {'env steps/s':>12s} {'ratio':>6s} "
           f"{'compiled env steps/s':>21s} {'ratio':>6s}")
+    default_ratio = {}
     for n in num_envs:
         cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=randomize))
         env = TrackingEnv(cfg, lib)
         recorder = RecordingBackend(env)
         env.backend.step = recorder
-        full = env_steps(env, steps)
-        raw = raw_rollout(env, recorder.records)
-        env.close()
-        line = f"{n:5d} {raw:20.0f} {full:12.0f} {full / raw:6.2f}"
+        compiled_env = None
         if not no_compile:
             compiled_env = TrackingEnv(dataclasses.replace(cfg, compile_tensor_ops=True), lib)
             env_steps(compiled_env, 20)  # compilation (and its cache) happens here, untimed
-            compiled = env_steps(compiled_env, steps)
+        raws, eagers, compileds = [], [], []
+        for _ in range(rounds):
+            recorder.records.clear()
+            eagers.append(env_steps(env, steps))
+            raws.append(raw_rollout(env, recorder.records))
+            if compiled_env is not None:
+                compileds.append(env_steps(compiled_env, steps))
+        env.close()
+        eager_ratio = float(np.median(np.array(eagers) / np.array(raws)))
+        line = f"{n:5d} {np.median(raws):20.0f} {np.median(eagers):12.0f} {eager_ratio:6.2f}"
+        default_ratio[n] = eager_ratio
+        if compiled_env is not None:
             compiled_env.close()
-            line += f" {compiled:21.0f} {compiled / raw:6.2f}"
+            compiled_ratio = float(np.median(np.array(compileds) / np.array(raws)))
+            line += f" {np.median(compileds):21.0f} {compiled_ratio:6.2f}"
+            default_ratio[n] = compiled_ratio
         print(line, flush=True)
+    # the env as the train commands run it (compiled tensor ops, bfm.commands.train_cmd.compiled)
+    what = "eager" if no_compile else "compiled, as bfm train runs it"
+    print(f"env/raw ({what}): " + " ".join(f"N={n} {r:.2f}" for n, r in default_ratio.items()))
 
 
 if __name__ == "__main__":

@@ -38,12 +38,20 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
     return 0
 
 
+def compiled(config):
+    """A training config as the train commands default to it: the env's tensor work under torch.compile
+    (``EnvConfig.compile_tensor_ops``), which a run pays for once (~45 s, then cached on disk) and which took
+    the env from 0.54 to 0.69 of raw physics at N=256 (benchmarks/sim_throughput.py). A runtime choice,
+    like the thread counts: policy files store it off; ``--config.env.no-compile-tensor-ops`` turns it off."""
+    return dataclasses.replace(config, env=dataclasses.replace(config.env, compile_tensor_ops=True))
+
+
 # Settings that change what training sees and that every evaluation strips (RandomizationConfig.for_evaluation).
 TRAINING_ONLY_ENV_FIELDS = ("env.randomization.push_phase_at_reset", "env.randomization.training_push_interval_s",
                             "env.randomization.training_push_max_velocity")
 
 
-def train_proxy(config: ProxyTrainConfig = ProxyTrainConfig(), log_dir: Path = Path("runs/proxy"),
+def train_proxy(config: ProxyTrainConfig = compiled(ProxyTrainConfig()), log_dir: Path = Path("runs/proxy"),
                 iterations: int = 1000, resume: bool = False, init_from: Path | None = None,
                 progress: bool = True, resume_mining: bool = False, resume_reward: bool = False,
                 take: tuple[str, ...] = ()) -> int:
@@ -149,7 +157,7 @@ def teacher_path(state: dict | None, proxy: Path | None) -> Path:
     return Path(state["proxy_checkpoint"]) if state is not None else DEFAULT_TEACHER
 
 
-def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = BFMTrainConfig(),
+def train_bfm(proxy: Path | None = None, config: BFMTrainConfig = compiled(BFMTrainConfig()),
               log_dir: Path = Path("runs/bfm"), iterations: int = 1000, resume: bool = False,
               init_from: Path | None = None, progress: bool = True, take: tuple[str, ...] = ()) -> int:
     """Distil the BFM (CVAE) from a proxy checkpoint with DAgger under Bernoulli masks (resumable).
@@ -247,7 +255,7 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
                          iterations, resume, progress, output)
 
 
-def train_bfm_scratch(config: ScratchTrainConfig = ScratchTrainConfig(), log_dir: Path = Path("runs/bfm_scratch"),
+def train_bfm_scratch(config: ScratchTrainConfig = compiled(ScratchTrainConfig()), log_dir: Path = Path("runs/bfm_scratch"),
                       iterations: int = 1000, resume: bool = False, progress: bool = True,
                       output: Path | None = None) -> int:
     """Baseline for the paper's tables: the BFM's CVAE trained by PPO from scratch (no proxy), same masks.

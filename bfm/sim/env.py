@@ -59,7 +59,7 @@ class EnvConfig:
     # torch.compile (inductor's C++ code) of the per-step tensor work on the full batch: observations,
     # control goal, reference lookup and proprioception history. The privileged goal takes 1.4 ms instead
     # of 4.4-6.0 ms at N=256 (measured); the first step of a process compiles (~45 s, then cached on
-    # disk), so it is for training runs and off by default (tests, the studio, short evaluations).
+    # disk), so it is off here (tests, the studio, short evaluations) and on in the `bfm train` commands.
     compile_tensor_ops: bool = False
     seed: int = 0  # seeds the randomisation and the clip and start time each reset draws
 
