@@ -118,7 +118,12 @@ class BFMTrainConfig:
     cvae: CVAEConfig = CVAEConfig()
     dagger: DAggerConfig = DAggerConfig()
     masks: MaskCurriculumConfig = MaskCurriculumConfig()
-    mining: MiningConfig = MiningConfig()
+    # Hard-negative mining with narrower weight bounds than the proxy's (0.1-20): a distillation forgets what
+    # it stops seeing, and the prior is judged on every clip and mode. With 0.1-20, from iteration 2400 to
+    # 3200 two clips (the fall-and-get-up and the left sidestep) sat at 20 and took ~80% of the mined clips'
+    # episode starts while the tracked ones sat at 0.1; from iteration 2025 to 3400 the share of clips done
+    # without a fall went from 0.86 to 0.57 in VR mode and from 0.86 to 0.79 in locomotion mode.
+    mining: MiningConfig = MiningConfig(min_weight=0.5, max_weight=3.0)
     split: str = "train"
     # Share of episode starts on a clip of standing still in the default pose, appended to the split's
     # clips (0: the split alone). The fetched clips have no standing take, so without it the prior never
