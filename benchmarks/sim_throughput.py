@@ -60,6 +60,7 @@ def raw_rollout(env: TrackingEnv, records) -> float:
     return n * len(records) / elapsed
 
 
+@torch.no_grad()  # as the trainers' rollouts run (a compiled env would recompile for another grad mode)
 def env_steps(env: TrackingEnv, steps: int) -> float:
     """Control steps per second of the env: physics, reward, termination, resets and all observations."""
     action = torch.zeros(env.num_envs, 23)
