@@ -136,12 +136,14 @@ class BFMTrainConfig:
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
     # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
     # all eleven such entries of the train split's moving clips, randomisation off and on.
-    standing_start_share: float = 0.15
+    standing_start_share: float = 0.2
     standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
     # Episodes on those entries start standing (their first frame) and take the locomotion mode's mask with
     # this probability (else the curriculum's): drawn like any episode, a standing robot under a velocity
-    # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s.
-    standing_start_locomotion_prob: float = 0.5
+    # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s. With 0.15 of the
+    # starts and 0.5 here (3.75% of the starts a steady command from standing), the prior walked off under
+    # 0.5 m/s but sped up to 1 m/s within 2.4 s and fell (21 falls a minute at 0.5 m/s, iteration 3775).
+    standing_start_locomotion_prob: float = 0.75
     # Share of locomotion-mode episodes whose velocity goal is the clip's steady command (bfm.goals.
     # clip_command: its mean heading-frame velocity and yaw rate, held from the first step) instead of the
     # reference's velocity of the moment; the teacher's labels still follow the clip. That is what a user's
