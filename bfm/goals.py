@@ -6,7 +6,7 @@ interface and returns the goal with its matching element mask.
   relative to the robot's current root in its heading frame, which stands in for the reference root a
   teleoperator does not provide (OmniH2O does the same).
 - ``velocity_goal``: a command (vx, vy, yaw rate) in the heading frame, plus the base height and a level
-  trunk that a locomotion command implies; ``clip_command`` the steady command a clip implies.
+  trunk that a locomotion command implies; ``command_track`` the command a clip implies at each frame.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from bfm.motion.library import ReferenceState
 from bfm.robot import G1, STAND_ROOT_HEIGHT, short_body_name
 from bfm.rotations import quat_rotate_inverse, yaw_quat
 
-# the goal's velocity-command elements (of INTERFACE), in clip_command's order (vx, vy, yaw rate)
+# the goal's velocity-command elements (of INTERFACE), in command_track's order (vx, vy, yaw rate)
 COMMAND_ELEMENTS = torch.tensor([INTERFACE.element(name).start
                                  for name in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")])
 
@@ -56,13 +56,22 @@ def vr_goal(robot_root_pos: torch.Tensor, robot_root_quat: torch.Tensor, head_po
     return goal, mask
 
 
-def clip_command(clip) -> torch.Tensor:
-    """The steady velocity command a clip implies: its root's mean (vx, vy) in the heading frame and its
-    mean yaw rate, as ``velocity_goal`` takes them (a straight walk: its speed; an arc: speed and turn)."""
+def command_track(clip, window_s: float = 1.0) -> torch.Tensor:
+    """(frames, 3) the velocity command a clip implies at each frame, as ``velocity_goal`` takes it: its
+    root's (vx, vy) in the heading frame and its yaw rate, each averaged over ``window_s`` centred on the
+    frame (shorter at the clip's ends). The average removes the swing within each stride, and keeps what
+    the take does over seconds: the fetched loops start from rest, speed up and stop again (the forward
+    walk's mean speed is 0.63 m/s, 0.86 m/s in its middle), so one command per clip would say 0.63 to a
+    walk at 0.86 and to its stop."""
     quat = torch.as_tensor(clip.root_quat, dtype=torch.float32)
     planar = quat_rotate_inverse(yaw_quat(quat), torch.as_tensor(clip.root_lin_vel, dtype=torch.float32))[:, :2]
-    yaw_rate = torch.as_tensor(clip.root_ang_vel[:, 2], dtype=torch.float32)
-    return torch.cat((planar.mean(0), yaw_rate.mean().reshape(1)))
+    yaw_rate = torch.as_tensor(clip.root_ang_vel[:, 2], dtype=torch.float32)[:, None]
+    values = torch.cat((planar, yaw_rate), -1)  # (T, 3)
+    half = max(int(round(window_s * clip.fps / 2)), 0)
+    sums = torch.cat((torch.zeros(1, 3), values.cumsum(0)))
+    frames = torch.arange(len(values))
+    lo, hi = (frames - half).clamp(min=0), (frames + half + 1).clamp(max=len(values))
+    return (sums[hi] - sums[lo]) / (hi - lo)[:, None].float()
 
 
 def velocity_goal(n: int, vx: float, vy: float, yaw_rate: float, base_height: float = STAND_ROOT_HEIGHT,

@@ -1,4 +1,5 @@
 import dataclasses
+import types
 import json
 from pathlib import Path
 
@@ -328,36 +329,47 @@ def test_a_run_checkpointed_in_the_old_layout_resumes(tiny_lib, proxy_checkpoint
     assert BFMPolicy.load(latest).config.cvae == TINY_CVAE  # the policy loader reads it too
 
 
-def test_locomotion_episodes_may_take_their_clips_steady_command(tiny_lib, proxy_checkpoint, tmp_path):
-    from bfm.goals import COMMAND_ELEMENTS, clip_command, velocity_goal
+def test_locomotion_episodes_may_take_their_clips_command_track(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.goals import COMMAND_ELEMENTS, command_track, velocity_goal
 
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
                       command_goal_category="all")
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     assert trainer.command_worlds.all()  # every world is in the locomotion mode, every clip has a command
-    walk = tiny_lib.clips[tiny_lib.clip_index("walk")]
-    assert torch.allclose(trainer.clip_commands[trainer.library.clip_index("walk")], clip_command(walk))
-    assert torch.equal(trainer.clip_commands[trainer.library.clip_index("standing")], torch.zeros(3))
+    lib, env, n = trainer.library, trainer.env, trainer.env.num_envs
+    walk = lib.clip_index("walk")
     batch = trainer.collect()
-    assert batch["goal"].shape[0] == trainer.env.num_envs * 4
-    # the command worlds' goal is the clip's steady command as the studio sends it (velocity_goal: base
-    # height, level trunk), not the reference's velocity, height and tilt of the moment
-    trainer.clip_commands = trainer.clip_commands + torch.tensor([0.3, -0.1, 0.2])  # unlike any reference's
+    assert batch["goal"].shape[0] == n * 4
+    # a world's command is its clip's command track at the reference's next frame, sent as the studio sends
+    # it (velocity_goal: base height, level trunk), not the reference's velocity, height and tilt
+    times = torch.linspace(0.0, float(lib.duration[walk]) - 0.1, n)
+    env.reset_to(torch.arange(n), torch.full((n,), walk), times)
+    trainer.command_worlds[:] = True
+    track = command_track(lib.clips[walk], cfg.command_window_s)
     goal = trainer._goals()
-    assert torch.allclose(goal[:, COMMAND_ELEMENTS], trainer.clip_commands[trainer.env.clip_ids])
-    for world in range(trainer.env.num_envs):
-        deployed, _ = velocity_goal(1, *trainer.clip_commands[trainer.env.clip_ids[world]].tolist())
-        assert torch.allclose(goal[world], deployed[0])
-    # on an entry from standing the command is zero while the clip stands still, then the steady one
+    for world in range(n):
+        frame = min(int(round((float(times[world]) + env.dt) * float(lib.fps[walk]))), len(track) - 1)
+        deployed, _ = velocity_goal(1, *track[frame].tolist())
+        torch.testing.assert_close(goal[world], deployed[0])
+    standing = lib.clip_index("standing")
+    env.reset_to(torch.arange(n), torch.full((n,), standing), times.clamp(max=1.0))
+    assert torch.equal(trainer._goals()[:, COMMAND_ELEMENTS], torch.zeros(n, 3))
+    # the track averages the clip's velocity over the window: a constant velocity stays, a swing goes
+    t = np.arange(200) / 50.0  # 4 s at 50 fps, swinging at 1 Hz about 0.8 m/s
+    velocity = np.stack([0.8 + 0.3 * np.sin(2 * np.pi * t), np.zeros(200), np.zeros(200)], -1)
+    clip = types.SimpleNamespace(fps=50.0, root_quat=np.tile([1.0, 0.0, 0.0, 0.0], (200, 1)),
+                                 root_lin_vel=velocity, root_ang_vel=np.zeros((200, 3)))
+    averaged = command_track(clip, window_s=1.0)
+    assert averaged.shape == (200, 3)
+    torch.testing.assert_close(averaged[50:150, 0], torch.full((100,), 0.8), atol=0.02, rtol=0.0)
+    # on an entry from standing the command is zero while the clip stands still, then rises with it
     entering = DAggerTrainer(dataclasses.replace(cfg, standing_start_share=0.5, standing_start_category="all"),
                              proxy_checkpoint, tmp_path / "e", library=MotionLibrary(tiny_lib.clips))
     entry = entering.library.clip_index("walk@from_standing")
     env, n = entering.env, entering.env.num_envs
-    entering.clip_commands[entry] = torch.tensor([0.5, 0.0, 0.1])
-    for t, expected in ((0.0, [0.0, 0.0, 0.0]), (0.6, [0.5, 0.0, 0.1])):
-        env.reset_to(torch.arange(n), torch.full((n,), entry), torch.full((n,), t))
-        entering.command_worlds[:] = True
-        assert torch.allclose(entering._goals()[:, COMMAND_ELEMENTS], torch.tensor(expected).expand(n, -1))
+    env.reset_to(torch.arange(n), torch.full((n,), entry), torch.zeros(n))
+    entering.command_worlds[:] = True
+    assert torch.allclose(entering._goals()[:, COMMAND_ELEMENTS], torch.zeros(n, 3), atol=1e-4)
     # only worlds in the locomotion mode's mask are command worlds
     mixed = DAggerTrainer(tiny_config(command_goal_prob=1.0, command_goal_category="all"), proxy_checkpoint,
                           tmp_path / "b", library=MotionLibrary(tiny_lib.clips))

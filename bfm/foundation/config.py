@@ -144,16 +144,19 @@ class BFMTrainConfig:
     # starts and 0.5 here (3.75% of the starts a steady command from standing), the prior walked off under
     # 0.5 m/s but sped up to 1 m/s within 2.4 s and fell (21 falls a minute at 0.5 m/s, iteration 3775).
     standing_start_locomotion_prob: float = 0.75
-    # Share of locomotion-mode episodes whose velocity goal is the clip's steady command (bfm.goals.
-    # clip_command: its mean heading-frame velocity and yaw rate, held from the first step) instead of the
-    # reference's velocity of the moment; the teacher's labels still follow the clip. That is what a user's
-    # command is: constant, and given to a standing robot at once. Trained only on the reference's
-    # velocities, which rise over an entry's blend and swing within each stride, the prior stood still
-    # under a 0.5 m/s command from standing, or fell starting (27 falls a minute at 0.5 m/s).
+    # Share of locomotion-mode episodes whose velocity goal is the clip's command track (bfm.goals.
+    # command_track: its heading-frame velocity and yaw rate averaged over command_window_s around each
+    # frame) instead of the reference's velocity of the moment; the teacher's labels still follow the clip.
+    # That is what a user's command is: steady within a stride, and given to a standing robot before it
+    # moves. Trained only on the reference's velocities, which rise over an entry's blend and swing within
+    # each stride, the prior stood still under a 0.5 m/s command from standing, or fell starting (27 falls
+    # a minute at 0.5 m/s). One mean command per clip was no better: the fetched loops start from rest,
+    # speed up and stop, so the forward walk's 0.63 m/s mean came with labels walking at 0.86 and stopping.
     command_goal_prob: float = 0.5
-    # whose clips (motions/splits.json; "all": every clip) get steady commands, with the standing clip and
-    # the entries and retimed takes of those clips: a turn in place idles, then turns, and has no steady one
-    command_goal_category: str = "locomotion"
+    command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
+    # whose clips (motions/splits.json; "a+b" for several; "all": every clip) get command goals, with the
+    # standing clip and the entries and retimed takes of those clips: the walks, jogs and turns in place
+    command_goal_category: str = "locomotion+turning"
     # Share of episode starts on these clips of the split played faster and slower, once at each of
     # retime_factors (MotionClip.retimed), shared equally ("" entries or no clips: none). The held-out takes
     # of the train split's styles differ from theirs mostly in speed: forward walk x1.19, backward walk

@@ -31,10 +31,10 @@ from bfm.foundation.cvae import BFMCVAE, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
-from bfm.goals import clip_command, command_goals
+from bfm.goals import command_goals, command_track
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
-from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, standing_start
+from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
 from bfm.proxy.policy import ProxyPolicy
@@ -81,7 +81,8 @@ class DAggerTrainer(RunFolder):
         self.masks = self._episode_masks(torch.arange(self.env.num_envs))
         if not 0.0 <= config.command_goal_prob <= 1.0:
             raise ValueError("command_goal_prob must be in [0, 1]")
-        self.clip_commands, self.steady_clips = clip_commands(self.library, self.mined, config.command_goal_category)
+        self.command_table, self.steady_clips = command_tracks(self.library, self.mined, config.command_goal_category,
+                                                               config.command_window_s)
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
@@ -124,21 +125,24 @@ class DAggerTrainer(RunFolder):
         return {k: torch.cat(v) for k, v in store.items()}
 
     def _goals(self) -> torch.Tensor:
-        """The worlds' goals from their references; a command world's goal is its clip's steady command
-        (``command_goal_prob``) as ``velocity_goal`` sends it: the deployed goal exactly, its base height
-        and level trunk too (the reference's height and tilt swing with the gait phase, a clock that no
-        user's command carries). On an entry from standing the command is zero while the clip stands
-        still and steps to the steady one as its blend begins: a standing robot told to go, and the
-        teacher's labels start to move at that step (with the command given during the stillness too,
-        the labels said "stand" to a command to walk)."""
+        """The worlds' goals from their references; a command world's goal is its clip's command track at
+        the reference's next time (``command_goal_prob``, ``bfm.goals.command_track``) as ``velocity_goal``
+        sends it: the deployed goal exactly, its base height and level trunk too (the reference's height and
+        tilt swing with the gait phase, a clock that no user's command carries). On an entry from standing
+        the command rises from zero about half a window before the clip moves: a standing robot told to go."""
         goal = self.env.control_goal()
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
-            clips = self.env.clip_ids[worlds]
-            still = self.entries[clips] & (self.env.times[worlds] + self.env.dt < ENTRY_HOLD_S)
-            goal[worlds] = command_goals(self.clip_commands[clips] * (~still).float()[:, None],
-                                         interface=self.env.interface)
+            goal[worlds] = command_goals(self.commands(worlds), interface=self.env.interface)
         return goal
+
+    def commands(self, worlds: torch.Tensor) -> torch.Tensor:
+        """(len(worlds), 3) these worlds' clips' command tracks at the reference's next frame."""
+        lib, env = self.library, self.env
+        clips = env.clip_ids[worlds]
+        frame = torch.round((env.times[worlds] + env.dt) * lib.fps[clips]).long()
+        frame = torch.minimum(frame.clamp(min=0), lib.num_frames[clips] - 1)
+        return self.command_table[lib.start[clips] + frame]
 
     def _start_episodes(self, worlds: torch.Tensor) -> None:
         """New episodes in these worlds: their masks, then which of them are command worlds."""
@@ -415,28 +419,31 @@ class DAggerTrainer(RunFolder):
 
 
 def category_names(category: str, split: MotionLibrary) -> set[str]:
-    """The clip names of a category of motions/splits.json ("all": every clip of the split)."""
+    """The clip names of a category of motions/splits.json ("all": every clip of the split; "a+b": the
+    clips of both)."""
     if category == "all":
         return set(split.names)
     categories = load_splits()["categories"]
-    if category not in categories:
-        raise ValueError(f"unknown clip category '{category}'; motions/splits.json has {sorted(categories)} "
-                         "(or 'all')")
-    return set(categories[category])
+    names: set[str] = set()
+    for part in category.split("+"):
+        if part not in categories:
+            raise ValueError(f"unknown clip category '{part}'; motions/splits.json has {sorted(categories)} "
+                             "(or 'all')")
+        names |= set(categories[part])
+    return names
 
 
-def clip_commands(library: MotionLibrary, split: MotionLibrary, category: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(clips, 3) each clip's steady command (``bfm.goals.clip_command``; an entry from standing takes its
-    source clip's, which it reaches after the blend), and (clips,) whether it has one: the clips of
-    ``category`` (motions/splits.json, or "all"), their entries and retimed takes, and the standing clip."""
-    def source(clip):
-        name = clip.name.removesuffix(ENTRY_SUFFIX)
-        return split.clips[split.clip_index(name)] if clip.name.endswith(ENTRY_SUFFIX) else clip
-
+def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str,
+                   window_s: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
+    (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
+    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries and retimed takes,
+    and the standing clip."""
     steady_names = category_names(category, split)
     steady = [c.name == STANDING_NAME or c.name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0] in steady_names
               for c in library.clips]
-    return torch.stack([clip_command(source(c)) for c in library.clips]), torch.tensor(steady, dtype=torch.bool)
+    table = torch.cat([command_track(c, window_s) for c in library.clips])
+    return table, torch.tensor(steady, dtype=torch.bool)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
