@@ -1,6 +1,6 @@
 import dataclasses
-import types
 import json
+import types
 from pathlib import Path
 
 import numpy as np

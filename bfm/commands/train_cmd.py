@@ -255,9 +255,9 @@ def train_residual(config: ResidualTrainConfig, log_dir: Path = Path("runs/resid
                          iterations, resume, progress, output)
 
 
-def train_bfm_scratch(config: ScratchTrainConfig = compiled(ScratchTrainConfig()), log_dir: Path = Path("runs/bfm_scratch"),
-                      iterations: int = 1000, resume: bool = False, progress: bool = True,
-                      output: Path | None = None) -> int:
+def train_bfm_scratch(config: ScratchTrainConfig = compiled(ScratchTrainConfig()),
+                      log_dir: Path = Path("runs/bfm_scratch"), iterations: int = 1000, resume: bool = False,
+                      progress: bool = True, output: Path | None = None) -> int:
     """Baseline for the paper's tables: the BFM's CVAE trained by PPO from scratch (no proxy), same masks.
 
     Args:
