@@ -216,9 +216,11 @@ def test_drive_page_and_recording(running_studio, browser, tmp_path):
         wait_for(lambda: api.get("/api/session").json()["velocity"]["vx"] == 0.0, 10, what="stopped")
 
         # Recording 10 s from the drive page, downloaded as npz and CSV.
+        before_start = time.monotonic()
         page.get_by_role("button", name="Start recording").click()
         page.wait_for_timeout(10_000)
         page.get_by_role("button", name="Stop and keep").click()
+        between_clicks = time.monotonic() - before_start  # 10 s and the clicks' own time, the machine's
         link = page.locator("#recordings a", has_text="npz").first
         link.wait_for(timeout=20_000)
         with page.expect_download() as download:
@@ -238,7 +240,8 @@ def test_drive_page_and_recording(running_studio, browser, tmp_path):
         from bfm.retarget.bvh import parse_bvh
 
         clip = load_clip(npz)
-        assert 9.0 <= clip.duration <= 13.0 and clip.fps == 50.0, clip.duration
+        # the take covers the time between the clicks (the loop runs in real time), no more
+        assert 9.0 <= clip.duration <= between_clicks + 0.5 and clip.fps == 50.0, (clip.duration, between_clicks)
         assert len(csv.read_text().splitlines()) == clip.num_frames + 1
         assert np.abs(clip_from_bvh(parse_bvh(bvh)).joint_pos - clip.joint_pos).max() < 1e-5
         page.close()
