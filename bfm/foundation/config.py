@@ -152,7 +152,10 @@ class BFMTrainConfig:
     # each stride, the prior stood still under a 0.5 m/s command from standing, or fell starting (27 falls
     # a minute at 0.5 m/s). One mean command per clip was no better: the fetched loops start from rest,
     # speed up and stop, so the forward walk's 0.63 m/s mean came with labels walking at 0.86 and stopping.
-    command_goal_prob: float = 0.5
+    # 0.75: the prior's actions under a command from standing stay close to the teacher's while the teacher
+    # drives (mean |a_teacher - a_prior| 0.09-0.19) and drift off on its own states as it speeds up (0.6-1.2,
+    # then a fall): DAgger's cure is more of those states, i.e. more command episodes.
+    command_goal_prob: float = 0.75
     command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
     # whose clips (motions/splits.json; "a+b" for several; "all": every clip) get command goals, with the
     # standing clip and the entries and retimed takes of those clips: the walks, jogs and turns in place
