@@ -89,6 +89,21 @@ def main(num_envs: tuple[int, ...] = (256,), iterations: int = 5,
     print(f"\n{label}: " + " ".join(f"N={n} {ratios[n, chosen]:.2f}" for n in num_envs if (n, chosen) in ratios))
 
 
+def env_and_raw(env) -> tuple[float, float]:
+    """The trained env alone (zero actions) and raw mujoco.rollout over the states and controls it saw."""
+    recorder = sim_throughput.RecordingBackend(env)
+    env.backend.step = recorder
+    sim_fps = sim_throughput.env_steps(env, 50)
+    return sim_fps, sim_throughput.raw_rollout(env, recorder.records)
+
+
+def print_rates(label: str, fps: float, sim_fps: float, raw_fps: float) -> None:
+    print(f"{label + ':':17s}{fps:8.0f} env steps/s")
+    print(f"{'env alone:':17s}{sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
+    print(f"{'raw rollout:':17s}{raw_fps:8.0f} env steps/s (same states and controls)")
+    print(f"ratios: training / env {fps / sim_fps:.2f}, training / raw {fps / raw_fps:.2f}")
+
+
 def measure(num_envs: int, iterations: int, precision: str) -> tuple[float, float]:
     base = compiled(ProxyTrainConfig())
     base = dataclasses.replace(base, env=dataclasses.replace(base.env, num_envs=num_envs))
@@ -111,17 +126,10 @@ def measure(num_envs: int, iterations: int, precision: str) -> tuple[float, floa
         total = time.perf_counter() - start
         measured = dict(timers.totals)  # before the env-only runs below add to the counters
         samples = iterations * config.env.num_envs * config.ppo.num_steps_per_env
-        env = trainer.env
-        recorder = sim_throughput.RecordingBackend(env)
-        env.backend.step = recorder
-        sim_fps = sim_throughput.env_steps(env, 50)
-        raw_fps = sim_throughput.raw_rollout(env, recorder.records)
+        sim_fps, raw_fps = env_and_raw(trainer.env)
     print(f"\n== update precision {precision}: N={config.env.num_envs}, {iterations} PPO iterations "
           f"of {config.ppo.num_steps_per_env} steps")
-    print(f"PPO training: {samples / total:8.0f} env steps/s")
-    print(f"env alone:    {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
-    print(f"raw rollout:  {raw_fps:8.0f} env steps/s (same states and controls)")
-    print(f"ratios: training / env {samples / total / sim_fps:.2f}, training / raw {samples / total / raw_fps:.2f}")
+    print_rates("PPO training", samples / total, sim_fps, raw_fps)
     t = collections.Counter(measured)
     inside_env = t["physics (rollout)"] + t["resets (RSI, randomisation)"] + t["rewards"]
     shares = {
@@ -167,17 +175,10 @@ def measure_dagger(num_envs: int, iterations: int, precision: str) -> tuple[floa
         total = time.perf_counter() - start
         t = collections.Counter(timers.totals)
         samples = iterations * num_envs * config.dagger.num_steps_per_env
-        env = trainer.env
-        recorder = sim_throughput.RecordingBackend(env)
-        env.backend.step = recorder
-        sim_fps = sim_throughput.env_steps(env, 50)
-        raw_fps = sim_throughput.raw_rollout(env, recorder.records)
+        sim_fps, raw_fps = env_and_raw(trainer.env)
     print(f"\n== update precision {precision}: N={num_envs}, {iterations} DAgger iterations "
           f"of {config.dagger.num_steps_per_env} steps")
-    print(f"DAgger training: {samples / total:8.0f} env steps/s")
-    print(f"env alone:       {sim_fps:8.0f} env steps/s (zero actions, observations, rewards, resets)")
-    print(f"raw rollout:     {raw_fps:8.0f} env steps/s (same states and controls)")
-    print(f"ratios: training / env {samples / total / sim_fps:.2f}, training / raw {samples / total / raw_fps:.2f}")
+    print_rates("DAgger training", samples / total, sim_fps, raw_fps)
     inside_collect = sum(t[k] for k in ("env step", "observations", "goals", "reference leash", "teacher inference"))
     shares = {
         "physics (mujoco.rollout)": t["physics (rollout)"],
