@@ -90,6 +90,7 @@ def command_goals(commands: torch.Tensor, base_height: float = STAND_ROOT_HEIGHT
     """Goals (N, goal_dim) of per-world commands (N, 3: vx, vy, yaw rate): each command's velocity
     elements, the base height and a level trunk (roll and pitch targets zero); the rest zero."""
     goal = torch.zeros(commands.shape[0], interface.goal_dim)
-    goal[:, COMMAND_ELEMENTS] = commands.to(goal.dtype)
+    elements = [interface.element(name).start for name in ("root.lin_vel.x", "root.lin_vel.y", "root.ang_vel.z")]
+    goal[:, elements] = commands.to(goal.dtype)
     goal[:, interface.element("root.pos.z").start] = base_height
     return goal

@@ -41,7 +41,7 @@ def _run_training(make_trainer, config_type, config, log_dir: Path, iterations: 
 def compiled(config):
     """A training config as the train commands default to it: the env's tensor work under torch.compile
     (``EnvConfig.compile_tensor_ops``), which a run pays for once (~45 s, then cached on disk) and which took
-    the env from 0.54 to 0.69 of raw physics at N=256 (benchmarks/sim_throughput.py). A runtime choice,
+    the env from 0.46 to 0.56 of raw physics at N=256 (benchmarks/sim_throughput.py, medians). A runtime choice,
     like the thread counts: policy files store it off; ``--config.env.no-compile-tensor-ops`` turns it off."""
     return dataclasses.replace(config, env=dataclasses.replace(config.env, compile_tensor_ops=True))
 
