@@ -514,10 +514,18 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                          proxy_checkpoint, tmp_path / "fast", library=MotionLibrary(tiny_lib.clips))
     assert fast.library.names == [*tiny_lib.names, "standing", "walk@x0.85", "walk@x1.15"]
     assert (fast.library.weights / fast.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
+    # named walks with shorter strides, each take also entered from standing, share theirs
+    short = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
+                                      strided_share=0.1),
+                          proxy_checkpoint, tmp_path / "short", library=MotionLibrary(tiny_lib.clips))
+    assert short.library.names == [*tiny_lib.names, "standing", "walk@s0.5", "walk@s0.5@from_standing"]
+    assert (short.library.weights / short.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
+    assert short.entries.tolist() == [False, False, False, False, True]
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
-                {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9}):
-        with pytest.raises(ValueError, match="standing|category|retime|clip"):
+                {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
+                {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):
+        with pytest.raises(ValueError, match="standing|category|retime|stride|clip"):
             DAggerTrainer(tiny_config(**bad), proxy_checkpoint, tmp_path / "bad", library=MotionLibrary(tiny_lib.clips))
 
 
@@ -591,7 +599,7 @@ def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients()
 
 def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, proxy_checkpoint, tmp_path):
     cfg = tiny_config(standing_share=0.0, standing_start_share=0.9, standing_start_category="all",
-                      standing_start_locomotion_prob=1.0, retimed_share=0.0)
+                      standing_start_locomotion_prob=1.0, retimed_share=0.0, strided_share=0.0)
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     entries = trainer.entries.nonzero().squeeze(-1)
     assert [trainer.library.names[i] for i in entries] == ["walk@from_standing", "stand@from_standing"]

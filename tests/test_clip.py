@@ -170,3 +170,25 @@ def test_a_retimed_clip_plays_the_same_poses_faster():
     assert np.allclose(fast.root_lin_vel[:, 0], 1.25 * clip.root_lin_vel[:, 0])
     with pytest.raises(ClipError, match="positive"):
         clip.retimed(0.0)
+
+
+def test_a_strided_clip_takes_shorter_steps_at_the_same_cadence():
+    t = np.linspace(0, 1, 51)[:, None]
+    joints = np.zeros((51, 29))
+    joints[:, :] = 0.2 + 0.3 * np.sin(2 * np.pi * t)  # every joint swings about 0.2
+    clip = MotionClip("walk", 50.0, np.c_[1.0 + t, 2.0 + 0.5 * t, np.full_like(t, 0.75)],
+                      np.tile([1.0, 0, 0, 0], (51, 1)), joints)
+    short = clip.strided(0.5)
+    assert short.name == "walk@s0.5" and short.fps == clip.fps and short.num_frames == clip.num_frames
+    # the root travels half as far from the same start, at the same height
+    np.testing.assert_allclose(short.root_pos[-1], [1.5, 2.25, 0.75], atol=1e-9)
+    np.testing.assert_allclose(short.root_lin_vel[:, :2], 0.5 * clip.root_lin_vel[:, :2])
+    waist = [i for i, n in enumerate(JOINT_NAMES_29) if n.startswith("waist")]
+    legs = [i for i, n in enumerate(JOINT_NAMES_29) if "knee" in n or "hip" in n]
+    mean = joints.mean(0)
+    np.testing.assert_allclose(short.joint_pos[:, legs] - mean[legs], 0.5 * (joints[:, legs] - mean[legs]), atol=1e-9)
+    np.testing.assert_allclose(short.joint_pos[:, waist], joints[:, waist])  # the trunk's lean kept
+    np.testing.assert_allclose(short.joint_vel[:, legs], 0.5 * clip.joint_vel[:, legs], atol=1e-9)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ClipError, match="stride factor"):
+            clip.strided(bad)

@@ -170,6 +170,17 @@ class BFMTrainConfig:
                                       "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
     retime_factors: tuple[float, ...] = (0.85, 1.15)  # how many times as fast each retimed take plays
     retimed_share: float = 0.12  # their share of episode starts, all together
+    # Share of episode starts on these clips of the split with shorter strides at the same cadence
+    # (MotionClip.strided), once at each of stride_factors, each take also entered from standing, shared
+    # equally ("" entries or no clips: none). The fetched straight walks go at 0.56-0.81 m/s and nothing
+    # slower but standing, so the studio's slower commands had no labels: from standing under 0.5 m/s
+    # forward the prior fell 21 times a minute and its speed was 0.52 m/s off (iteration 5275), at 0.3 m/s
+    # backward 6. The factors put the forward walk at 0.41-0.61 m/s, the backward at 0.33-0.5 and the
+    # sidesteps at 0.28-0.55; the proxy tracks the twelve takes and their entries (randomisation off).
+    strided_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
+                                      "walk_sideway_left_loop_002__A021", "walk_sideway_right_loop_001__A022")
+    stride_factors: tuple[float, ...] = (0.5, 0.6, 0.75)  # each strided take's stride, as a share of the clip's
+    strided_share: float = 0.12  # their share of episode starts (takes and their entries), all together
     # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
     # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
     # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and

@@ -32,7 +32,7 @@ from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
 from bfm.goals import command_goals, command_track
-from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, standing_clip
+from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
@@ -437,24 +437,30 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str,
                    window_s: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
     (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
-    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries and retimed takes,
+    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed and strided takes,
     and the standing clip."""
     steady_names = category_names(category, split)
-    steady = [c.name == STANDING_NAME or c.name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0] in steady_names
-              for c in library.clips]
+    steady = [c.name == STANDING_NAME or take_base_name(c.name) in steady_names for c in library.clips]
     table = torch.cat([command_track(c, window_s) for c in library.clips])
     return table, torch.tensor(steady, dtype=torch.bool)
 
 
+def take_base_name(name: str) -> str:
+    """The fetched clip a take was made from: ``name`` less its entry, retiming and stride marks."""
+    return name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0].split(STRIDED_MARK)[0]
+
+
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
     """The clips appended to the split's (standing still; the chosen category entered from standing; the
-    named clips played faster) and each one's share of episode starts."""
-    added_shares = (config.standing_share, config.standing_start_share, config.retimed_share)
+    named clips played faster and slower; the named walks with shorter strides, and their entries) and
+    each one's share of episode starts."""
+    added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
+                    config.strided_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
-        raise ValueError("standing_share, standing_start_share and retimed_share must be in [0, 1)")
+        raise ValueError("standing_share, standing_start_share, retimed_share and strided_share must be in [0, 1)")
     if sum(added_shares) >= 1.0:
-        raise ValueError("standing_share + standing_start_share + retimed_share must leave a share for the "
-                         "split's clips")
+        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share must leave a "
+                         "share for the split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -465,27 +471,47 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
         entered = [standing_start(c) for c in split.clips if c.name in names]
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
-    retimed = retimed_clips(config, split)
-    clips += retimed
-    shares += [config.retimed_share / len(retimed)] * len(retimed) if retimed else []
+    for takes, share in ((retimed_clips(config, split), config.retimed_share),
+                         (strided_clips(config, split), config.strided_share)):
+        clips += takes
+        shares += [share / len(takes)] * len(takes) if takes else []
     return clips, torch.tensor(shares, dtype=torch.float32)
 
 
-def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
-    """The named clips of the split, played at each of ``retime_factors``. A fetched clip of another split
-    is left out (the default names train clips); a name no clip has is an error."""
-    names = [name for name in config.retimed_clips if name]
-    if config.retimed_share <= 0 or not names or not config.retime_factors:
-        return []
-    bad = [f for f in config.retime_factors if not (f > 0 and math.isfinite(f))]
-    if bad:
-        raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
+def _named_clips(names: tuple[str, ...], field: str, split: MotionLibrary) -> list:
+    """The split's clips named in the config field ``field``. A fetched clip of another split is left out
+    (the defaults name train clips); a name no clip has is an error."""
+    names = [name for name in names if name]
     splits = load_splits()
     known = set(split.names) | set(splits["test"]) | {n for clips in splits["categories"].values() for n in clips}
     unknown = sorted(set(names) - known)
     if unknown:
-        raise ValueError(f"unknown clip(s) {unknown} in retimed_clips; the split has {split.names}")
-    return [c.retimed(f) for c in split.clips if c.name in names for f in config.retime_factors]
+        raise ValueError(f"unknown clip(s) {unknown} in {field}; the split has {split.names}")
+    return [c for c in split.clips if c.name in names]
+
+
+def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The ``retimed_clips`` of the split, played at each of ``retime_factors``."""
+    if config.retimed_share <= 0 or not config.retime_factors:
+        return []
+    bad = [f for f in config.retime_factors if not (f > 0 and math.isfinite(f))]
+    if bad:
+        raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
+    return [c.retimed(f) for c in _named_clips(config.retimed_clips, "retimed_clips", split)
+            for f in config.retime_factors]
+
+
+def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The ``strided_clips`` of the split with strides at each of ``stride_factors``, each take followed
+    by its entry from standing."""
+    if config.strided_share <= 0 or not config.stride_factors:
+        return []
+    bad = [f for f in config.stride_factors if not (0 < f <= 1 and math.isfinite(f))]
+    if bad:
+        raise ValueError(f"stride_factors must be in (0, 1], got {list(config.stride_factors)}")
+    takes = [c.strided(f) for c in _named_clips(config.strided_clips, "strided_clips", split)
+             for f in config.stride_factors]
+    return [clip for take in takes for clip in (take, standing_start(take))]
 
 
 def mined_clips_only(state: dict, names: list[str]) -> dict:

@@ -26,6 +26,10 @@ class ClipError(ValueError):
 
 STANDING_NAME = "standing"  # the clip of standing still in the default pose (``standing_clip``)
 RETIMED_MARK = "@x"  # a retimed take's name: <clip>@x<factor>
+STRIDED_MARK = "@s"  # a stride-scaled take's name: <clip>@s<factor>
+# Joints whose swing a stride-scaled take keeps whole: the waist carries the trunk's lean, the wrists are frozen
+_STRIDE_KEPT = tuple(i for i, name in enumerate(JOINT_NAMES_29)
+                     if name.startswith(("waist", "left_wrist", "right_wrist")))
 
 
 @dataclasses.dataclass
@@ -121,6 +125,29 @@ class MotionClip:
                           root_quat=self.root_quat, joint_pos=self.joint_pos,
                           root_lin_vel=self.root_lin_vel * factor, root_ang_vel=self.root_ang_vel * factor,
                           joint_vel=self.joint_vel * factor, source=f"{self.source} [x{factor:g}]")
+
+    def strided(self, factor: float) -> MotionClip:
+        """The same gait with strides ``factor`` times as long at the same cadence, named
+        ``<name>@s<factor>``: each leg and arm joint's swing about its mean over the clip scaled by
+        ``factor``, and the root's travel on the floor too (its height and heading as they were), so a
+        stance foot stays about where it was put. A walk at 0.81 m/s becomes one at 0.49 m/s for 0.6, a
+        speed no fetched take walks at; played slower instead (``retimed``), the same walk stretches each
+        single-support phase and the shipped proxy falls on it (x0.4-0.7), where it tracks the strided
+        takes of the four straight walks at 32-85 mm for factors 0.5-0.75, and their entries from standing at
+        37-84 mm (randomisation off)."""
+        if not (np.isfinite(factor) and 0 < factor <= 1):
+            raise ClipError(f"clip '{self.name}': a stride factor must be in (0, 1], got {factor}")
+        scale = np.full(len(JOINT_NAMES_29), factor)
+        scale[list(_STRIDE_KEPT)] = 1.0
+        mean = self.joint_pos.mean(0, keepdims=True)
+        root_pos = self.root_pos.copy()
+        root_pos[:, :2] = root_pos[:1, :2] + factor * (root_pos[:, :2] - root_pos[:1, :2])
+        root_lin_vel = self.root_lin_vel.copy()
+        root_lin_vel[:, :2] *= factor
+        return MotionClip(name=f"{self.name}{STRIDED_MARK}{factor:g}", fps=self.fps, root_pos=root_pos,
+                          root_quat=self.root_quat, joint_pos=mean + (self.joint_pos - mean) * scale,
+                          root_lin_vel=root_lin_vel, root_ang_vel=self.root_ang_vel,
+                          joint_vel=self.joint_vel * scale, source=f"{self.source} [strides x{factor:g}]")
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
