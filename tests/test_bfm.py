@@ -16,6 +16,7 @@ from bfm.foundation.dagger import DAggerTrainer
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
 from bfm.foundation.policy import BFMPolicy
+from bfm.goals import command_track
 from bfm.interface import INTERFACE
 from bfm.motion.library import MotionLibrary
 from bfm.onnx_export import export_onnx
@@ -362,14 +363,22 @@ def test_locomotion_episodes_may_take_their_clips_command_track(tiny_lib, proxy_
     averaged = command_track(clip, window_s=1.0)
     assert averaged.shape == (200, 3)
     torch.testing.assert_close(averaged[50:150, 0], torch.full((100,), 0.8), atol=0.02, rtol=0.0)
-    # on an entry from standing the command is zero while the clip stands still, then rises with it
-    entering = DAggerTrainer(dataclasses.replace(cfg, standing_start_share=0.5, standing_start_category="all"),
-                             proxy_checkpoint, tmp_path / "e", library=MotionLibrary(tiny_lib.clips))
-    entry = entering.library.clip_index("walk@from_standing")
-    env, n = entering.env, entering.env.num_envs
-    env.reset_to(torch.arange(n), torch.full((n,), entry), torch.zeros(n))
-    entering.command_worlds[:] = True
-    assert torch.allclose(entering._goals()[:, COMMAND_ELEMENTS], torch.zeros(n, 3), atol=1e-4)
+    # on an entry from standing the command is the walk's from the first frame (entry_command_step_s); with
+    # no step it is the raw track: zero while the clip stands still, rising with it
+    for step_s in (2.5, 0.0):
+        entering = DAggerTrainer(dataclasses.replace(cfg, standing_start_share=0.5, standing_start_category="all",
+                                                     entry_command_step_s=step_s),
+                                 proxy_checkpoint, tmp_path / f"e{step_s}", library=MotionLibrary(tiny_lib.clips))
+        entry = entering.library.clip_index("walk@from_standing")
+        env, n = entering.env, entering.env.num_envs
+        env.reset_to(torch.arange(n), torch.full((n,), entry), torch.zeros(n))
+        entering.command_worlds[:] = True
+        at_start = entering._goals()[:, COMMAND_ELEMENTS]
+        later = command_track(entering.library.clips[entry], cfg.command_window_s)[int(step_s * 50)]
+        if step_s:
+            assert later[0] > 0.1 and torch.allclose(at_start, later.expand(n, 3), atol=1e-4)
+        else:
+            assert torch.allclose(at_start, torch.zeros(n, 3), atol=1e-4)
     # only worlds in the locomotion mode's mask are command worlds
     mixed = DAggerTrainer(tiny_config(command_goal_prob=1.0, command_goal_category="all"), proxy_checkpoint,
                           tmp_path / "b", library=MotionLibrary(tiny_lib.clips))
@@ -609,6 +618,15 @@ def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, prox
     on_entry = trainer.entries[trainer.env.clip_ids]
     locomotion = torch.as_tensor(mode_mask("locomotion"))
     assert on_entry.any() and (trainer.masks[on_entry] == locomotion).all()
+    # an entry plays its clip to the end (entry_after_s 8 s > the 3 s walk), and its command is the walk's
+    # from the first frame, where its track rises with the blend
+    lib, walk = trainer.library, trainer.library.names.index("walk@from_standing")
+    assert lib.clips[walk].duration == pytest.approx(0.5 + 3.0)
+    start, step = int(lib.start[walk]), int(round(cfg.entry_command_step_s * float(lib.fps[walk])))
+    commands = trainer.command_table[start:start + step + 1]
+    assert (commands == commands[-1]).all() and commands[-1, 0] > 0.1
+    raw = command_track(lib.clips[walk], cfg.command_window_s)
+    assert raw[0, 0].abs() < 0.1 and torch.equal(trainer.command_table[start + step:start + len(raw)], raw[step:])
 
 
 def test_mining_also_judges_a_masked_mode_by_falling(tiny_lib, proxy_checkpoint, tmp_path):

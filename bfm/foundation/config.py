@@ -138,6 +138,11 @@ class BFMTrainConfig:
     # all eleven such entries of the train split's moving clips, randomisation off and on.
     standing_start_share: float = 0.2
     standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
+    # How much of the clip an entry plays after its blend (s; bfm.motion.transitions.standing_start). At
+    # 2.5 s, entries ended 4 s after the standing start, and so did the prior's labels on its own walk from
+    # standing: under a constant 0.5 m/s command all eight worlds fell 4.36 s after each start, sped up to
+    # 1.8 m/s (iteration 5650, randomisation off). 8 s covers the straight walks to near their stop.
+    entry_after_s: float = 8.0
     # Episodes on those entries start standing (their first frame) and take the locomotion mode's mask with
     # this probability (else the curriculum's): drawn like any episode, a standing robot under a velocity
     # command was ~0.4% of the starts, and after 3 M samples it still stood at 0.5 m/s. With 0.15 of the
@@ -157,6 +162,11 @@ class BFMTrainConfig:
     # then a fall): DAgger's cure is more of those states, i.e. more command episodes.
     command_goal_prob: float = 0.75
     command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
+    # On an entry from standing, the command before this time (s from the start) is the track's value then:
+    # a user gives a standing robot the walk's speed at once, where the track rises with the blend (0 to 1
+    # s, still 0.08 m/s on the forward walk at 1 s, 0.81 at 2.5). Given 1.0 m/s at once, the prior lunged
+    # and fell 1.12 s after every start (iteration 5650): no state had a standing robot and that command.
+    entry_command_step_s: float = 2.5
     # whose clips (motions/splits.json; "a+b" for several; "all": every clip) get command goals, with the
     # standing clip and the entries and retimed takes of those clips: the walks, jogs and turns in place
     command_goal_category: str = "locomotion+turning"

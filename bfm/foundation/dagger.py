@@ -81,8 +81,10 @@ class DAggerTrainer(RunFolder):
         self.masks = self._episode_masks(torch.arange(self.env.num_envs))
         if not 0.0 <= config.command_goal_prob <= 1.0:
             raise ValueError("command_goal_prob must be in [0, 1]")
+        if not (config.entry_command_step_s >= 0 and config.entry_after_s >= 0):
+            raise ValueError("entry_command_step_s and entry_after_s must be at least 0")
         self.command_table, self.steady_clips = command_tracks(self.library, self.mined, config.command_goal_category,
-                                                               config.command_window_s)
+                                                               config.command_window_s, config.entry_command_step_s)
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
@@ -433,16 +435,23 @@ def category_names(category: str, split: MotionLibrary) -> set[str]:
     return names
 
 
-def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str,
-                   window_s: float) -> tuple[torch.Tensor, torch.Tensor]:
+def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, window_s: float,
+                   entry_step_s: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
     (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
     ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed and strided takes,
-    and the standing clip."""
+    and the standing clip. An entry from standing says, before ``entry_step_s``, what its track says then:
+    one command from the start, as a user gives it to a standing robot."""
     steady_names = category_names(category, split)
     steady = [c.name == STANDING_NAME or take_base_name(c.name) in steady_names for c in library.clips]
-    table = torch.cat([command_track(c, window_s) for c in library.clips])
-    return table, torch.tensor(steady, dtype=torch.bool)
+    tracks = []
+    for clip in library.clips:
+        track = command_track(clip, window_s)
+        if entry_step_s > 0 and clip.name.endswith(ENTRY_SUFFIX):
+            step = min(int(round(entry_step_s * clip.fps)), len(track) - 1)
+            track[:step] = track[step]
+        tracks.append(track)
+    return torch.cat(tracks), torch.tensor(steady, dtype=torch.bool)
 
 
 def take_base_name(name: str) -> str:
@@ -468,7 +477,7 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     category = config.standing_start_category
     if config.standing_start_share > 0 and category:
         names = category_names(category, split)
-        entered = [standing_start(c) for c in split.clips if c.name in names]
+        entered = [standing_start(c, after_s=config.entry_after_s) for c in split.clips if c.name in names]
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
     for takes, share in ((retimed_clips(config, split), config.retimed_share),
@@ -511,7 +520,7 @@ def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
         raise ValueError(f"stride_factors must be in (0, 1], got {list(config.stride_factors)}")
     takes = [c.strided(f) for c in _named_clips(config.strided_clips, "strided_clips", split)
              for f in config.stride_factors]
-    return [clip for take in takes for clip in (take, standing_start(take))]
+    return [clip for take in takes for clip in (take, standing_start(take, after_s=config.entry_after_s))]
 
 
 def mined_clips_only(state: dict, names: list[str]) -> dict:
