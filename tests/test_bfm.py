@@ -334,7 +334,7 @@ def test_locomotion_episodes_may_take_their_clips_command_track(tiny_lib, proxy_
     from bfm.goals import COMMAND_ELEMENTS, command_track, velocity_goal
 
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
-                      command_goal_category="all")
+                      command_goal_category="all", command_hold_s=0.0)
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     assert trainer.command_worlds.all()  # every world is in the locomotion mode, every clip has a command
     lib, env, n = trainer.library, trainer.env, trainer.env.num_envs
@@ -352,6 +352,11 @@ def test_locomotion_episodes_may_take_their_clips_command_track(tiny_lib, proxy_
         frame = min(int(round((float(times[world]) + env.dt) * float(lib.fps[walk]))), len(track) - 1)
         deployed, _ = velocity_goal(1, *track[frame].tolist())
         torch.testing.assert_close(goal[world], deployed[0])
+    # held (command_hold_s), the track is constant over each span at its value mid-span
+    held = DAggerTrainer(dataclasses.replace(cfg, command_hold_s=0.5), proxy_checkpoint, tmp_path / "held",
+                         library=MotionLibrary(tiny_lib.clips))
+    rows = held.command_table[int(held.library.start[walk]):][:len(track)]
+    assert torch.equal(rows[:25], track[12].expand(25, 3)) and torch.equal(rows[25:50], track[37].expand(25, 3))
     standing = lib.clip_index("standing")
     env.reset_to(torch.arange(n), torch.full((n,), standing), times.clamp(max=1.0))
     assert torch.equal(trainer._goals()[:, COMMAND_ELEMENTS], torch.zeros(n, 3))
@@ -608,7 +613,7 @@ def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients()
 
 def test_entries_from_standing_start_standing_and_walk_on_command(tiny_lib, proxy_checkpoint, tmp_path):
     cfg = tiny_config(standing_share=0.0, standing_start_share=0.9, standing_start_category="all",
-                      standing_start_locomotion_prob=1.0, retimed_share=0.0, strided_share=0.0)
+                      standing_start_locomotion_prob=1.0, retimed_share=0.0, strided_share=0.0, command_hold_s=0.0)
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     entries = trainer.entries.nonzero().squeeze(-1)
     assert [trainer.library.names[i] for i in entries] == ["walk@from_standing", "stand@from_standing"]

@@ -162,6 +162,11 @@ class BFMTrainConfig:
     # then a fall): DAgger's cure is more of those states, i.e. more command episodes.
     command_goal_prob: float = 0.75
     command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
+    # The track held for this long at a time (s) at its value mid-span: a user's command is constant for
+    # seconds, where the 1 s average still moves with the clip's time. The prior read that: from standing
+    # under the entry's track it walked 8 s at 0.9 m/s without a fall, and under a constant 0.81 m/s it
+    # surged and fell at 6.8 s, at 0.5 m/s at 4.4 s (iteration 6000, randomisation off). 0: no hold.
+    command_hold_s: float = 1.0
     # On an entry from standing, the command before this time (s from the start) is the track's value then:
     # a user gives a standing robot the walk's speed at once, where the track rises with the blend (0 to 1
     # s, still 0.08 m/s on the forward walk at 1 s, 0.81 at 2.5). Given 1.0 m/s at once, the prior lunged

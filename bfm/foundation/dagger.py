@@ -81,10 +81,11 @@ class DAggerTrainer(RunFolder):
         self.masks = self._episode_masks(torch.arange(self.env.num_envs))
         if not 0.0 <= config.command_goal_prob <= 1.0:
             raise ValueError("command_goal_prob must be in [0, 1]")
-        if not (config.entry_command_step_s >= 0 and config.entry_after_s >= 0):
-            raise ValueError("entry_command_step_s and entry_after_s must be at least 0")
+        if not (config.entry_command_step_s >= 0 and config.entry_after_s >= 0 and config.command_hold_s >= 0):
+            raise ValueError("entry_command_step_s, entry_after_s and command_hold_s must be at least 0")
         self.command_table, self.steady_clips = command_tracks(self.library, self.mined, config.command_goal_category,
-                                                               config.command_window_s, config.entry_command_step_s)
+                                                               config.command_window_s, config.entry_command_step_s,
+                                                               config.command_hold_s)
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
@@ -436,12 +437,13 @@ def category_names(category: str, split: MotionLibrary) -> set[str]:
 
 
 def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, window_s: float,
-                   entry_step_s: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                   entry_step_s: float = 0.0, hold_s: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
     (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
     ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed and strided takes,
     and the standing clip. An entry from standing says, before ``entry_step_s``, what its track says then:
-    one command from the start, as a user gives it to a standing robot."""
+    one command from the start, as a user gives it to a standing robot. With ``hold_s`` the track is held
+    for ``hold_s`` at a time at its value in the middle of each span, a command as steady as a user's."""
     steady_names = category_names(category, split)
     steady = [c.name == STANDING_NAME or take_base_name(c.name) in steady_names for c in library.clips]
     tracks = []
@@ -450,6 +452,10 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
         if entry_step_s > 0 and clip.name.endswith(ENTRY_SUFFIX):
             step = min(int(round(entry_step_s * clip.fps)), len(track) - 1)
             track[:step] = track[step]
+        if hold_s > 0:
+            span = max(int(round(hold_s * clip.fps)), 1)
+            frames = torch.arange(len(track))
+            track = track[((frames // span) * span + span // 2).clamp(max=len(track) - 1)]
         tracks.append(track)
     return torch.cat(tracks), torch.tensor(steady, dtype=torch.bool)
 
