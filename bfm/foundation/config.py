@@ -173,7 +173,7 @@ class BFMTrainConfig:
     # and fell 1.12 s after every start (iteration 5650): no state had a standing robot and that command.
     entry_command_step_s: float = 2.5
     # whose clips (motions/splits.json; "a+b" for several; "all": every clip) get command goals, with the
-    # standing clip and the entries and retimed takes of those clips: the walks, jogs and turns in place
+    # standing clip and the entries, retimed and strided takes of those clips: the walks, jogs and turns in place
     command_goal_category: str = "locomotion+turning"
     # Share of episode starts on these clips of the split played faster and slower, once at each of
     # retime_factors (MotionClip.retimed), shared equally ("" entries or no clips: none). The held-out takes
