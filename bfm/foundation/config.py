@@ -32,21 +32,27 @@ class MaskCurriculumConfig:
     # ones. 0 is the paper's pure Bernoulli masks. Full tracking weighs most: it is the mode whose bar is the
     # teacher's own, and the prior's path learned it fast when its episodes were many (a fixed set of
     # full-mask states: prior-path loss 6.6 -> 2.6 in 600 minibatch steps, below the encoder path's 3.5).
-    named_mode_prob: float = 0.5
+    named_mode_prob: float = 0.6
     named_modes: tuple[str, ...] = ("tracking", "vr", "locomotion", "keypoints_only", "root_only")  # the modes drawn
     # Their relative odds. VR and locomotion weigh 2: at 1 each, their shares of clips done without a fall
     # went from 0.86 to 0.57 (VR) and 0.79 (locomotion) as standing, entry and retimed takes came to 37% of
-    # the episode starts, while full tracking held.
-    named_mode_weights: tuple[float, ...] = (4.0, 2.0, 2.0, 1.0, 1.0)
+    # the episode starts, while full tracking held. Full tracking weighs 6 with named_mode_prob 0.6 (30% of
+    # the drawn masks, VR and locomotion 10% each as before): at 4 and 0.5 (20%), as the standing, entry,
+    # retimed and strided takes came to 54% of the starts, full tracking of the train clips fell from 0.68
+    # to 0.64 of the clips tracked with randomisation (iterations 2025 and 7125) and its MPKPE rose 77.6 to 86.4.
+    named_mode_weights: tuple[float, ...] = (6.0, 2.0, 2.0, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class DAggerConfig:
     num_steps_per_env: int = 24  # control steps each world collects per iteration
-    # Passes over each iteration's samples. The deployed path is a regression limited by its number of
-    # minibatch steps on this CPU budget more than by fresh samples: on a fixed set of states its held-out
-    # loss kept falling over 8 passes.
-    num_learning_epochs: int = 3
+    # Passes over each iteration's samples. One: the deployed path's error on states of episodes it never
+    # trained on is bound by fresh samples, not by passes. From iteration 7525, 1200 minibatch steps on one
+    # buffer of 245 k samples raised its loss on 123 k samples of other episodes from 2.67 to 2.82 (rate
+    # 1e-4) and to 3.07 (3e-4) while its loss on the buffer fell. From iteration 7150, one core each for 37
+    # min: one pass took 2.45 M samples and three 1.52 M, and the deployed path's loss on those 123 k
+    # samples went from 2.557 to 2.523 and 2.554. On both cores an iteration takes 3.0 s instead of 3.9.
+    num_learning_epochs: int = 1
     num_mini_batches: int = 4  # minibatches per pass
     # Adam's rate; 1e-3 learned about 1.3x faster per step than 3e-4 on the deployed path's regression.
     learning_rate: float = 6.0e-4
