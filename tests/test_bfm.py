@@ -108,6 +108,29 @@ def test_one_dagger_step_lowers_the_loss_on_a_fixed_batch(tiny_lib, proxy_checkp
     assert after < before
 
 
+def test_the_robust_loss_is_the_squared_error_near_zero_and_grows_with_its_root_far_away(tiny_lib, proxy_checkpoint,
+                                                                                        tmp_path):
+    trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(robust_scale=0.5)),
+                            proxy_checkpoint, tmp_path, library=tiny_lib)
+    error = torch.tensor([1e-4, 0.5, 500.0, 50000.0])
+    robust = trainer._robust(error)
+    assert robust[0] == pytest.approx(1e-4, rel=1e-3)  # small errors: the squared error itself
+    assert (robust[1:] < error[1:]).all()
+    assert robust[3] / robust[2] == pytest.approx(10.0, rel=0.05)  # 100x the error, ~10x the loss
+    plain = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(robust_scale=None)),
+                          proxy_checkpoint, tmp_path / "plain", library=tiny_lib)
+    assert torch.equal(plain._robust(error), error)
+    batch = trainer.collect()  # the logged terms stay the plain squared errors
+    _, parts = trainer.loss(batch)
+    with torch.no_grad():
+        mu_p, _ = trainer.model.encode_prior(batch["proprio"], batch["goal"], batch["mask"])
+        deployed = trainer.model.decode(batch["proprio"], mu_p)
+    assert parts["dagger_prior"] == pytest.approx(float((deployed - batch["teacher"]).pow(2).sum(-1).mean()), rel=1e-4)
+    with pytest.raises(ValueError, match="robust_scale"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(robust_scale=0.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
 def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_checkpoint, tmp_path):
     dagger = DAggerConfig(num_steps_per_env=4, num_mini_batches=2, prior_path_weight=1.0)
     trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=dagger), proxy_checkpoint, tmp_path,

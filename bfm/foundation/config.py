@@ -95,6 +95,16 @@ class DAggerConfig:
     # style distillations keep the reference where it is.
     place_reference: bool = True
     reference_leash: tuple[float, float] = (0.15, 0.25)  # (m, rad) a placeless clip's root may lead the robot's
+    # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
+    # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
+    # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:
+    # at iteration 8250, on 123 k samples of episodes it had not trained on, the deployed path's top 5% of
+    # samples carried 52% of its squared loss, most of it under the empty mask (2% of the samples, 24% of the
+    # loss; the teacher tracks a clip the student is not shown) and the locomotion mask (31%, 58%). Fitting
+    # one quarter of those worlds from the run's weights and Adam state, 120 minibatch steps: the deployed
+    # path's loss on the other worlds' full-mask samples went 0.469 -> 0.541 squared, 0.468 at c = 0.5; on
+    # their locomotion samples 0.826 -> 1.896 and 1.444. The logged losses stay the plain squared errors.
+    robust_scale: float | None = 0.5
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

@@ -91,6 +91,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
             raise ValueError("prior_path_weight must be at least 0")
+        if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
+            raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.mined)
@@ -170,15 +172,20 @@ class DAggerTrainer(RunFolder):
         action, *deployed = model.decode_latents(batch["proprio"], latents)
         # the losses in fp32 even when the networks ran under bf16 autocast
         action, mu_q, sigma_q, mu_p, sigma_p = (t.float() for t in (action, mu_q, sigma_q, mu_p, sigma_p))
-        dagger = (action - batch["teacher"]).pow(2).sum(-1).mean()
+        error = (action - batch["teacher"]).pow(2).sum(-1)
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
-        loss = dagger + self.config.dagger.kl_weight_at(self.iteration) * kl
-        parts = {"dagger": float(dagger.detach()), "kl": float(kl.detach())}
+        loss = self._robust(error).mean() + self.config.dagger.kl_weight_at(self.iteration) * kl
+        parts = {"dagger": float(error.detach().mean()), "kl": float(kl.detach())}
         if weight > 0:
-            dagger_prior = (deployed[0].float() - batch["teacher"]).pow(2).sum(-1).mean()
-            loss = loss + weight * dagger_prior
-            parts["dagger_prior"] = float(dagger_prior.detach())
+            error_prior = (deployed[0].float() - batch["teacher"]).pow(2).sum(-1)
+            loss = loss + weight * self._robust(error_prior).mean()
+            parts["dagger_prior"] = float(error_prior.detach().mean())
         return loss, parts
+
+    def _robust(self, error: torch.Tensor) -> torch.Tensor:
+        """Per-sample loss of per-sample squared errors (DAggerConfig.robust_scale)."""
+        c = self.config.dagger.robust_scale
+        return error if c is None else 2.0 * c * (torch.sqrt(1.0 + error / c) - 1.0)
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.config.dagger
