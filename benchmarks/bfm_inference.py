@@ -1,9 +1,11 @@
-"""Latency of the BFM's deployable path, ``act(proprio, goal, mask)`` (prior mean, then decoder), on the CPU.
+"""Latency of the BFM's deployable path, ``act(proprio, goal, mask)`` (prior mean, then decoder), on the CPU:
+as the studio runs it (``FoldedBFM``: normalisers folded into the first layers), as the training CVAE
+computes it (``BFMCVAE.act``), and in ONNX Runtime, timed side by side.
 
     python benchmarks/bfm_inference.py [--checkpoint checkpoints/bfm/bfm.pt]
 
 Without a checkpoint it times a freshly initialised model of the default config (same shapes, same cost).
-Prints median and p99 for batch 1 and batch 256, beside the ONNX Runtime export of the same model.
+Prints median and p99 for batch 1 and batch 256; the deployed path is the folded one.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 import torch
 import tyro
 
-from bfm.foundation.cvae import BFMCVAE, CVAEConfig
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig, FoldedBFM
 from bfm.interface import INTERFACE
 from bfm.robot import G1
 from bfm.sim import observations as obs
@@ -52,6 +54,7 @@ def main(checkpoint: Path | None = None, repeats: int = 500, threads: int = 1) -
                         obs.privileged_proprio_dim(nb, nj) + obs.privileged_goal_dim(nb, nj), nj, CVAEConfig())
         label = "untrained default config"
     model.eval()
+    folded = FoldedBFM(model)
     import onnxruntime as ort
 
     from bfm.onnx_export import export_onnx
@@ -62,16 +65,23 @@ def main(checkpoint: Path | None = None, repeats: int = 500, threads: int = 1) -
         options.intra_op_num_threads = threads
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         print(f"BFM act() latency, {label}, {threads} thread(s), {repeats} calls")
-        print(f"{'batch':>5s} {'torch p50 ms':>13s} {'torch p99 ms':>13s} {'onnx p50 ms':>12s} {'onnx p99 ms':>12s}")
+        print(f"{'batch':>5s} {'deployed p50 ms':>15s} {'p99 ms':>7s} {'CVAE act p50 ms':>15s} {'p99 ms':>7s} "
+              f"{'onnx p50 ms':>11s} {'p99 ms':>7s} {'CVAE/deployed':>13s}")
         for batch in (1, 256):
             proprio = torch.randn(batch, model.proprio_dim)
             goal = torch.randn(batch, INTERFACE.goal_dim)
             mask = torch.rand(batch, INTERFACE.num_elements) < 0.5
-            t = timings(lambda p=proprio, g=goal, m=mask: model.act(p, g, m), repeats)
             feeds = {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()}
-            o = timings(lambda f=feeds: session.run(None, f), repeats)
-            print(f"{batch:5d} {np.median(t):13.3f} {np.percentile(t, 99):13.3f} {np.median(o):12.3f} "
-                  f"{np.percentile(o, 99):12.3f}")
+            # interleaved rounds, so that a busy host slows all three alike
+            runs: dict[str, list[np.ndarray]] = {"deployed": [], "cvae": [], "onnx": []}
+            for _ in range(5):
+                runs["deployed"].append(timings(lambda p=proprio, g=goal, m=mask: folded.act(p, g, m), repeats // 5))
+                runs["cvae"].append(timings(lambda p=proprio, g=goal, m=mask: model.act(p, g, m), repeats // 5))
+                runs["onnx"].append(timings(lambda f=feeds: session.run(None, f), repeats // 5))
+            d, t, o = (np.concatenate(runs[k]) for k in ("deployed", "cvae", "onnx"))
+            print(f"{batch:5d} {np.median(d):15.3f} {np.percentile(d, 99):7.3f} {np.median(t):15.3f} "
+                  f"{np.percentile(t, 99):7.3f} {np.median(o):11.3f} {np.percentile(o, 99):7.3f} "
+                  f"{np.median(t) / np.median(d):13.2f}")
 
 
 if __name__ == "__main__":

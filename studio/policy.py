@@ -89,7 +89,8 @@ PREFERENCE = ("bfm", "proxy", "imitation")
 
 
 class BFMLatent:
-    """The BFM's CVAE seen as a latent model, with the action space its trainer used."""
+    """The BFM's deployed path (its prior and decoder, folded for inference: ``FoldedBFM``) seen as a latent
+    model, with the action space its trainer used."""
 
     def __init__(self, model, action_anchor: str, action_scale: float):
         self.model = model
@@ -104,10 +105,11 @@ class BFMLatent:
 
 
 def load_bfm(path: str | Path) -> BFMLatent:
+    from bfm.foundation.cvae import FoldedBFM
     from bfm.foundation.policy import ACTION_ANCHOR, BFMPolicy
 
     policy = BFMPolicy.load(path)
-    return BFMLatent(policy.model, ACTION_ANCHOR, policy.config.env.action_scale)
+    return BFMLatent(FoldedBFM(policy.model), ACTION_ANCHOR, policy.config.env.action_scale)
 
 
 class CheckpointError(ValueError):

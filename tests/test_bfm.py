@@ -229,6 +229,33 @@ def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tm
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
+def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.foundation.cvae import FoldedBFM
+
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    batch = trainer.collect()
+    model = trainer.model
+    # normaliser means and spreads away from 0 and 1, so that a fold that drops them shows
+    model.update_normalizers(batch["proprio"], batch["goal"] * 3.0 + 1.0, batch["privileged"])
+    with torch.no_grad():  # trained-looking weights on every input, the mask flags' columns included
+        for layer in (model.prior[0], model.decoder[0]):
+            layer.weight.normal_(0.0, 0.05)
+    folded = FoldedBFM(model)
+    proprio, goal, mask = batch["proprio"][:9], batch["goal"][:9], batch["mask"][:9]
+    mask[3:6] = torch.as_tensor(mode_mask("vr"))
+    mask[6:] = False  # the empty mask: what modulation subtracts
+    torch.testing.assert_close(folded.act(proprio, goal, mask), model.act(proprio, goal, mask), atol=1e-4, rtol=1e-4)
+    mu, sigma = model.encode_prior(proprio, goal, mask)
+    for got, want in zip(folded.encode_prior(proprio, goal, mask), (mu, sigma), strict=True):
+        torch.testing.assert_close(got, want.detach(), atol=1e-4, rtol=1e-4)
+    z = torch.randn(9, model.config.latent_dim)
+    torch.testing.assert_close(folded.decode(proprio, z), model.decode(proprio, z).detach(), atol=1e-4, rtol=1e-4)
+    with torch.no_grad():  # a snapshot: training the CVAE on does not change it
+        model.prior[2].weight.add_(1.0)
+    torch.testing.assert_close(folded.decode(proprio, z), folded.decode(proprio, z))
+    assert not torch.allclose(model.act(proprio, goal, mask), folded.act(proprio, goal, mask), atol=1e-3)
+
+
 def test_named_modes():
     assert mode_mask("tracking").all()
     assert mode_mask("vr").sum() == 3

@@ -11,6 +11,7 @@ Actions are joint targets in the environment's normalised units: (target - defau
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import torch
@@ -135,6 +136,71 @@ class BFMCVAE(nn.Module):
         self.proprio_norm.update(proprio)
         self.goal_norm.update(goal)
         self.privileged_norm.update(privileged)
+
+
+class FoldedBFM(nn.Module):
+    """The deployed path in inference form: the prior and the decoder of a trained ``BFMCVAE`` with its
+    normalisers folded into their first layers, and one matmul for the proprioception's share of both. The
+    same numbers as the CVAE's ``encode_prior``, ``decode`` and ``act`` (to float rounding), with about half
+    the operations, which at batch 1 are most of the cost. A snapshot: fold again after training the CVAE.
+
+    Folding: the prior's first layer sees [(p - m_p) / s_p, ((g - m_g) / s_g) * d, d], d the mask expanded
+    to the goal's dimensions. With W = [W_p, W_g, W_d] that is W_p / s_p p + (W_g / s_g)(g * d) + C e + b',
+    where e is the element mask, C sums (W_d - W_g m_g / s_g) over each element's dimensions, and b' takes
+    the proprioception's mean. The decoder's first layer folds the same way on p.
+    """
+
+    def __init__(self, model: BFMCVAE):
+        super().__init__()
+        p, g, h = model.proprio_dim, model.interface.goal_dim, model.config.prior_hidden[0]
+        first, dec = model.prior[0], model.decoder[0]
+        with torch.no_grad():
+            inv_p = 1.0 / (model.proprio_norm.var.sqrt() + model.proprio_norm.eps)
+            inv_g = 1.0 / (model.goal_norm.var.sqrt() + model.goal_norm.eps)
+            w_p, w_g, w_d = first.weight[:, :p] * inv_p, first.weight[:, p:p + g] * inv_g, first.weight[:, p + g:]
+            d_p, d_z = dec.weight[:, :p] * inv_p, dec.weight[:, p:]
+            mean_p = model.proprio_norm.mean
+            per_element = F.one_hot(model.element_of_dim, model.interface.num_elements).to(w_g.dtype)
+            self.register_buffer("proprio_weight", torch.cat((w_p, d_p)).contiguous())
+            self.register_buffer("proprio_bias", torch.cat((first.bias - w_p @ mean_p, dec.bias - d_p @ mean_p)))
+            self.register_buffer("goal_weight", torch.cat((w_g, (w_d - w_g * model.goal_norm.mean) @ per_element), 1)
+                                 .contiguous())
+            self.register_buffer("latent_weight", d_z.contiguous())
+        self.register_buffer("element_of_dim", model.element_of_dim.clone())
+        self.prior_rest, self.decoder_rest = copy.deepcopy(model.prior[1:]), copy.deepcopy(model.decoder[1:])
+        self.prior_width, self.config, self.proprio_dim = h, model.config, p
+        self.requires_grad_(False)
+
+    def _shared(self, proprio: torch.Tensor) -> torch.Tensor:
+        return F.linear(proprio, self.proprio_weight, self.proprio_bias)
+
+    def _prior(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        e = mask.to(goal.dtype)
+        x = torch.cat((goal * e.index_select(-1, self.element_of_dim), e), dim=-1)
+        return self.prior_rest(shared[..., :self.prior_width] + F.linear(x, self.goal_weight))
+
+    def _decode(self, shared: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder_rest(shared[..., self.prior_width:] + F.linear(z, self.latent_weight))
+
+    @torch.inference_mode()
+    def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_sigma = self._prior(self._shared(proprio), goal, mask).chunk(2, dim=-1)
+        lo, hi = self.config.log_sigma_range
+        return mu, log_sigma.clamp(lo, hi).exp()
+
+    @torch.inference_mode()
+    def decode(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self._decode(self._shared(proprio), z)
+
+    @torch.inference_mode()
+    def act(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Prior mean, then decoder, with the proprioception's matmul done once for both."""
+        shared = self._shared(proprio)
+        mu = self._prior(shared, goal, mask)[..., :self.config.latent_dim]
+        return self._decode(shared, mu)
+
+    forward = act
 
 
 def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
