@@ -23,6 +23,7 @@ from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
+from bfm.rotations import quat_to_rpy
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
 
@@ -642,6 +643,30 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
     assert shifts("locomotion", True).max() > 1e-4
     assert shifts("tracking", True).max() == 0.0
     assert shifts("locomotion", False).max() == 0.0
+
+
+def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), standing_share=0.0)
+    cfg = dataclasses.replace(cfg, command_goal_prob=1.0,
+                              dagger=dataclasses.replace(cfg.dagger, reference_leash=(0.0, 0.0), reference_lead_s=0.3))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    worlds = torch.nonzero(trainer.command_worlds).squeeze(-1)
+    assert len(worlds) > 0
+    env = trainer.env
+    trainer._place_references()
+    now = env.reference()
+    robot_yaw = quat_to_rpy(env.robot.root_quat)[:, 2]
+    offset = now.root_pos[:, :2] - env.robot.root_pos[:, :2]
+    c, s = torch.cos(robot_yaw), torch.sin(robot_yaw)
+    local = torch.stack((c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]), -1)
+    command = trainer.commands(worlds)
+    torch.testing.assert_close(local[worlds], 0.3 * command[:, :2], atol=1e-4, rtol=0)
+    others = torch.nonzero(~trainer.command_worlds).squeeze(-1)  # led by their clip's own velocity
+    if len(others):
+        torch.testing.assert_close(local[others], 0.3 * env.reference_velocity(others)[:, :2], atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="reference_lead_s"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_lead_s=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
 def test_decoding_several_latents_at_once_gives_decode_s_actions_and_gradients():

@@ -371,6 +371,36 @@ def test_a_reference_placed_at_the_robot_keeps_its_motion(small_lib):
     env.close()
 
 
+def test_a_reference_kept_ahead_of_the_robot_leads_it_by_the_lead(small_lib):
+    from bfm.rotations import quat_from_yaw, quat_mul, quat_to_rpy, wrap_angle
+
+    env = make_env(small_lib, n=2)
+    env.reset_to(torch.arange(2), torch.zeros(2, dtype=torch.long), torch.tensor([1.0, 2.0]))
+    ref = env.library.state(env.clip_ids, env.times)
+    turn = quat_from_yaw(torch.tensor([0.8, -0.3]))  # robots turned away from their clips' headings
+    moved = torch.cat((ref.root_pos + torch.tensor([[0.0, 0.5, 0.0], [-0.4, 0.0, 0.0]]),
+                       quat_mul(turn, ref.root_quat), ref.joint_pos), -1)
+    env.place(torch.arange(2), moved.double().numpy(), np.zeros((2, env.backend.model.nv)))
+    lead = torch.tensor([[0.1, 0.0, 0.05], [0.0, -0.06, -0.1]])  # 0.1 m ahead; 0.06 m to the right
+    env.keep_reference_near_robot(torch.arange(2), lead=lead)
+    now = env.reference()
+    robot_yaw = quat_to_rpy(env.robot.root_quat)[:, 2]
+    offset = now.root_pos[:, :2] - env.robot.root_pos[:, :2]
+    c, s = torch.cos(robot_yaw), torch.sin(robot_yaw)
+    local = torch.stack((c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]), -1)
+    torch.testing.assert_close(local, lead[:, :2], atol=1e-4, rtol=0)  # in the robot's heading frame
+    heading = wrap_angle(quat_to_rpy(now.root_quat)[:, 2] - robot_yaw)
+    torch.testing.assert_close(heading, lead[:, 2], atol=1e-4, rtol=0)
+    # what a goal's velocity elements say, unchanged by the placing
+    from bfm.interface import INTERFACE
+
+    velocity = env.control_goal()[:, [INTERFACE.element(n).start for n in ("root.lin_vel.x", "root.lin_vel.y",
+                                                                            "root.ang_vel.z")]]
+    env.times += env.dt  # control_goal is the next frame's: compare at the same time
+    torch.testing.assert_close(env.reference_velocity(torch.arange(2)), velocity, atol=1e-4, rtol=0)
+    env.close()
+
+
 def test_which_masks_say_where_the_robot_should_be():
     from bfm.foundation.modes import mode_mask
     from bfm.interface import INTERFACE

@@ -91,10 +91,19 @@ class DAggerConfig:
     # wherever the clip has gone, which such a goal cannot tell the student, and episodes ended on the
     # drift. With the clip put exactly on the robot every step no command made it fall, but a standing
     # robot stayed standing at 0.5 m/s (the teacher walks by catching up, and there was nothing to catch up
-    # to); the leash leaves it the catching up of ordinary tracking. A choice of this project: MaskedMimic-
-    # style distillations keep the reference where it is.
+    # to); a leash or a lead leaves it the catching up of ordinary tracking. A choice of this project:
+    # MaskedMimic-style distillations keep the reference where it is.
     place_reference: bool = True
-    reference_leash: tuple[float, float] = (0.15, 0.25)  # (m, rad) a placeless clip's root may lead the robot's
+    reference_leash: tuple[float, float] = (0.0, 0.0)  # (m, rad) a placeless clip's root may stray from its place
+    # Its place: ahead of the robot's root by the velocity the goal asks for (a command world's command, else
+    # the clip's own root velocity) times this lead (s), its heading ahead by the yaw rate times it. Then the
+    # catching up the teacher's label asks for is a function of what the student sees. With a leash of
+    # (0.15 m, 0.25 rad) and no lead, at iteration 8250 the command worlds were 24% of the samples and their
+    # deployed-path loss on held-out episodes rose with the clip's offset from the robot, which the goal does
+    # not show: median 0.21 (tracking's: 0.22) below 3 cm, 4.9 from 11 to 15 cm, 6.7 beyond (a quarter of
+    # the samples each); the offset lay along the command by 0.05 m on average, 0.08 m spread. With neither
+    # (the clip exactly on the robot) a standing robot stayed standing under a 0.5 m/s command.
+    reference_lead_s: float = 0.2
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:

@@ -91,6 +91,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
             raise ValueError("prior_path_weight must be at least 0")
+        if config.dagger.reference_lead_s < 0:
+            raise ValueError("reference_lead_s must be at least 0")
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -112,8 +114,7 @@ class DAggerTrainer(RunFolder):
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
             if self.config.dagger.place_reference:
-                env.keep_reference_near_robot(torch.nonzero(~env.interface.places(self.masks)).squeeze(-1),
-                                              *self.config.dagger.reference_leash)
+                self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
             teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
             mu_p, _ = model.encode_prior(proprio, goal, self.masks)
@@ -128,6 +129,20 @@ class DAggerTrainer(RunFolder):
                 done = torch.nonzero(result.done).squeeze(-1)
                 self._start_episodes(done)
         return {k: torch.cat(v) for k, v in store.items()}
+
+    def _place_references(self) -> None:
+        """Keep the clips of the worlds whose mask says nothing of place near their place (DAggerConfig:
+        reference_leash, reference_lead_s): ahead of the robot by the velocity their goal asks for."""
+        env, cfg = self.env, self.config.dagger
+        worlds = torch.nonzero(~env.interface.places(self.masks)).squeeze(-1)
+        lead = None
+        if cfg.reference_lead_s > 0 and len(worlds):
+            velocity = env.reference_velocity(worlds)
+            commanded = self.command_worlds[worlds]
+            if commanded.any():
+                velocity[commanded] = self.commands(worlds[commanded])
+            lead = velocity * cfg.reference_lead_s
+        env.keep_reference_near_robot(worlds, *cfg.reference_leash, lead=lead)
 
     def _goals(self) -> torch.Tensor:
         """The worlds' goals from their references; a command world's goal is its clip's command track at

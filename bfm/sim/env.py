@@ -18,7 +18,7 @@ import torch
 from bfm.interface import INTERFACE, ControlInterface
 from bfm.motion.library import MotionLibrary, ReferenceState
 from bfm.robot import G1
-from bfm.rotations import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse, quat_to_rpy, wrap_angle
+from bfm.rotations import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse, quat_to_rpy, wrap_angle, yaw_quat
 from bfm.sim import observations as obs_terms
 from bfm.sim.backend import MujocoRolloutBackend, PhysicsBackend
 from bfm.sim.model import PhysicsConfig, build_model, sensor_layout
@@ -202,20 +202,32 @@ class TrackingEnv:
             body_lin_vel=quat_rotate(qb, ref.body_lin_vel), body_ang_vel=quat_rotate(qb, ref.body_ang_vel),
         )
 
+    def reference_velocity(self, env_ids: torch.Tensor) -> torch.Tensor:
+        """(len(env_ids), 3) these worlds' reference roots now: (vx, vy) in the reference's own heading frame
+        and the yaw rate, what a goal's velocity elements say (placing the clip does not change them)."""
+        raw = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
+        planar = quat_rotate_inverse(yaw_quat(raw.root_quat), raw.root_lin_vel)[:, :2]
+        return torch.cat((planar, raw.root_ang_vel[:, 2:3]), -1)
+
     def keep_reference_near_robot(self, env_ids: torch.Tensor, max_distance: float = 0.0,
-                                  max_yaw: float = 0.0) -> None:
+                                  max_yaw: float = 0.0, lead: torch.Tensor | None = None) -> None:
         """Move these worlds' clips as little as needed for the reference's root, now, to lie within
         ``max_distance`` (m, on the floor) of the robot's root and within ``max_yaw`` (rad) of its heading
         (0, 0: exactly on it); the clip plays on from there, its height, tilt and everything else unchanged.
         Goals that say nothing of place (velocities, height, joints) do not change; tracking the
         reference then asks for the clip's motion with at most that much catching up, never a walk back
-        to wherever the clip has gone."""
+        to wherever the clip has gone. ``lead`` (len(env_ids), 3): keep it near a point and heading ahead
+        of the robot's instead, (x, y) in the robot's heading frame and a yaw added to its heading."""
         env_ids = torch.as_tensor(env_ids, device=self.device).long()
         if len(env_ids) == 0:
             return
         raw = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
         yaw, shift = self.ref_yaw[env_ids], self.ref_shift[env_ids]
         robot_pos, robot_yaw = self.robot.root_pos[env_ids], quat_to_rpy(self.robot.root_quat[env_ids])[:, 2]
+        if lead is not None:
+            ahead = torch.cat((lead[:, :2], torch.zeros_like(lead[:, :1])), -1)
+            robot_pos = robot_pos + quat_rotate(quat_from_yaw(robot_yaw), ahead)
+            robot_yaw = robot_yaw + lead[:, 2]
         robot_xy = torch.cat((robot_pos[:, :2], torch.zeros_like(robot_pos[:, :1])), -1)
         # heading: turn the clip about the robot's root by the excess over max_yaw
         error = wrap_angle(yaw + quat_to_rpy(raw.root_quat)[:, 2] - robot_yaw)
