@@ -650,9 +650,9 @@ def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_che
     cfg = dataclasses.replace(cfg, command_goal_prob=1.0,
                               dagger=dataclasses.replace(cfg.dagger, reference_leash=(0.0, 0.0), reference_lead_s=0.3))
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
-    worlds = torch.nonzero(trainer.command_worlds).squeeze(-1)
-    assert len(worlds) > 0
     env = trainer.env
+    trainer.command_worlds = torch.arange(env.num_envs) % 2 == 0  # half of them told a command, whatever the draw
+    worlds = torch.nonzero(trainer.command_worlds).squeeze(-1)
     trainer._place_references()
     now = env.reference()
     robot_yaw = quat_to_rpy(env.robot.root_quat)[:, 2]
@@ -662,8 +662,7 @@ def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_che
     command = trainer.commands(worlds)
     torch.testing.assert_close(local[worlds], 0.3 * command[:, :2], atol=1e-4, rtol=0)
     others = torch.nonzero(~trainer.command_worlds).squeeze(-1)  # led by their clip's own velocity
-    if len(others):
-        torch.testing.assert_close(local[others], 0.3 * env.reference_velocity(others)[:, :2], atol=1e-4, rtol=0)
+    torch.testing.assert_close(local[others], 0.3 * env.reference_velocity(others)[:, :2], atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="reference_lead_s"):
         DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_lead_s=-1.0)),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
