@@ -659,10 +659,14 @@ def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_che
     offset = now.root_pos[:, :2] - env.robot.root_pos[:, :2]
     c, s = torch.cos(robot_yaw), torch.sin(robot_yaw)
     local = torch.stack((c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]), -1)
-    command = trainer.commands(worlds)
-    torch.testing.assert_close(local[worlds], 0.3 * command[:, :2], atol=1e-4, rtol=0)
+    command = trainer.commands(worlds)[:, :2]
+    expected = 0.3 * command * (0.15 / (0.3 * command).norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+    torch.testing.assert_close(local[worlds], expected, atol=1e-4, rtol=0)  # bounded at 0.15 m
+    assert local.norm(dim=-1).max() <= 0.15 + 1e-4
     others = torch.nonzero(~trainer.command_worlds).squeeze(-1)  # led by their clip's own velocity
-    torch.testing.assert_close(local[others], 0.3 * env.reference_velocity(others)[:, :2], atol=1e-4, rtol=0)
+    own = 0.3 * env.reference_velocity(others)[:, :2]
+    own = own * (0.15 / own.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+    torch.testing.assert_close(local[others], own, atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="reference_lead_s"):
         DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_lead_s=-1.0)),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)

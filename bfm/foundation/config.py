@@ -104,6 +104,12 @@ class DAggerConfig:
     # the samples each); the offset lay along the command by 0.05 m on average, 0.08 m spread. With neither
     # (the clip exactly on the robot) a standing robot stayed standing under a 0.5 m/s command.
     reference_lead_s: float = 0.2
+    # Bounds of that lead (m, rad). Without them, in the teacher's own episodes the fast commands' leads
+    # (0.2 s x 1.3-3 m/s) put the clip 0.26-0.6 m ahead, beyond where the teacher tracks: at iteration 9475
+    # the command worlds' deployed-path loss on held-out episodes had a median of 0.06 below 0.2 m/s and 1.1
+    # from 0.2 to 0.6 m/s (1.7 and 2.9 under the leash), but 47 from 1.3 to 2 m/s, the encoder's path 5.8.
+    # 0.15 m is the leash within which the teacher walked these commands.
+    reference_lead_max: tuple[float, float] = (0.15, 0.25)
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:

@@ -91,8 +91,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
             raise ValueError("prior_path_weight must be at least 0")
-        if config.dagger.reference_lead_s < 0:
-            raise ValueError("reference_lead_s must be at least 0")
+        if config.dagger.reference_lead_s < 0 or min(config.dagger.reference_lead_max) < 0:
+            raise ValueError("reference_lead_s and reference_lead_max must be at least 0")
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -142,6 +142,10 @@ class DAggerTrainer(RunFolder):
             if commanded.any():
                 velocity[commanded] = self.commands(worlds[commanded])
             lead = velocity * cfg.reference_lead_s
+            distance, yaw = cfg.reference_lead_max
+            planar = lead[:, :2].norm(dim=-1, keepdim=True)
+            lead[:, :2] *= (distance / planar.clamp_min(1e-9)).clamp(max=1.0)
+            lead[:, 2] = lead[:, 2].clamp(-yaw, yaw)
         env.keep_reference_near_robot(worlds, *cfg.reference_leash, lead=lead)
 
     def _goals(self) -> torch.Tensor:
