@@ -17,9 +17,14 @@ pytest.importorskip("schemathesis")
 MAX_EXAMPLES = 25  # per operation and phase: about 2,200 requests, a few minutes on two busy cores
 # A clip file's contents are beyond what a schema can say (it says "binary"): an unusable file is a 422
 # there. Rollouts are real simulations, a second or more each: the coverage phase's hundred boundary
-# combinations of them would take minutes; examples, fuzzing and stateful runs still reach them.
+# combinations of them would take minutes; examples, fuzzing and stateful runs still reach them. A job's
+# event stream runs until the job ends, and with no workers a queued job never does: schemathesis reads a
+# stream to its end, so that operation is left to test_studio_api (a job followed to its end).
 CONFIG = """
 request-timeout = 120
+[[operations]]
+include-path = "/api/jobs/{job_id}/events"
+enabled = false
 [[operations]]
 include-path = "/api/clips"
 include-method = "POST"
