@@ -20,6 +20,7 @@ MAX_EXAMPLES = 25  # per operation and phase: about 2,200 requests, a few minute
 # combinations of them would take minutes; examples, fuzzing and stateful runs still reach them. A job's
 # event stream runs until the job ends, and with no workers a queued job never does: schemathesis reads a
 # stream to its end, so that operation is left to test_studio_api (a job followed to its end).
+LEFT_OUT = 1  # operations the config disables
 CONFIG = """
 request-timeout = 120
 [[operations]]
@@ -56,5 +57,5 @@ def test_schemathesis_finds_nothing(tmp_path, assets):
     print(f"schemathesis: {requests} requests, {summary['test_cases']}, {summary['running_time']:.0f} s")
     assert summary["failures"] == [] and summary["errors"] == [], run.stdout[-6000:]
     assert run.returncode == 0, run.stdout[-6000:]
-    assert summary["operations"]["tested"] == summary["operations"]["total"] >= 40
+    assert summary["operations"]["tested"] == summary["operations"]["total"] - LEFT_OUT >= 40
     assert requests >= 2000
