@@ -18,6 +18,7 @@ from bfm.foundation.modes import MODES, mode_mask
 from bfm.foundation.policy import BFMPolicy
 from bfm.goals import command_track
 from bfm.interface import INTERFACE
+from bfm.metrics import planar_velocity
 from bfm.motion.library import MotionLibrary
 from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
@@ -648,7 +649,8 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
 def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_checkpoint, tmp_path):
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), standing_share=0.0)
     cfg = dataclasses.replace(cfg, command_goal_prob=1.0,
-                              dagger=dataclasses.replace(cfg.dagger, reference_leash=(0.0, 0.0), reference_lead_s=0.3))
+                              dagger=dataclasses.replace(cfg.dagger, reference_leash=(0.0, 0.0), reference_lead_s=0.3,
+                                                         reference_lead_from="goal_velocity"))
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
     env = trainer.env
     trainer.command_worlds = torch.arange(env.num_envs) % 2 == 0  # half of them told a command, whatever the draw
@@ -669,6 +671,36 @@ def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_che
     torch.testing.assert_close(local[others], own, atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="reference_lead_s"):
         DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_lead_s=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
+def test_the_lead_from_the_velocity_error_is_what_the_robot_lacks_of_the_command(tiny_lib, proxy_checkpoint,
+                                                                                  tmp_path):
+    cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), standing_share=0.0)
+    cfg = dataclasses.replace(cfg, command_goal_prob=1.0,
+                              dagger=dataclasses.replace(cfg.dagger, reference_leash=(0.0, 0.0), reference_lead_s=0.3,
+                                                         reference_lead_max=(1.0, 1.0)))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    env = trainer.env
+    trainer.command_worlds[:] = True
+    worlds = torch.arange(env.num_envs)
+    robot = env.robot
+    own = planar_velocity(robot.root_quat, robot.root_lin_vel)
+    trainer._place_references()  # a new episode's average starts at the robot's own velocity
+    torch.testing.assert_close(trainer.robot_velocity[:, :2], own)
+    offset = env.reference().root_pos[:, :2] - robot.root_pos[:, :2]
+    yaw = quat_to_rpy(robot.root_quat)[:, 2]
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    local = torch.stack((c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]), -1)
+    torch.testing.assert_close(local, 0.3 * (trainer.commands(worlds)[:, :2] - own), atol=1e-4, rtol=0)
+    # the average moves towards the robot's velocity by dt / smoothing_s a step
+    assert own.norm(dim=-1).max() > 0.05  # the synthetic clips move, so the worlds start moving
+    trainer.robot_velocity[:] = 0.0
+    trainer._smooth_robot_velocity()
+    rate = env.dt / cfg.dagger.reference_velocity_smoothing_s
+    torch.testing.assert_close(trainer.robot_velocity[:, :2], rate * own, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="reference_lead_from"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_lead_from="ahead")),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 

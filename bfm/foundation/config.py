@@ -95,8 +95,9 @@ class DAggerConfig:
     # MaskedMimic-style distillations keep the reference where it is.
     place_reference: bool = True
     reference_leash: tuple[float, float] = (0.0, 0.0)  # (m, rad) a placeless clip's root may stray from its place
-    # Its place: ahead of the robot's root by the velocity the goal asks for (a command world's command, else
-    # the clip's own root velocity) times this lead (s), its heading ahead by the yaw rate times it. Then the
+    # Its place: ahead of the robot's root by a velocity (reference_lead_from: what the goal asks for, a command
+    # world's command else the clip's own root velocity, less the robot's) times this lead (s), its heading
+    # ahead by the yaw rate times it. Then the
     # catching up the teacher's label asks for is a function of what the student sees. With a leash of
     # (0.15 m, 0.25 rad) and no lead, at iteration 8250 the command worlds were 24% of the samples and their
     # deployed-path loss on held-out episodes rose with the clip's offset from the robot, which the goal does
@@ -110,6 +111,16 @@ class DAggerConfig:
     # from 0.2 to 0.6 m/s (1.7 and 2.9 under the leash), but 47 from 1.3 to 2 m/s, the encoder's path 5.8.
     # 0.15 m is the leash within which the teacher walked these commands.
     reference_lead_max: tuple[float, float] = (0.15, 0.25)
+    # What the lead multiplies: "velocity_error", the goal's velocity less the robot's (heading frame and yaw
+    # rate, averaged over reference_velocity_smoothing_s), so the clip leads only while the robot is slower
+    # than asked; "goal_velocity", the goal's velocity itself. The teacher, led by the goal's velocity from
+    # a standing start (randomisation off, 2.5 s on), walked 20-30% faster than its clip: 1.11 m/s on the
+    # forward walk's 0.89, 0.69 on the strided take's 0.53, 0.99 sideways on 0.79, and turned in place at
+    # 0.93 rad/s on 0.61; the BFM learned that (0.62 m/s under a 0.5 m/s command). Led by the velocity error
+    # it walked 0.90, 0.51, 0.82 and turned at 0.57, its lead 1-5 cm; with no lead at all 0.91, 0.50, 0.76,
+    # but drifting in heading at 0.18 rad/s on the forward walk (0.06 led by the error).
+    reference_lead_from: Literal["velocity_error", "goal_velocity"] = "velocity_error"
+    reference_velocity_smoothing_s: float = 0.2  # time constant of the robot's velocity average (s)
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:

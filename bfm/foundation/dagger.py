@@ -32,6 +32,7 @@ from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
 from bfm.goals import command_goals, command_track
+from bfm.metrics import planar_velocity
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
@@ -91,8 +92,17 @@ class DAggerTrainer(RunFolder):
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
             raise ValueError("prior_path_weight must be at least 0")
-        if config.dagger.reference_lead_s < 0 or min(config.dagger.reference_lead_max) < 0:
-            raise ValueError("reference_lead_s and reference_lead_max must be at least 0")
+        if (config.dagger.reference_lead_s < 0 or min(config.dagger.reference_lead_max) < 0
+                or config.dagger.reference_velocity_smoothing_s < 0):
+            raise ValueError("reference_lead_s, reference_lead_max and reference_velocity_smoothing_s must be at "
+                             "least 0")
+        if config.dagger.reference_lead_from not in ("velocity_error", "goal_velocity"):
+            raise ValueError("reference_lead_from must be 'velocity_error' or 'goal_velocity', got "
+                             f"{config.dagger.reference_lead_from!r}")
+        # the robots' velocities averaged over reference_velocity_smoothing_s (vx, vy in the heading frame, yaw
+        # rate), restarted from the robot's own velocity when its episode starts
+        self.robot_velocity = torch.zeros(self.env.num_envs, 3)
+        self._fresh_velocity = torch.ones(self.env.num_envs, dtype=torch.bool)
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -132,21 +142,36 @@ class DAggerTrainer(RunFolder):
 
     def _place_references(self) -> None:
         """Keep the clips of the worlds whose mask says nothing of place near their place (DAggerConfig:
-        reference_leash, reference_lead_s): ahead of the robot by the velocity their goal asks for."""
+        reference_leash, reference_lead_s, reference_lead_from): ahead of the robot by the velocity their
+        goal asks for less the robot's own (or by the goal's velocity)."""
         env, cfg = self.env, self.config.dagger
         worlds = torch.nonzero(~env.interface.places(self.masks)).squeeze(-1)
         lead = None
+        if cfg.reference_lead_s > 0 and cfg.reference_lead_from == "velocity_error":
+            self._smooth_robot_velocity()
         if cfg.reference_lead_s > 0 and len(worlds):
             velocity = env.reference_velocity(worlds)
             commanded = self.command_worlds[worlds]
             if commanded.any():
                 velocity[commanded] = self.commands(worlds[commanded])
+            if cfg.reference_lead_from == "velocity_error":
+                velocity = velocity - self.robot_velocity[worlds]
             lead = velocity * cfg.reference_lead_s
             distance, yaw = cfg.reference_lead_max
             planar = lead[:, :2].norm(dim=-1, keepdim=True)
             lead[:, :2] *= (distance / planar.clamp_min(1e-9)).clamp(max=1.0)
             lead[:, 2] = lead[:, 2].clamp(-yaw, yaw)
         env.keep_reference_near_robot(worlds, *cfg.reference_leash, lead=lead)
+
+    def _smooth_robot_velocity(self) -> None:
+        """Step the average of every world's robot velocity (DAggerConfig.reference_velocity_smoothing_s)."""
+        robot = self.env.robot
+        now = torch.cat((planar_velocity(robot.root_quat, robot.root_lin_vel), robot.root_ang_vel[:, 2:3]), -1)
+        tau = self.config.dagger.reference_velocity_smoothing_s
+        rate = 1.0 if tau <= 0 else min(self.env.dt / tau, 1.0)
+        self.robot_velocity += rate * (now - self.robot_velocity)
+        self.robot_velocity[self._fresh_velocity] = now[self._fresh_velocity]
+        self._fresh_velocity[:] = False
 
     def _goals(self) -> torch.Tensor:
         """The worlds' goals from their references; a command world's goal is its clip's command track at
@@ -172,6 +197,7 @@ class DAggerTrainer(RunFolder):
         """New episodes in these worlds: their masks, then which of them are command worlds."""
         self.masks[worlds] = self._episode_masks(worlds)
         self.command_worlds[worlds] = self._command_flags(worlds)
+        self._fresh_velocity[worlds] = True
 
     def _command_flags(self, worlds: torch.Tensor) -> torch.Tensor:
         """Which of these worlds, in the locomotion mode's mask on a clip with a steady command, are given
@@ -400,6 +426,7 @@ class DAggerTrainer(RunFolder):
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
+        self._fresh_velocity[:] = True
         self.miner.load_state_dict(mined_clips_only(state["miner"], self.mined.names))
         self._sync_weights()
         self.env.curriculum.scale = state["curriculum_scale"]
