@@ -12,7 +12,7 @@ from conftest import synthetic_clip
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
 from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
-from bfm.foundation.dagger import DAggerTrainer
+from bfm.foundation.dagger import DAggerTrainer, take_base_name
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
 from bfm.foundation.policy import BFMPolicy
@@ -587,7 +587,16 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert short.library.names == [*tiny_lib.names, "standing", "walk@s0.5", "walk@s0.5@from_standing"]
     assert (short.library.weights / short.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
     assert short.entries.tolist() == [False, False, False, False, True]
+    # named clips mirrored left-right take theirs, and count as their clip's takes for command goals
+    mirrored = DAggerTrainer(tiny_config(standing_start_share=0.0, mirrored_clips=("walk",), mirrored_share=0.1),
+                             proxy_checkpoint, tmp_path / "mirrored", library=MotionLibrary(tiny_lib.clips))
+    assert mirrored.library.names == [*tiny_lib.names, "standing", "walk__mirror"]
+    assert (mirrored.library.weights / mirrored.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.1])
+    walk, mirror = mirrored.library.clips[0], mirrored.library.clips[-1]
+    np.testing.assert_allclose(mirror.root_pos[:, 1], -walk.root_pos[:, 1], atol=1e-6)
+    assert take_base_name("walk@x1.15__mirror") == take_base_name("walk__mirror") == "walk"
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
+                {"mirrored_clips": ("moonwalk",)}, {"mirrored_share": 0.5, "standing_share": 0.5},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
                 {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
                 {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):

@@ -178,7 +178,7 @@ class BFMTrainConfig:
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
     # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
     # all eleven such entries of the train split's moving clips, randomisation off and on.
-    standing_start_share: float = 0.2
+    standing_start_share: float = 0.16
     standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
     # How much of the clip an entry plays after its blend (s; bfm.motion.transitions.standing_start). At
     # 2.5 s, entries ended 4 s after the standing start, and so did the prior's labels on its own walk from
@@ -237,7 +237,21 @@ class BFMTrainConfig:
     strided_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
                                       "walk_sideway_left_loop_002__A021", "walk_sideway_right_loop_001__A022")
     stride_factors: tuple[float, ...] = (0.5, 0.6, 0.75)  # each strided take's stride, as a share of the clip's
-    strided_share: float = 0.12  # their share of episode starts (takes and their entries), all together
+    strided_share: float = 0.10  # their share of episode starts (takes and their entries), all together
+    # Share of episode starts on the left-right mirrors (bfm.motion.mirror) of these clips of the split, shared
+    # equally ("" entries or no clips: none): a second take of each motion, in another style, where the split
+    # has one take of each. The deployed path tracked the train takes of the walks at 31-47 mm and the test
+    # split's takes of the same motions by other performers at 55-73 mm (the teacher: 33-57), lost the
+    # unseen backward jog, and its encoder's path lost it too: it had learned the takes, not the motions. The
+    # teacher tracks these ten mirrors with randomisation off (19-69 mm; it trains on two of them); it loses
+    # the mirrors of the left jogging arc, the fall and get-up and the 360-degree turn, and the sideways-left
+    # mirror at 124 mm.
+    mirrored_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
+                                       "jog_forward_loop_003__A021", "jog_backward_loop_002__A022",
+                                       "walk_sideway_right_loop_001__A022", "arc_walk_left_loop_001__A029",
+                                       "walk_arc_cw_loop_002__A046", "jog_arc_cw_loop_004__A045",
+                                       "idle_turn_270_001__A048", "step_rotate_idle_000_002__A026")
+    mirrored_share: float = 0.08
     # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
     # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
     # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and

@@ -35,6 +35,7 @@ from bfm.goals import command_goals, command_track
 from bfm.metrics import planar_velocity
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, standing_clip
 from bfm.motion.library import MotionLibrary, load_splits
+from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
 from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
@@ -514,8 +515,8 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
 
 
 def take_base_name(name: str) -> str:
-    """The fetched clip a take was made from: ``name`` less its entry, retiming and stride marks."""
-    return name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0].split(STRIDED_MARK)[0]
+    """The fetched clip a take was made from: ``name`` less its entry, retiming, stride and mirror marks."""
+    return name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
@@ -523,12 +524,13 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     named clips played faster and slower; the named walks with shorter strides, and their entries) and
     each one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
-                    config.strided_share)
+                    config.strided_share, config.mirrored_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
-        raise ValueError("standing_share, standing_start_share, retimed_share and strided_share must be in [0, 1)")
+        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share and mirrored_share "
+                         "must be in [0, 1)")
     if sum(added_shares) >= 1.0:
-        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share must leave a "
-                         "share for the split's clips")
+        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share "
+                         "must leave a share for the split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -540,7 +542,8 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
     for takes, share in ((retimed_clips(config, split), config.retimed_share),
-                         (strided_clips(config, split), config.strided_share)):
+                         (strided_clips(config, split), config.strided_share),
+                         (mirrored_clips(config, split), config.mirrored_share)):
         clips += takes
         shares += [share / len(takes)] * len(takes) if takes else []
     return clips, torch.tensor(shares, dtype=torch.float32)
@@ -567,6 +570,13 @@ def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
         raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
     return [c.retimed(f) for c in _named_clips(config.retimed_clips, "retimed_clips", split)
             for f in config.retime_factors]
+
+
+def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The left-right mirrors of the ``mirrored_clips`` of the split."""
+    if config.mirrored_share <= 0:
+        return []
+    return [mirror_clip(c) for c in _named_clips(config.mirrored_clips, "mirrored_clips", split)]
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
