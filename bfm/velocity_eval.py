@@ -4,7 +4,7 @@ Every command drives its own worlds of one batched env, all for the same time: t
 with the goal of ``bfm.goals.velocity_goal``, the reference a clip of standing still. A world that falls
 (``bfm.evaluation.fallen``) or goes unstable is counted and reset to standing at the origin, and goes on,
 so falls are a rate per world-minute. Speed and yaw-rate errors (``bfm.metrics.command_errors``) are
-averaged over the frames the robot is upright.
+averaged over the frames the robot is upright, and so is the velocity it went at, from 3 s after each start.
 """
 
 from __future__ import annotations
@@ -15,10 +15,12 @@ import torch
 
 from bfm.evaluation import fallen, make_eval_env
 from bfm.goals import velocity_goal
-from bfm.metrics import command_errors
+from bfm.metrics import command_errors, planar_velocity
 from bfm.motion.clip import standing_clip
 from bfm.motion.library import MotionLibrary
 from bfm.sim.env import EnvConfig
+
+SETTLE_S = 3.0  # the mean velocity leaves out the first seconds after a (re)start: the robot is starting off
 
 # name: (vx m/s, vy m/s, yaw rate rad/s), in the heading frame (x forward, y left)
 COMMANDS: dict[str, tuple[float, float, float]] = {
@@ -42,6 +44,9 @@ class CommandResult:
     world_minutes: float
     speed_error: float  # mean |v_xy - command| over upright frames, m/s
     yaw_error: float  # mean |yaw rate - command| over upright frames, rad/s
+    # mean (vx, vy, yaw rate) over the upright frames from settle_s after each (re)start: the gait's own
+    # swing averages out, so this says whether the robot goes too fast, too slow or the wrong way
+    velocity: tuple[float, float, float] = (float("nan"),) * 3
 
     @property
     def falls_per_minute(self) -> float:
@@ -49,7 +54,7 @@ class CommandResult:
 
     def rates(self) -> dict[str, float]:
         return {"falls": self.falls, "world_minutes": self.world_minutes, "falls_per_min": self.falls_per_minute,
-                "speed_err": self.speed_error, "yaw_err": self.yaw_error}
+                "speed_err": self.speed_error, "yaw_err": self.yaw_error, "velocity": list(self.velocity)}
 
 
 def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> CommandResult:
@@ -58,13 +63,13 @@ def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> Com
     speed = sum(r.speed_error * f for r, f in zip(results, frames, strict=True)) / total
     yaw = sum(r.yaw_error * f for r, f in zip(results, frames, strict=True)) / total
     return CommandResult(name, (float("nan"),) * 3, sum(r.falls for r in results),
-                         sum(r.world_minutes for r in results), speed, yaw)
+                         sum(r.world_minutes for r in results), speed, yaw)  # no one velocity for all commands
 
 
 @torch.no_grad()
 def follow_commands(policy, env_config: EnvConfig, worlds: int = 4, seconds: float = 20.0, randomize: bool = False,
-                    seed: int = 1234, commands: dict[str, tuple[float, float, float]] = COMMANDS
-                    ) -> tuple[list[CommandResult], CommandResult]:
+                    seed: int = 1234, commands: dict[str, tuple[float, float, float]] = COMMANDS,
+                    settle_s: float = SETTLE_S) -> tuple[list[CommandResult], CommandResult]:
     """Each command's result, and all commands pooled. ``policy`` is a BFM policy (``act(env, goal)``),
     put into locomotion mode here."""
     if worlds < 1 or seconds <= 0:
@@ -80,39 +85,54 @@ def follow_commands(policy, env_config: EnvConfig, worlds: int = 4, seconds: flo
     upright = torch.zeros(n, dtype=torch.float64)
     sums = {"speed": torch.zeros(n, dtype=torch.float64), "yaw_rate": torch.zeros(n, dtype=torch.float64)}
     standing = torch.zeros(n, dtype=torch.long)
+    since_start = torch.zeros(n)
+    settled = torch.zeros(n, dtype=torch.float64)
+    velocity = torch.zeros(n, 3, dtype=torch.float64)
     env.reset_to(torch.arange(n), standing, torch.zeros(n))
     try:
         for _ in range(int(round(seconds / env.dt))):
             result = env.step_targets(policy.act(env, goal), auto_reset=False, with_reward=False)
+            since_start += env.dt
             down = fallen(result) | result.unstable
             weight = (~down).double()
             for key, error in command_errors(result.robot, command).items():
                 sums[key] += torch.nan_to_num(error.double(), nan=0.0) * weight
             upright += weight
+            steady = weight * (since_start > settle_s).double()
+            now = torch.cat((planar_velocity(result.robot.root_quat, result.robot.root_lin_vel),
+                             result.robot.root_ang_vel[:, 2:3]), -1)
+            velocity += torch.nan_to_num(now.double(), nan=0.0) * steady[:, None]
+            settled += steady
             falls += down.long()
             if down.any():
                 idx = torch.nonzero(down).squeeze(-1)
                 env.reset_to(idx, standing[idx], torch.zeros(len(idx)))
+                since_start[idx] = 0.0
     finally:
         env.close()
     results, frames = [], []
     for k, (name, values) in enumerate(commands.items()):
         part = slice(k * worlds, (k + 1) * worlds)
         count = float(upright[part].sum())
+        steady = float(settled[part].sum())
+        mean = velocity[part].sum(0) / steady if steady > 0 else torch.full((3,), float("nan"))
         results.append(CommandResult(name, values, int(falls[part].sum()), worlds * seconds / 60.0,
                                      float(sums["speed"][part].sum()) / max(count, 1.0),
-                                     float(sums["yaw_rate"][part].sum()) / max(count, 1.0)))
+                                     float(sums["yaw_rate"][part].sum()) / max(count, 1.0),
+                                     tuple(float(v) for v in mean)))
         frames.append(count)
     return results, _pooled("commands", results, frames)
 
 
 def table(results: list[CommandResult], overall: CommandResult, title: str = "") -> str:
-    head = f"{'command':26s} {'vx':>5s} {'vy':>5s} {'yaw':>5s} {'falls/min':>9s} {'speed_err':>9s} {'yaw_err':>8s}"
+    head = (f"{'command':26s} {'vx':>5s} {'vy':>5s} {'yaw':>5s} {'falls/min':>9s} {'speed_err':>9s} {'yaw_err':>8s}"
+            f"   {'went vx':>7s} {'vy':>5s} {'yaw':>5s}")
     rows = [title, head] if title else [head]
     for r in results:
         vx, vy, yaw = r.command
+        gx, gy, gyaw = r.velocity
         rows.append(f"{r.name:26s} {vx:5.2f} {vy:5.2f} {yaw:5.2f} {r.falls_per_minute:9.2f} {r.speed_error:9.3f} "
-                    f"{r.yaw_error:8.3f}")
+                    f"{r.yaw_error:8.3f}   {gx:7.2f} {gy:5.2f} {gyaw:5.2f}")
     rows.append(f"commands: falls_per_min={overall.falls_per_minute:.3f} speed_err={overall.speed_error:.3f} "
                 f"yaw_err={overall.yaw_error:.3f}")
     return "\n".join(rows)

@@ -501,6 +501,10 @@ def test_velocity_commands_from_a_standing_start(tiny_lib, proxy_checkpoint, tmp
     assert all(r.world_minutes == pytest.approx(2 * 0.4 / 60) for r in results)
     assert overall.falls == sum(r.falls for r in results) and np.isfinite(overall.speed_error)
     assert results[0].speed_error < 0.5  # the untrained BFM stands at first: little speed when told to stand
+    assert all(np.isnan(r.velocity).all() for r in results)  # nothing after the settling time of 3 s
+    settled, _ = follow_commands(policy, ENV, worlds=1, seconds=0.6, commands={"stand still": (0.0, 0.0, 0.0)},
+                                 settle_s=0.2)
+    assert np.isfinite(settled[0].velocity).all() and abs(settled[0].velocity[0]) < 1.0
     path = policy.save(tmp_path / "bfm.pt")
     assert eval_commands(path, worlds=1, seconds=0.2, randomize="on", output=tmp_path / "c.json") == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]

@@ -210,7 +210,8 @@ def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float 
     """The BFM following velocity commands from a standing start (the studio's locomotion mode): stand still,
     0.5 and 1.0 m/s forward, 0.3 m/s backward, left and right, +-0.5 rad/s turning on the spot, 0.5 m/s
     forward turning at 0.3 rad/s. Per command: falls per world-minute (a fallen world is reset to standing
-    and goes on), mean |v_xy - command| and |yaw rate - command| over the time upright; the last line,
+    and goes on), mean |v_xy - command| and |yaw rate - command| over the time upright, and the mean velocity
+    and yaw rate it went at ("went", from 3 s after each start: too fast, too slow, or astray); the last line,
     ``commands: falls_per_min=F speed_err=E yaw_err=Y``, pools every command.
 
     Args:
