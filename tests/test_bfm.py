@@ -12,10 +12,11 @@ from conftest import synthetic_clip
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
 from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
-from bfm.foundation.dagger import DAggerTrainer, take_base_name
+from bfm.foundation.dagger import DAggerTrainer
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
 from bfm.foundation.policy import BFMPolicy
+from bfm.foundation.training_clips import take_base_name
 from bfm.goals import command_track
 from bfm.interface import INTERFACE
 from bfm.metrics import planar_velocity

@@ -1,0 +1,135 @@
+"""The clips the BFM is distilled on: the split's, and the takes built from them (standing still, entries
+from standing, retimed, strided and mirrored takes) with each added take's share of episode starts, and the
+command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from bfm.foundation.config import BFMTrainConfig
+from bfm.goals import command_track
+from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, standing_clip
+from bfm.motion.library import MotionLibrary, load_splits
+from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
+from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
+
+STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
+
+
+def category_names(category: str, split: MotionLibrary) -> set[str]:
+    """The clip names of a category of motions/splits.json ("all": every clip of the split; "a+b": the
+    clips of both)."""
+    if category == "all":
+        return set(split.names)
+    categories = load_splits()["categories"]
+    names: set[str] = set()
+    for part in category.split("+"):
+        if part not in categories:
+            raise ValueError(f"unknown clip category '{part}'; motions/splits.json has {sorted(categories)} "
+                             "(or 'all')")
+        names |= set(categories[part])
+    return names
+
+
+def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, window_s: float,
+                   entry_step_s: float = 0.0, hold_s: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
+    (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
+    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed and strided takes,
+    and the standing clip. An entry from standing says, before ``entry_step_s``, what its track says then:
+    one command from the start, as a user gives it to a standing robot. With ``hold_s`` the track is held
+    for ``hold_s`` at a time at its value in the middle of each span, a command as steady as a user's."""
+    steady_names = category_names(category, split)
+    steady = [c.name == STANDING_NAME or take_base_name(c.name) in steady_names for c in library.clips]
+    tracks = []
+    for clip in library.clips:
+        track = command_track(clip, window_s)
+        if entry_step_s > 0 and clip.name.endswith(ENTRY_SUFFIX):
+            step = min(int(round(entry_step_s * clip.fps)), len(track) - 1)
+            track[:step] = track[step]
+        if hold_s > 0:
+            span = max(int(round(hold_s * clip.fps)), 1)
+            frames = torch.arange(len(track))
+            track = track[((frames // span) * span + span // 2).clamp(max=len(track) - 1)]
+        tracks.append(track)
+    return torch.cat(tracks), torch.tensor(steady, dtype=torch.bool)
+
+
+def take_base_name(name: str) -> str:
+    """The fetched clip a take was made from: ``name`` less its entry, retiming, stride and mirror marks."""
+    return name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
+
+
+def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
+    """The clips appended to the split's (standing still; the chosen category entered from standing; the
+    named clips played faster and slower; the named walks with shorter strides, and their entries) and
+    each one's share of episode starts."""
+    added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
+                    config.strided_share, config.mirrored_share)
+    if not all(0.0 <= share < 1.0 for share in added_shares):
+        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share and mirrored_share "
+                         "must be in [0, 1)")
+    if sum(added_shares) >= 1.0:
+        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share "
+                         "must leave a share for the split's clips")
+    clips, shares = [], []
+    if config.standing_share > 0:
+        clips.append(standing_clip(STANDING_SECONDS))
+        shares.append(config.standing_share)
+    category = config.standing_start_category
+    if config.standing_start_share > 0 and category:
+        names = category_names(category, split)
+        entered = [standing_start(c, after_s=config.entry_after_s) for c in split.clips if c.name in names]
+        clips += entered
+        shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
+    for takes, share in ((retimed_clips(config, split), config.retimed_share),
+                         (strided_clips(config, split), config.strided_share),
+                         (mirrored_clips(config, split), config.mirrored_share)):
+        clips += takes
+        shares += [share / len(takes)] * len(takes) if takes else []
+    return clips, torch.tensor(shares, dtype=torch.float32)
+
+
+def _named_clips(names: tuple[str, ...], field: str, split: MotionLibrary) -> list:
+    """The split's clips named in the config field ``field``. A fetched clip of another split is left out
+    (the defaults name train clips); a name no clip has is an error."""
+    names = [name for name in names if name]
+    splits = load_splits()
+    known = set(split.names) | set(splits["test"]) | {n for clips in splits["categories"].values() for n in clips}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise ValueError(f"unknown clip(s) {unknown} in {field}; the split has {split.names}")
+    return [c for c in split.clips if c.name in names]
+
+
+def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The ``retimed_clips`` of the split, played at each of ``retime_factors``."""
+    if config.retimed_share <= 0 or not config.retime_factors:
+        return []
+    bad = [f for f in config.retime_factors if not (f > 0 and math.isfinite(f))]
+    if bad:
+        raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
+    return [c.retimed(f) for c in _named_clips(config.retimed_clips, "retimed_clips", split)
+            for f in config.retime_factors]
+
+
+def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The left-right mirrors of the ``mirrored_clips`` of the split."""
+    if config.mirrored_share <= 0:
+        return []
+    return [mirror_clip(c) for c in _named_clips(config.mirrored_clips, "mirrored_clips", split)]
+
+
+def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The ``strided_clips`` of the split with strides at each of ``stride_factors``, each take followed
+    by its entry from standing."""
+    if config.strided_share <= 0 or not config.stride_factors:
+        return []
+    bad = [f for f in config.stride_factors if not (0 < f <= 1 and math.isfinite(f))]
+    if bad:
+        raise ValueError(f"stride_factors must be in (0, 1], got {list(config.stride_factors)}")
+    takes = [c.strided(f) for c in _named_clips(config.strided_clips, "strided_clips", split)
+             for f in config.stride_factors]
+    return [clip for take in takes for clip in (take, standing_start(take, after_s=config.entry_after_s))]
