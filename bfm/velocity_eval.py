@@ -140,3 +140,63 @@ def table(results: list[CommandResult], overall: CommandResult, title: str = "")
 
 def to_dict(results: list[CommandResult], overall: CommandResult) -> dict:
     return {"commands": {r.name: {"command": list(r.command), **r.rates()} for r in results}, "all": overall.rates()}
+
+
+# The teacher's take nearest "forward 0.5": the train split's forward walk (0.64 m/s on average) with strides
+# x0.75 at its cadence (MotionClip.strided)
+TEACHER_WALK = ("walk_forward_loop_002__A022", 0.75)
+
+
+@torch.no_grad()
+def teacher_reference(proxy, worlds: int = 4, seconds: float = 20.0, randomize: bool = False, seed: int = 1234,
+                      settle_s: float = SETTLE_S, walk: tuple[str, float] = TEACHER_WALK,
+                      library: MotionLibrary | None = None) -> dict[str, float]:
+    """What the teacher does on the clips nearest two commands, judged as the commands are: falls per
+    world-minute tracking the standing clip (a fallen world reset to standing, as above), and, tracking
+    ``walk`` (a clip of the train split, or of ``library``, with strides x its factor) from its start, its
+    mean velocity from ``settle_s`` and the mean |v_xy - (v, 0)| against that mean's forward speed v: the gait's
+    own swing, which a commanded speed error cannot go below. ``proxy`` is a ``ProxyPolicy``."""
+    stand = MotionLibrary([standing_clip(seconds + 1.0)])
+    env = make_eval_env(stand, proxy.config.env, randomize=randomize, repeats=worlds, seed=seed,
+                        success_distance=float("inf"))
+    zero = torch.zeros(worlds, dtype=torch.long)
+    falls = 0
+    env.reset_to(torch.arange(worlds), zero, torch.zeros(worlds))
+    try:
+        for _ in range(int(round(seconds / env.dt))):
+            result = env.step_targets(env.action_to_target(proxy.act(env.privileged_observation())),
+                                      auto_reset=False, with_reward=False)
+            down = fallen(result) | result.unstable
+            falls += int(down.sum())
+            if down.any():
+                idx = torch.nonzero(down).squeeze(-1)
+                env.reset_to(idx, zero[idx], env.times[idx])
+    finally:
+        env.close()
+    name, factor = walk
+    split = library if library is not None else MotionLibrary.from_split("train")
+    clip = split.clips[split.clip_index(name)].strided(factor)
+    env = make_eval_env(MotionLibrary([clip]), proxy.config.env, randomize=randomize, repeats=worlds, seed=seed,
+                        success_distance=float("inf"))
+    env.reset_to(torch.arange(worlds), zero, torch.zeros(worlds))
+    velocities, upright = [], torch.ones(worlds, dtype=torch.bool)
+    try:
+        for step in range(int(clip.duration / env.dt) - 1):
+            result = env.step_targets(env.action_to_target(proxy.act(env.privileged_observation())),
+                                      auto_reset=False, with_reward=False)
+            upright &= ~(fallen(result) | result.unstable)
+            if step * env.dt >= settle_s:
+                velocities.append(planar_velocity(result.robot.root_quat, result.robot.root_lin_vel)[upright])
+    finally:
+        env.close()
+    v = torch.cat(velocities) if velocities else torch.full((1, 2), float("nan"))
+    speed = float(v[:, 0].mean())
+    error = float((v - torch.tensor([speed, 0.0])).norm(dim=-1).mean())
+    return {"stand_falls_per_min": falls / (worlds * seconds / 60.0), "walk": f"{name} strides x{factor:g}",
+            "walk_speed": speed, "walk_speed_err": error}
+
+
+def teacher_line(reference: dict[str, float]) -> str:
+    return (f"teacher: standing {reference['stand_falls_per_min']:.2f} falls/min; walking {reference['walk']} at "
+            f"{reference['walk_speed']:.2f} m/s, speed_err={reference['walk_speed_err']:.3f} against that speed")
+

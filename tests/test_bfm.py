@@ -513,6 +513,27 @@ def test_velocity_commands_from_a_standing_start(tiny_lib, proxy_checkpoint, tmp
     assert set(json.loads((tmp_path / "c.json").read_text())["on"]["commands"]) == set(COMMANDS)
 
 
+def test_the_teacher_reference_of_the_commands(tiny_lib, proxy_checkpoint, tmp_path, capsys):
+    """The teacher on the clips nearest two commands: falls standing, and its walk's speed and swing."""
+    from bfm.commands.eval_cmd import eval_commands
+    from bfm.velocity_eval import teacher_reference
+
+    proxy = ProxyPolicy.load(proxy_checkpoint)
+    reference = teacher_reference(proxy, worlds=2, seconds=0.4, settle_s=0.1, walk=("walk", 0.6), library=tiny_lib)
+    assert reference["walk"] == "walk strides x0.6" and reference["stand_falls_per_min"] >= 0
+    assert np.isfinite(reference["walk_speed"]) and reference["walk_speed_err"] >= 0
+    with pytest.raises(KeyError):
+        teacher_reference(proxy, worlds=1, seconds=0.2, walk=("moonwalk", 0.6), library=tiny_lib)
+    policy = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib).policy()
+    path = policy.save(tmp_path / "bfm.pt")
+    assert eval_commands(path, worlds=1, seconds=0.2, randomize="off", teacher=proxy_checkpoint,
+                         output=tmp_path / "c.json") == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0].startswith("randomisation off: teacher: standing") and out[-1].startswith("commands: ")
+    # the synthetic walk is shorter than the settling time: no speed, but the entry is there
+    assert set(json.loads((tmp_path / "c.json").read_text())["off"]["teacher"]) >= {"stand_falls_per_min", "walk_speed"}
+
+
 def test_eval_bfm_judges_vr_and_locomotion_by_falling(tiny_lib, proxy_checkpoint, tmp_path, capsys):
     from bfm.commands.eval_cmd import eval_bfm
 

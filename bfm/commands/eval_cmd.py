@@ -206,7 +206,7 @@ def eval_compose(checkpoint: Positional[Path],
 
 def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float = 20.0,
                   randomize: Literal["off", "on", "both"] = "both", seed: int = 1234,
-                  output: Path | None = None) -> int:
+                  output: Path | None = None, teacher: Path | None = None) -> int:
     """The BFM following velocity commands from a standing start (the studio's locomotion mode): stand still,
     0.5 and 1.0 m/s forward, 0.3 m/s backward, left and right, +-0.5 rad/s turning on the spot, 0.5 m/s
     forward turning at 0.3 rad/s. Per command: falls per world-minute (a fallen world is reset to standing
@@ -221,21 +221,32 @@ def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float 
         randomize: Domain randomisation off, on (Table II, pushes included), or both (two tables).
         seed: Seed of the randomised worlds.
         output: Also write the results as JSON here.
+        teacher: A proxy policy file (the BFM's teacher): also print, per setting, what it does on the clips
+            nearest two of the commands (``bfm.velocity_eval.teacher_reference``): its falls a minute
+            standing, and its speed error walking a take at about 0.5 m/s.
     """
     import torch
 
     from bfm.foundation.policy import BFMPolicy
-    from bfm.velocity_eval import follow_commands, table, to_dict
+    from bfm.velocity_eval import follow_commands, table, teacher_line, teacher_reference, to_dict
 
     torch.set_num_threads(1)  # as for _evaluate_and_report: small matmuls, the physics pool owns the cores
     policy = BFMPolicy.load(checkpoint)
+    proxy = None
+    if teacher is not None:
+        from bfm.proxy.policy import ProxyPolicy
+
+        proxy = ProxyPolicy.load(teacher)
     results = {}
     for setting in (("off", "on") if randomize == "both" else (randomize,)):
         per_command, overall = follow_commands(policy, policy.config.env, worlds, seconds, setting == "on", seed)
+        results[setting] = to_dict(per_command, overall)
+        if proxy is not None:  # before the table, whose last line pools the commands
+            results[setting]["teacher"] = teacher_reference(proxy, worlds, seconds, setting == "on", seed)
+            print(f"randomisation {setting}: " + teacher_line(results[setting]["teacher"]))
         print(table(per_command, overall, f"BFM velocity commands, randomisation {setting} "
                                           f"({worlds} worlds x {seconds:g} s each)"))
         print()
-        results[setting] = to_dict(per_command, overall)
     if output is not None:
         output.parent.mkdir(parents=True, exist_ok=True)
         output.write_text(json.dumps(results, indent=2))
