@@ -613,6 +613,10 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert short.library.names == [*tiny_lib.names, "standing", "walk@s0.5", "walk@s0.5@from_standing"]
     assert (short.library.weights / short.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
     assert short.entries.tolist() == [False, False, False, False, True]
+    slow = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
+                                     slow_strided_clips=("walk",), slow_stride_factor=0.4, strided_share=0.1),
+                         proxy_checkpoint, tmp_path / "slow", library=MotionLibrary(tiny_lib.clips))
+    assert slow.library.names[-2:] == ["walk@s0.4", "walk@s0.4@from_standing"]
     # named clips mirrored left-right take theirs, and count as their clip's takes for command goals
     mirrored = DAggerTrainer(tiny_config(standing_start_share=0.0, mirrored_clips=("walk",), mirrored_share=0.1),
                              proxy_checkpoint, tmp_path / "mirrored", library=MotionLibrary(tiny_lib.clips))
@@ -623,6 +627,7 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert take_base_name("walk@x1.15__mirror") == take_base_name("walk__mirror") == "walk"
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"mirrored_clips": ("moonwalk",)}, {"mirrored_share": 0.5, "standing_share": 0.5},
+                {"strided_clips": ("walk",), "slow_strided_clips": ("walk",), "slow_stride_factor": 0.0},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
                 {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
                 {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):

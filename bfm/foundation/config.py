@@ -237,6 +237,14 @@ class BFMTrainConfig:
     strided_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
                                       "walk_sideway_left_loop_002__A021", "walk_sideway_right_loop_001__A022")
     stride_factors: tuple[float, ...] = (0.5, 0.6, 0.75)  # each strided take's stride, as a share of the clip's
+    # Clips of the split also strided at slow_stride_factor (take and entry, in the same share): the sideways
+    # left walk steps at 0.79 m/s, so its slowest take above went at 0.40 and no label walked left at the
+    # studio's 0.3 m/s; told 0.3 m/s left from standing, the BFM stepped out at 0.58-0.76 m/s and fell every 4 s
+    # (iteration 11500, randomisation off), while right at 0.3 (its slowest take 0.28) it went 0.29 without.
+    # The teacher tracks the left walk's x0.4 take and its entry (69 and 76 mm, randomisation off; the entry 3
+    # of 4 randomised worlds); it loses the forward walk's from mid-gait and the backward walk's entry.
+    slow_strided_clips: tuple[str, ...] = ("walk_sideway_left_loop_002__A021",)
+    slow_stride_factor: float = 0.4
     strided_share: float = 0.10  # their share of episode starts (takes and their entries), all together
     # Share of episode starts on the left-right mirrors (bfm.motion.mirror) of these clips of the split, shared
     # equally ("" entries or no clips: none): a second take of each motion, in another style, where the split

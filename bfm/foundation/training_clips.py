@@ -123,7 +123,8 @@ def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
-    """The ``strided_clips`` of the split with strides at each of ``stride_factors``, each take followed
+    """The ``strided_clips`` of the split with strides at each of ``stride_factors`` (and the
+    ``slow_strided_clips`` at ``slow_stride_factor``), each take followed
     by its entry from standing."""
     if config.strided_share <= 0 or not config.stride_factors:
         return []
@@ -132,4 +133,8 @@ def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
         raise ValueError(f"stride_factors must be in (0, 1], got {list(config.stride_factors)}")
     takes = [c.strided(f) for c in _named_clips(config.strided_clips, "strided_clips", split)
              for f in config.stride_factors]
+    if config.slow_strided_clips and not (0 < config.slow_stride_factor <= 1):
+        raise ValueError(f"slow_stride_factor must be in (0, 1], got {config.slow_stride_factor}")
+    takes += [c.strided(config.slow_stride_factor)
+              for c in _named_clips(config.slow_strided_clips, "slow_strided_clips", split)]
     return [clip for take in takes for clip in (take, standing_start(take, after_s=config.entry_after_s))]
