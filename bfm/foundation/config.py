@@ -244,7 +244,7 @@ class BFMTrainConfig:
     # The teacher tracks the left walk's x0.4 take and its entry (69 and 76 mm, randomisation off; the entry 3
     # of 4 randomised worlds); it loses the forward walk's from mid-gait and the backward walk's entry.
     slow_strided_clips: tuple[str, ...] = ("walk_sideway_left_loop_002__A021",)
-    slow_stride_factor: float = 0.4
+    slow_stride_factor: float = 0.4  # the slow_strided_clips' extra stride, as a share of the clip's
     strided_share: float = 0.10  # their share of episode starts (takes and their entries), all together
     # Share of episode starts on the left-right mirrors (bfm.motion.mirror) of these clips of the split, shared
     # equally ("" entries or no clips: none): a second take of each motion, in another style, where the split
@@ -259,7 +259,7 @@ class BFMTrainConfig:
                                        "walk_sideway_right_loop_001__A022", "arc_walk_left_loop_001__A029",
                                        "walk_arc_cw_loop_002__A046", "jog_arc_cw_loop_004__A045",
                                        "idle_turn_270_001__A048", "step_rotate_idle_000_002__A026")
-    mirrored_share: float = 0.08
+    mirrored_share: float = 0.08  # the mirrors' share of episode starts, all together
     # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
     # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
     # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and
