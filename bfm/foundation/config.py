@@ -178,8 +178,12 @@ class BFMTrainConfig:
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
     # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
     # all eleven such entries of the train split's moving clips, randomisation off and on.
-    standing_start_share: float = 0.16
-    standing_start_category: str = "locomotion"  # whose clips are entered from standing ("all", "": none)
+    standing_start_share: float = 0.18
+    # The turns in place too (0.16 and the walks alone before): a turn on the spot from standing came only from
+    # the three turning clips' own starts, about 1% of the command episodes, and told to turn at 0.5 rad/s from
+    # standing the BFM did not turn (0.00 rad/s, iteration 11500), where it walked at 0.43 m/s when told 0.5.
+    # The teacher tracks their entries at 29-50 mm (randomisation off; on, 4 worlds each: all, 31-51 mm).
+    standing_start_category: str = "locomotion+turning"  # whose clips are entered from standing ("all", "": none)
     # How much of the clip an entry plays after its blend (s; bfm.motion.transitions.standing_start). At
     # 2.5 s, entries ended 4 s after the standing start, and so did the prior's labels on its own walk from
     # standing: under a constant 0.5 m/s command all eight worlds fell 4.36 s after each start, sped up to
@@ -226,7 +230,7 @@ class BFMTrainConfig:
     retimed_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
                                       "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
     retime_factors: tuple[float, ...] = (0.85, 1.15)  # how many times as fast each retimed take plays
-    retimed_share: float = 0.12  # their share of episode starts, all together
+    retimed_share: float = 0.10  # their share of episode starts, all together
     # Share of episode starts on these clips of the split with shorter strides at the same cadence
     # (MotionClip.strided), once at each of stride_factors, each take also entered from standing, shared
     # equally ("" entries or no clips: none). The fetched straight walks go at 0.56-0.81 m/s and nothing
