@@ -52,7 +52,8 @@ def proxy_checkpoint(tiny_lib, tmp_path_factory):
 
 
 def tiny_config(**kw) -> BFMTrainConfig:
-    kw = {"run": RunConfig(update_threads=1), **kw}
+    # no turns on the spot unless a test asks for them, the standing clip at 0.1: the tests count the added clips
+    kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, **kw}
     return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2),
                           mining=MiningConfig(enabled=False), **kw)
 
@@ -617,6 +618,16 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                                      slow_strided_clips=("walk",), slow_stride_factor=0.4, strided_share=0.1),
                          proxy_checkpoint, tmp_path / "slow", library=MotionLibrary(tiny_lib.clips))
     assert slow.library.names[-2:] == ["walk@s0.4", "walk@s0.4@from_standing"]
+    # turns on the spot take theirs, and give command goals: their own yaw rate
+    turning = DAggerTrainer(tiny_config(standing_start_share=0.0, turning_rates=(-0.5, 0.8), turning_share=0.1),
+                            proxy_checkpoint, tmp_path / "turning", library=MotionLibrary(tiny_lib.clips))
+    assert turning.library.names[-2:] == ["turning_on_the_spot@-0.5", "turning_on_the_spot@+0.8"]
+    assert (turning.library.weights / turning.library.weights.sum()).tolist()[-2:] == pytest.approx([0.05, 0.05])
+    assert turning.steady_clips[-2:].all()
+    start = int(turning.library.start[-1])
+    late = turning.command_table[start + 200: start + 300]  # after the ramp: the rate itself, held
+    torch.testing.assert_close(late[:, 2], torch.full((100,), 0.8), atol=1e-3, rtol=0)
+    assert late[:, :2].abs().max() < 1e-6
     # named clips mirrored left-right take theirs, and count as their clip's takes for command goals
     mirrored = DAggerTrainer(tiny_config(standing_start_share=0.0, mirrored_clips=("walk",), mirrored_share=0.1),
                              proxy_checkpoint, tmp_path / "mirrored", library=MotionLibrary(tiny_lib.clips))
@@ -628,6 +639,7 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"mirrored_clips": ("moonwalk",)}, {"mirrored_share": 0.5, "standing_share": 0.5},
                 {"strided_clips": ("walk",), "slow_strided_clips": ("walk",), "slow_stride_factor": 0.0},
+                {"turning_share": 0.9, "standing_share": 0.1},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
                 {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
                 {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):

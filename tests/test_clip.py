@@ -192,3 +192,18 @@ def test_a_strided_clip_takes_shorter_steps_at_the_same_cadence():
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(ClipError, match="stride factor"):
             clip.strided(bad)
+
+
+def test_a_turn_on_the_spot_turns_its_heading_at_its_rate_from_standing():
+    from bfm.motion.clip import ClipError, standing_clip, turning_clip
+
+    clip = turning_clip(-0.5, seconds=4.0, ramp_s=1.0)
+    still = standing_clip(4.0)
+    assert clip.name == "turning_on_the_spot@-0.5" and clip.num_frames == still.num_frames
+    np.testing.assert_allclose(clip.joint_pos, still.joint_pos)
+    np.testing.assert_allclose(clip.root_pos, still.root_pos)
+    np.testing.assert_allclose(clip.root_ang_vel[:3, 2], 0.0, atol=0.02)  # still at first
+    np.testing.assert_allclose(clip.root_ang_vel[75:-5, 2], -0.5, atol=1e-3)  # then the rate
+    with pytest.raises(ClipError):
+        turning_clip(float("nan"))
+

@@ -172,7 +172,7 @@ class BFMTrainConfig:
     # saw a zero velocity command or still VR targets: in locomotion mode it fell ~2.5 s after a standing
     # start under every command, while the teacher stood 10 s on the same clip. Its sampling weight is
     # pinned to this share; hard-negative mining reweights the other clips.
-    standing_share: float = 0.1
+    standing_share: float = 0.06
     # Share of episode starts on the split's clips of this category (motions/splits.json; "all": every
     # clip; "": none) entered from standing still (bfm.motion.transitions.standing_start), shared equally.
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
@@ -250,6 +250,15 @@ class BFMTrainConfig:
     slow_strided_clips: tuple[str, ...] = ("walk_sideway_left_loop_002__A021",)
     slow_stride_factor: float = 0.4  # the slow_strided_clips' extra stride, as a share of the clip's
     strided_share: float = 0.10  # their share of episode starts (takes and their entries), all together
+    # Share of episode starts on turns on the spot (bfm.motion.clip.turning_clip: the default pose, its heading
+    # turning at each of turning_rates after a 1 s ramp from standing), shared equally; they give command
+    # goals like the standing clip. The fetched turns in place turn right only, at 0.6-1.6 rad/s for a few
+    # seconds (the step-and-rotate clip not at all), and told to turn at 0.5 or 1.0 rad/s from standing the
+    # BFM stood (0.00-0.01 rad/s, iteration 12300). The teacher tracks these turns 10 s to the right at 0.3-1.0
+    # rad/s (38-46 mm) and to the left at 0.3 (54 mm); to the left at 0.5 it slips after 9.5 s, at 1.0 after
+    # 5.7 s (randomisation off). Taken from the standing clip's share (0.10 before).
+    turning_rates: tuple[float, ...] = (-0.8, -0.5, -0.3, 0.3, 0.5, 0.8)
+    turning_share: float = 0.06  # the turns on the spot's share of episode starts, all together
     # Share of episode starts on the left-right mirrors (bfm.motion.mirror) of these clips of the split, shared
     # equally ("" entries or no clips: none): a second take of each motion, in another style, where the split
     # has one take of each. The deployed path tracked the train takes of the walks at 31-47 mm and the test

@@ -1,6 +1,6 @@
-"""The clips the BFM is distilled on: the split's, and the takes built from them (standing still, entries
-from standing, retimed, strided and mirrored takes) with each added take's share of episode starts, and the
-command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
+"""The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
+spot, entries from standing, retimed, strided and mirrored takes) with each added take's share of episode
+starts, and the command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 
 from bfm.foundation.config import BFMTrainConfig
 from bfm.goals import command_track
-from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, standing_clip
+from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, TURNING_MARK, standing_clip, turning_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
 from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
@@ -42,7 +42,8 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
     one command from the start, as a user gives it to a standing robot. With ``hold_s`` the track is held
     for ``hold_s`` at a time at its value in the middle of each span, a command as steady as a user's."""
     steady_names = category_names(category, split)
-    steady = [c.name == STANDING_NAME or take_base_name(c.name) in steady_names for c in library.clips]
+    steady = [c.name == STANDING_NAME or c.name.startswith(TURNING_MARK) or take_base_name(c.name) in steady_names
+              for c in library.clips]
     tracks = []
     for clip in library.clips:
         track = command_track(clip, window_s)
@@ -67,17 +68,20 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     named clips played faster and slower; the named walks with shorter strides, and their entries) and
     each one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
-                    config.strided_share, config.mirrored_share)
+                    config.strided_share, config.mirrored_share, config.turning_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
-        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share and mirrored_share "
-                         "must be in [0, 1)")
+        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share, mirrored_share and "
+                         "turning_share must be in [0, 1)")
     if sum(added_shares) >= 1.0:
-        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share "
-                         "must leave a share for the split's clips")
+        raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share + "
+                         "turning_share must leave a share for the split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
         shares.append(config.standing_share)
+    if config.turning_share > 0 and config.turning_rates:
+        clips += [turning_clip(rate, STANDING_SECONDS) for rate in config.turning_rates]
+        shares += [config.turning_share / len(config.turning_rates)] * len(config.turning_rates)
     category = config.standing_start_category
     if config.standing_start_share > 0 and category:
         names = category_names(category, split)

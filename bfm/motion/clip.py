@@ -273,6 +273,25 @@ def standing_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
                       source="default pose")
 
 
+TURNING_MARK = "turning_on_the_spot@"  # a turn on the spot's name: turning_on_the_spot@<rate>
+
+
+def turning_clip(rate: float, seconds: float = 10.0, ramp_s: float = 1.0, fps: float = 50.0) -> MotionClip:
+    """Standing in the default pose at the origin while the heading turns at ``rate`` (rad/s, + to the left),
+    reached from standing still over ``ramp_s``: a turn on the spot as a velocity command asks for one, at
+    rates the fetched turns do not hold (they turn right only, at 0.6-1.6 rad/s, for a few seconds). The
+    legs keep the default pose; the tracker steps to follow the heading. Named ``turning_on_the_spot@<rate>``."""
+    if not (np.isfinite(rate) and seconds > 0 and ramp_s > 0):
+        raise ClipError(f"a turn on the spot needs a finite rate and positive seconds and ramp, got {rate}, "
+                        f"{seconds}, {ramp_s}")
+    still = standing_clip(seconds, fps)
+    t = np.arange(still.num_frames) / fps
+    yaw = rate * np.where(t < ramp_s, 0.5 * t * t / ramp_s, t - 0.5 * ramp_s)
+    quat = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], -1)
+    return MotionClip(name=f"{TURNING_MARK}{rate:+g}", fps=fps, root_pos=still.root_pos, root_quat=quat,
+                      joint_pos=still.joint_pos, source=f"default pose turning at {rate:g} rad/s")
+
+
 def finite_difference(x: np.ndarray, fps: float) -> np.ndarray:
     """Central differences inside, one-sided at the ends (numpy.gradient), per second."""
     return np.gradient(np.asarray(x, dtype=np.float64), 1.0 / fps, axis=0)
