@@ -52,8 +52,10 @@ def proxy_checkpoint(tiny_lib, tmp_path_factory):
 
 
 def tiny_config(**kw) -> BFMTrainConfig:
-    # no turns on the spot unless a test asks for them, the standing clip at 0.1: the tests count the added clips
-    kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, **kw}
+    # no turns on the spot or long-held entries unless a test asks, the standing clip at 0.1: the tests count
+    # the added clips
+    kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, "entry_holds_s": (0.5,),
+          **kw}
     return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2),
                           mining=MiningConfig(enabled=False), **kw)
 
@@ -618,6 +620,16 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                                      slow_strided_clips=("walk",), slow_stride_factor=0.4, strided_share=0.1),
                          proxy_checkpoint, tmp_path / "slow", library=MotionLibrary(tiny_lib.clips))
     assert slow.library.names[-2:] == ["walk@s0.4", "walk@s0.4@from_standing"]
+    # entries held longer stand, told to stand, until 0.5 s before their blend; then the walk's command
+    held = DAggerTrainer(tiny_config(standing_start_category="all", standing_start_share=0.2, entry_holds_s=(0.5, 2.5)),
+                         proxy_checkpoint, tmp_path / "held", library=MotionLibrary(tiny_lib.clips))
+    assert "walk@h2.5@from_standing" in held.library.names and "walk@from_standing" in held.library.names
+    late = held.library.clip_index("walk@h2.5@from_standing")
+    usual = held.library.clip_index("walk@from_standing")
+    table, first = held.command_table, lambda c: int(held.library.start[c])
+    assert table[first(late): first(late) + 100].abs().max() < 1e-6  # 2 s told to stand
+    torch.testing.assert_close(table[first(late) + 100], table[first(usual)])  # then what the usual one says at once
+    assert take_base_name("walk@h2.5@from_standing") == "walk"
     # turns on the spot take theirs, and give command goals: their own yaw rate
     turning = DAggerTrainer(tiny_config(standing_start_share=0.0, turning_rates=(-0.5, 0.8), turning_share=0.1),
                             proxy_checkpoint, tmp_path / "turning", library=MotionLibrary(tiny_lib.clips))

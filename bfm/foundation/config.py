@@ -178,12 +178,18 @@ class BFMTrainConfig:
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
     # data to follow: it stood still under every command (0.5 m/s error at 0.5 m/s). The teacher tracks
     # all eleven such entries of the train split's moving clips, randomisation off and on.
-    standing_start_share: float = 0.18
+    standing_start_share: float = 0.22
     # The turns in place too (0.16 and the walks alone before): a turn on the spot from standing came only from
     # the three turning clips' own starts, about 1% of the command episodes, and told to turn at 0.5 rad/s from
     # standing the BFM did not turn (0.00 rad/s, iteration 11500), where it walked at 0.43 m/s when told 0.5.
     # The teacher tracks their entries at 29-50 mm (randomisation off; on, 4 worlds each: all, 31-51 mm).
     standing_start_category: str = "locomotion+turning"  # whose clips are entered from standing ("all", "": none)
+    # Each of those clips is entered once at each of these holds (s standing before the blend); a longer-held
+    # entry's command starts 0.5 s before its blend, as the usual one's starts at once. With the usual hold
+    # alone, the BFM that stood still best (iteration 12300: 0.007 m/s, 0.02 rad/s off under "stand still")
+    # walked 3.1 m in 7 s when told 0.5 m/s after standing 1 s, 0.45 m in 6 s after 2 s and not at all after
+    # 4 s: a robot settled under its own control and then told to go was in no episode.
+    entry_holds_s: tuple[float, ...] = (0.5, 2.5)
     # How much of the clip an entry plays after its blend (s; bfm.motion.transitions.standing_start). At
     # 2.5 s, entries ended 4 s after the standing start, and so did the prior's labels on its own walk from
     # standing: under a constant 0.5 m/s command all eight worlds fell 4.36 s after each start, sped up to
@@ -249,7 +255,7 @@ class BFMTrainConfig:
     # of 4 randomised worlds); it loses the forward walk's from mid-gait and the backward walk's entry.
     slow_strided_clips: tuple[str, ...] = ("walk_sideway_left_loop_002__A021",)
     slow_stride_factor: float = 0.4  # the slow_strided_clips' extra stride, as a share of the clip's
-    strided_share: float = 0.10  # their share of episode starts (takes and their entries), all together
+    strided_share: float = 0.08  # their share of episode starts (takes and their entries), all together
     # Share of episode starts on turns on the spot (bfm.motion.clip.turning_clip: the default pose, its heading
     # turning at each of turning_rates after a 1 s ramp from standing), shared equally; they give command
     # goals like the standing clip. The fetched turns in place turn right only, at 0.6-1.6 rad/s for a few
@@ -272,7 +278,7 @@ class BFMTrainConfig:
                                        "walk_sideway_right_loop_001__A022", "arc_walk_left_loop_001__A029",
                                        "walk_arc_cw_loop_002__A046", "jog_arc_cw_loop_004__A045",
                                        "idle_turn_270_001__A048", "step_rotate_idle_000_002__A026")
-    mirrored_share: float = 0.08  # the mirrors' share of episode starts, all together
+    mirrored_share: float = 0.06  # the mirrors' share of episode starts, all together
     # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
     # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
     # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and

@@ -13,7 +13,7 @@ from bfm.goals import command_track
 from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, TURNING_MARK, standing_clip, turning_clip
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
-from bfm.motion.transitions import ENTRY_SUFFIX, standing_start
+from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, HOLD_MARK, entry_hold, standing_start
 
 STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
 
@@ -48,8 +48,11 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
     for clip in library.clips:
         track = command_track(clip, window_s)
         if entry_step_s > 0 and clip.name.endswith(ENTRY_SUFFIX):
-            step = min(int(round(entry_step_s * clip.fps)), len(track) - 1)
-            track[:step] = track[step]
+            # from ENTRY_HOLD_S before the blend on (at once in an entry of the usual hold); before that, a
+            # longer-held entry's command is its own track's, standing: told to go after standing a while
+            start = int(round((entry_hold(clip.name) - ENTRY_HOLD_S) * clip.fps))
+            step = min(start + int(round(entry_step_s * clip.fps)), len(track) - 1)
+            track[start:step] = track[step]
         if hold_s > 0:
             span = max(int(round(hold_s * clip.fps)), 1)
             frames = torch.arange(len(track))
@@ -59,8 +62,9 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
 
 
 def take_base_name(name: str) -> str:
-    """The fetched clip a take was made from: ``name`` less its entry, retiming, stride and mirror marks."""
-    return name.removesuffix(ENTRY_SUFFIX).split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
+    """The fetched clip a take was made from: ``name`` less its entry, hold, retiming, stride and mirror marks."""
+    base = name.removesuffix(ENTRY_SUFFIX).split(HOLD_MARK)[0]
+    return base.split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
@@ -85,7 +89,8 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     category = config.standing_start_category
     if config.standing_start_share > 0 and category:
         names = category_names(category, split)
-        entered = [standing_start(c, after_s=config.entry_after_s) for c in split.clips if c.name in names]
+        entered = [standing_start(c, hold_s=hold, after_s=config.entry_after_s)
+                   for c in split.clips if c.name in names for hold in config.entry_holds_s]
         clips += entered
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
     for takes, share in ((retimed_clips(config, split), config.retimed_share),

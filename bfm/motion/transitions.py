@@ -18,6 +18,13 @@ from bfm.rotations import quat_slerp, yaw_quat
 
 ENTRY_SUFFIX = "@from_standing"  # appended to the name of a clip entered from standing
 ENTRY_HOLD_S = 0.5  # how long an entry stands still before its blend into the clip begins
+HOLD_MARK = "@h"  # an entry held longer than ENTRY_HOLD_S: <clip>@h<hold seconds>@from_standing
+
+
+def entry_hold(name: str) -> float:
+    """How long the entry ``name`` stands still before its blend (ENTRY_HOLD_S unless its name says)."""
+    head = name.removesuffix(ENTRY_SUFFIX)
+    return float(head.rsplit(HOLD_MARK, 1)[1]) if HOLD_MARK in head else ENTRY_HOLD_S
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -64,5 +71,6 @@ def standing_start(clip: MotionClip, hold_s: float = ENTRY_HOLD_S, blend_s: floa
     xy = clip.root_pos[0, :2] + np.cumsum(np.concatenate([np.zeros((1, 2)), velocity[1:] / fps]), axis=0)
     height = (1.0 - alpha) * STAND_ROOT_HEIGHT + alpha * clip.root_pos[tau, 2]
     root_pos = np.concatenate([xy, height[:, None]], axis=1)
-    return MotionClip(name=clip.name + ENTRY_SUFFIX, fps=fps, root_pos=root_pos, root_quat=root_quat,
+    held = "" if abs(hold_s - ENTRY_HOLD_S) < 1e-9 else f"{HOLD_MARK}{hold_s:g}"
+    return MotionClip(name=clip.name + held + ENTRY_SUFFIX, fps=fps, root_pos=root_pos, root_quat=root_quat,
                       joint_pos=joint_pos, source=f"{clip.source} [entered from standing]")
