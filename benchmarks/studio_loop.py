@@ -141,7 +141,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
         api.post("/api/session/stats/clear")
         rng = random.Random(0)
         names = [e["name"] for e in api.get("/api/interface").json()["elements"]]
-        request_ms, start, upload_times = [], time.time(), []
+        request_ms, start, upload_times, changes = [], time.time(), [], 0
         uploader = None
         if uploads:
             import threading
@@ -151,6 +151,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
             uploader.start()
         while time.time() - start < seconds:
             kind = rng.choice(("mask", "vr", "velocity"))
+            changes += 1
             t0 = time.perf_counter()
             if kind == "mask":
                 api.patch("/api/control/mask", json={"changes": {rng.choice(names): rng.random() < 0.5}})
@@ -158,9 +159,11 @@ def main(seconds: float = 30.0, no_browser: bool = False,
                 api.put("/api/goals/vr", json={"enabled": True, "head": [rng.uniform(-1, 1), rng.uniform(-1, 1), 1.1]})
             elif tab is None or page != "drive":
                 api.put("/api/goals/velocity", json={"enabled": True, "vx": rng.uniform(-1, 1)})
-            else:  # the drive page sends the velocity: turn now and then as well
+            else:  # the drive page sends the velocity: turn now and then as well (a key press, not a request)
                 (tab.keyboard.down if rng.random() < 0.5 else tab.keyboard.up)("q")
-            request_ms.append((time.perf_counter() - t0) * 1000.0)
+                t0 = None
+            if t0 is not None:
+                request_ms.append((time.perf_counter() - t0) * 1000.0)
             time.sleep(rng.expovariate(changes_per_s))
         if uploader is not None:
             uploader.join()
@@ -174,7 +177,7 @@ def main(seconds: float = 30.0, no_browser: bool = False,
 
     result = {"seconds": seconds, "browser": browser_on, "page": page if browser_on else None,
               "drive_commands_per_s": drive_rate, "lite_render": lite_render,
-              "load_average": os.getloadavg()[0], "model": label, "changes": len(request_ms),
+              "load_average": os.getloadavg()[0], "model": label, "changes": changes,
               **{k: stats[k] for k in ("tick_ms", "tick_cpu_ms", "period_ms", "overruns", "scheduling")},
               "change_to_action_ms": stats["change_to_action_ms"],
               "change_to_action_ticks": stats["change_to_action_ticks"],
