@@ -37,9 +37,10 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
                    entry_step_s: float = 0.0, hold_s: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Every clip's command track (``bfm.goals.command_track``), packed in the library's frame order
     (clip c's frames from ``library.start[c]``), and (clips,) whether a clip gives commands: the clips of
-    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed and strided takes,
-    and the standing clip. An entry from standing says, before ``entry_step_s``, what its track says then:
-    one command from the start, as a user gives it to a standing robot. With ``hold_s`` the track is held
+    ``category`` (motions/splits.json, "a+b" for several, or "all"), their entries, retimed, strided and
+    mirrored takes, the standing clip and the turns on the spot. An entry from standing says, from 0.5 s
+    before its blend (at once for the usual hold) until ``entry_step_s`` later, what its track says then: one
+    command, as a user gives it to a standing robot. With ``hold_s`` the track is held
     for ``hold_s`` at a time at its value in the middle of each span, a command as steady as a user's."""
     steady_names = category_names(category, split)
     steady = [c.name == STANDING_NAME or c.name.startswith(TURNING_MARK) or take_base_name(c.name) in steady_names
@@ -68,9 +69,9 @@ def take_base_name(name: str) -> str:
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
-    """The clips appended to the split's (standing still; the chosen category entered from standing; the
-    named clips played faster and slower; the named walks with shorter strides, and their entries) and
-    each one's share of episode starts."""
+    """The clips appended to the split's (standing still; turns on the spot; the chosen category entered from
+    standing at each hold; the named clips played faster and slower; the named walks with shorter strides,
+    and their entries; the named clips mirrored) and each one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
                     config.strided_share, config.mirrored_share, config.turning_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
@@ -133,8 +134,7 @@ def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
     """The ``strided_clips`` of the split with strides at each of ``stride_factors`` (and the
-    ``slow_strided_clips`` at ``slow_stride_factor``), each take followed
-    by its entry from standing."""
+    ``slow_strided_clips`` at ``slow_stride_factor``), each take followed by its entry from standing."""
     if config.strided_share <= 0 or not config.stride_factors:
         return []
     bad = [f for f in config.stride_factors if not (0 < f <= 1 and math.isfinite(f))]
