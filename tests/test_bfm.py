@@ -56,7 +56,9 @@ def tiny_config(**kw) -> BFMTrainConfig:
     # the added clips
     kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, "entry_holds_s": (0.5,),
           **kw}
-    return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2),
+    # no reference kicks unless a test asks: several tests check where the clips are
+    return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2,
+                                                                       reference_kick_rate=0.0),
                           mining=MiningConfig(enabled=False), **kw)
 
 
@@ -631,9 +633,16 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     torch.testing.assert_close(table[first(late) + 100], table[first(usual)])  # then what the usual one says at once
     assert take_base_name("walk@h2.5@from_standing") == "walk"
     # turns on the spot take theirs, and give command goals: their own yaw rate
-    turning = DAggerTrainer(tiny_config(standing_start_share=0.0, turning_rates=(-0.5, 0.8), turning_share=0.1),
+    turning = DAggerTrainer(tiny_config(standing_start_share=0.0, turning_rates=(-0.5, 0.8), turning_share=0.1,
+                                        turning_locomotion_prob=1.0),
                             proxy_checkpoint, tmp_path / "turning", library=MotionLibrary(tiny_lib.clips))
     assert turning.library.names[-2:] == ["turning_on_the_spot@-0.5", "turning_on_the_spot@+0.8"]
+    # their episodes are told the command: the locomotion mode's mask, whatever the curriculum draws
+    worlds, locomotion = torch.arange(turning.env.num_envs), torch.as_tensor(mode_mask("locomotion"))
+    turning.env.clip_ids[:] = turning.library.num_clips - 1
+    assert (turning._episode_masks(worlds) == locomotion).all()
+    turning.env.clip_ids[:] = 0  # the split's clips: the curriculum's masks
+    assert not (turning._episode_masks(worlds) == locomotion).all()
     assert (turning.library.weights / turning.library.weights.sum()).tolist()[-2:] == pytest.approx([0.05, 0.05])
     assert turning.steady_clips[-2:].all()
     start = int(turning.library.start[-1])
@@ -651,11 +660,11 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     for bad in ({"standing_share": 1.0}, {"standing_share": 0.6, "standing_start_share": 0.4},
                 {"mirrored_clips": ("moonwalk",)}, {"mirrored_share": 0.5, "standing_share": 0.5},
                 {"strided_clips": ("walk",), "slow_strided_clips": ("walk",), "slow_stride_factor": 0.0},
-                {"turning_share": 0.9, "standing_share": 0.1},
+                {"turning_share": 0.9, "standing_share": 0.1}, {"turning_locomotion_prob": 1.5},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
                 {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
                 {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):
-        with pytest.raises(ValueError, match="standing|category|retime|stride|clip"):
+        with pytest.raises(ValueError, match="standing|category|retime|stride|clip|turning"):
             DAggerTrainer(tiny_config(**bad), proxy_checkpoint, tmp_path / "bad", library=MotionLibrary(tiny_lib.clips))
 
 
@@ -708,6 +717,33 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
     assert shifts("locomotion", True).max() > 1e-4
     assert shifts("tracking", True).max() == 0.0
     assert shifts("locomotion", False).max() == 0.0
+
+
+def test_reference_kicks_move_only_the_clips_of_worlds_told_where_to_be(tiny_lib, proxy_checkpoint, tmp_path):
+    def kicked(mode: str) -> DAggerTrainer:
+        cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode=mode), standing_share=0.0)
+        # a kick in every world at every step, and no placing of placeless clips to blur what moved them
+        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, place_reference=False,
+                                                                  reference_kick_rate=1.0 / ENV.physics.control_dt,
+                                                                  reference_kick_size=(0.12, 0.2)))
+        trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / mode, library=MotionLibrary(tiny_lib.clips))
+        trainer._kick_references()
+        return trainer
+
+    trainer = kicked("tracking")
+    env = trainer.env
+    moved = env.reference().root_pos[:, :2] - env.library.state(env.clip_ids, env.times).root_pos[:, :2]
+    reach = moved.norm(dim=-1)
+    assert (reach >= 0.04 - 1e-5).all() and (reach <= 0.12 + 1e-5).all()  # a third of the size to all of it
+    assert (env.ref_yaw.abs() <= 0.2).all() and env.ref_yaw.abs().max() > 0.0
+    assert float(reach.std()) > 0.0  # drawn, not one offset
+    # the goal the student sees says so: the clip's root is that far from the robot's now
+    goal = env.control_goal()[:, INTERFACE.segment("root.pos")][:, :2]
+    assert (goal.norm(dim=-1) > 0.03).all()
+    assert kicked("locomotion").env.ref_shift.abs().max() == 0.0  # a velocity command places nothing
+    with pytest.raises(ValueError, match="reference_kick_rate"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_kick_rate=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
 def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_checkpoint, tmp_path):

@@ -371,6 +371,31 @@ def test_a_reference_placed_at_the_robot_keeps_its_motion(small_lib):
     env.close()
 
 
+def test_a_shifted_reference_moves_and_turns_about_its_root(small_lib):
+    from bfm.rotations import quat_to_rpy, wrap_angle
+
+    env = make_env(small_lib, n=2)
+    env.reset_to(torch.arange(2), torch.zeros(2, dtype=torch.long), torch.tensor([1.0, 2.0]))
+    before, robot = env.reference(), env.robot.root_pos.clone()
+    offset = torch.tensor([[0.1, -0.05, 0.3], [0.0, 0.0, -0.2]])
+    env.shift_reference(torch.arange(2), offset)
+    now = env.reference()
+    torch.testing.assert_close(now.root_pos[:, :2], before.root_pos[:, :2] + offset[:, :2], atol=1e-5, rtol=0)
+    torch.testing.assert_close(now.root_pos[:, 2], before.root_pos[:, 2])
+    turned = wrap_angle(quat_to_rpy(now.root_quat)[:, 2] - quat_to_rpy(before.root_quat)[:, 2])
+    torch.testing.assert_close(turned, offset[:, 2], atol=1e-5, rtol=0)
+    # the body turns with its root: the same pose about a moved root
+    relative = lambda ref: (ref.body_pos - ref.root_pos[:, None]).norm(dim=-1)  # noqa: E731
+    torch.testing.assert_close(relative(now), relative(before), atol=1e-5, rtol=0)
+    assert torch.equal(env.robot.root_pos, robot)  # the robot stays where it was
+    # the next frame, which goals and the teacher read, is moved too
+    env.times += env.dt
+    torch.testing.assert_close(env.ref_next.root_pos, env.reference().root_pos)
+    with pytest.raises(ValueError, match="offset"):
+        env.shift_reference(torch.arange(2), torch.zeros(2, 2))
+    env.close()
+
+
 def test_a_reference_kept_ahead_of_the_robot_leads_it_by_the_lead(small_lib):
     from bfm.rotations import quat_from_yaw, quat_mul, quat_to_rpy, wrap_angle
 

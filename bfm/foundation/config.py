@@ -121,6 +121,16 @@ class DAggerConfig:
     # but drifting in heading at 0.18 rad/s on the forward walk (0.06 led by the error).
     reference_lead_from: Literal["velocity_error", "goal_velocity"] = "velocity_error"
     reference_velocity_smoothing_s: float = 0.2  # time constant of the robot's velocity average (s)
+    # Reference kicks: a world whose mask places the robot has its clip moved at random times, on average
+    # reference_kick_rate times a second, by up to reference_kick_size (m on the floor, at least a third of
+    # it, in any direction; rad about the clip's root), so the labels include the teacher catching up from
+    # off the clip. Without them the deployed path saw such states only where it drifted by itself: on the
+    # walk forward of the train split (iteration 11500, randomisation off), the clip moved 0.15 m behind or
+    # to the right of the robot at 3 s left its root 200-260 mm off for the next 2 s, or it fell, where the
+    # teacher was back within 30 mm after 0.6-1 s; on the unseen forward walk its root strayed 230 mm from
+    # the clip's (the teacher's: 33 mm of link error in all). Not in the paper; 0 turns them off.
+    reference_kick_rate: float = 0.25
+    reference_kick_size: tuple[float, float] = (0.15, 0.15)
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:
@@ -265,6 +275,12 @@ class BFMTrainConfig:
     # 5.7 s (randomisation off). Taken from the standing clip's share (0.10 before).
     turning_rates: tuple[float, ...] = (-0.8, -0.5, -0.3, 0.3, 0.5, 0.8)
     turning_share: float = 0.06  # the turns on the spot's share of episode starts, all together
+    # Episodes on the turns on the spot take the locomotion mode's mask with this probability (else the
+    # curriculum's), as the entries do: drawn like any episode, a turn on the spot under a command was 0.45% of
+    # the starts (0.06 x the locomotion mode's 10% of the masks x command_goal_prob), and told to turn at 0.5
+    # rad/s from standing the BFM turned at 0.30 to the left and 0.05 to the right (iteration 14900,
+    # randomisation off), drifting 0.07 rad/s to the left when told to stand.
+    turning_locomotion_prob: float = 0.75
     # Share of episode starts on the left-right mirrors (bfm.motion.mirror) of these clips of the split, shared
     # equally ("" entries or no clips: none): a second take of each motion, in another style, where the split
     # has one take of each. The deployed path tracked the train takes of the walks at 31-47 mm and the test

@@ -33,6 +33,7 @@ from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, 
 from bfm.foundation.training_clips import added_clips, command_tracks
 from bfm.goals import command_goals
 from bfm.metrics import planar_velocity
+from bfm.motion.clip import TURNING_MARK
 from bfm.motion.library import MotionLibrary
 from bfm.motion.transitions import ENTRY_SUFFIX
 from bfm.proxy.config import mixed_precision_enabled
@@ -66,6 +67,7 @@ class DAggerTrainer(RunFolder):
         self.library = MotionLibrary(self.mined.clips + added) if added else self.mined
         self.entries = torch.tensor([c.name.endswith(ENTRY_SUFFIX) for c in self.library.clips], dtype=torch.bool)
         self.library.from_start = self.entries.clone()
+        self.turns = torch.tensor([c.name.startswith(TURNING_MARK) for c in self.library.clips], dtype=torch.bool)
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         if not 0.0 <= config.dagger.ema_decay < 1.0:
@@ -85,6 +87,8 @@ class DAggerTrainer(RunFolder):
                                                                config.command_window_s, config.entry_command_step_s,
                                                                config.command_hold_s)
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
+        if not 0.0 <= config.turning_locomotion_prob <= 1.0:
+            raise ValueError("turning_locomotion_prob must be in [0, 1]")
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0:
@@ -100,6 +104,8 @@ class DAggerTrainer(RunFolder):
         # rate), restarted from the robot's own velocity when its episode starts
         self.robot_velocity = torch.zeros(self.env.num_envs, 3)
         self._fresh_velocity = torch.ones(self.env.num_envs, dtype=torch.bool)
+        if config.dagger.reference_kick_rate < 0 or min(config.dagger.reference_kick_size) < 0:
+            raise ValueError("reference_kick_rate and reference_kick_size must be at least 0")
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -120,6 +126,8 @@ class DAggerTrainer(RunFolder):
         keys = ("proprio", "goal", "mask", "privileged", "teacher")
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
+            if self.config.dagger.reference_kick_rate > 0:
+                self._kick_references()
             if self.config.dagger.place_reference:
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
@@ -136,6 +144,22 @@ class DAggerTrainer(RunFolder):
                 done = torch.nonzero(result.done).squeeze(-1)
                 self._start_episodes(done)
         return {k: torch.cat(v) for k, v in store.items()}
+
+    def _kick_references(self) -> None:
+        """Move the clips of some worlds whose mask places the robot (DAggerConfig.reference_kick_rate,
+        reference_kick_size): the teacher's label from there is a catch-up the goal shows."""
+        env, cfg = self.env, self.config.dagger
+        n = env.num_envs
+        chance = torch.rand(n, generator=self.generator) < cfg.reference_kick_rate * env.dt
+        worlds = torch.nonzero(chance & env.interface.places(self.masks)).squeeze(-1)
+        if len(worlds) == 0:
+            return
+        distance, yaw = cfg.reference_kick_size
+        draw = torch.rand(len(worlds), 3, generator=self.generator)
+        reach = distance * (1.0 + 2.0 * draw[:, 0]) / 3.0
+        angle = 2.0 * torch.pi * draw[:, 1]
+        offset = torch.stack((reach * torch.cos(angle), reach * torch.sin(angle), yaw * (2.0 * draw[:, 2] - 1.0)), -1)
+        env.shift_reference(worlds, offset)
 
     def _place_references(self) -> None:
         """Keep the clips of the worlds whose mask says nothing of place near their place (DAggerConfig:
@@ -253,13 +277,15 @@ class DAggerTrainer(RunFolder):
         return {k: v / count for k, v in totals.items()}
 
     def _episode_masks(self, worlds: torch.Tensor) -> torch.Tensor:
-        """New episodes' masks: the curriculum's; on an entry from standing, the locomotion mode's with
-        ``standing_start_locomotion_prob``."""
+        """New episodes' masks: the curriculum's; on an entry from standing or a turn on the spot, the locomotion
+        mode's with ``standing_start_locomotion_prob`` or ``turning_locomotion_prob``."""
         masks = self.masks_curriculum.sample(len(worlds), self.env.interface, self.generator)
-        entry = self.entries[self.env.clip_ids[worlds]]
-        if entry.any():
-            walk = entry & (torch.rand(len(worlds), generator=self.generator)
-                            < self.config.standing_start_locomotion_prob)
+        clips = self.env.clip_ids[worlds]
+        odds = torch.zeros(len(worlds))
+        odds[self.entries[clips]] = self.config.standing_start_locomotion_prob
+        odds[self.turns[clips]] = self.config.turning_locomotion_prob
+        walk = torch.rand(len(worlds), generator=self.generator) < odds
+        if walk.any():
             masks[walk] = torch.as_tensor(mode_mask("locomotion", self.env.interface))
         return masks
 

@@ -248,6 +248,31 @@ class TrackingEnv:
         for field in dataclasses.fields(ReferenceState):
             getattr(self.ref_next, field.name)[env_ids] = getattr(moved, field.name)
 
+    def shift_reference(self, env_ids: torch.Tensor, offset: torch.Tensor) -> None:
+        """Move these worlds' clips, from now on, by ``offset`` (len(env_ids), 3): (dx, dy) on the floor in
+        the world frame and a turn (rad) about the reference's root as it is now. The robot stays where it
+        is, so tracking the moved clip asks it to catch up by that much."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        if len(env_ids) == 0:
+            return
+        offset = torch.as_tensor(offset, dtype=self.ref_shift.dtype, device=self.device)
+        if offset.shape != (len(env_ids), 3):
+            raise ValueError(f"offset must be ({len(env_ids)}, 3), got {tuple(offset.shape)}")
+        yaw, shift = self.ref_yaw[env_ids], self.ref_shift[env_ids]
+        raw = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
+        root = quat_rotate(quat_from_yaw(yaw), raw.root_pos) + shift
+        root[:, 2] = 0.0
+        turn = quat_from_yaw(offset[:, 2])
+        shift = quat_rotate(turn, shift - root) + root
+        shift[:, :2] += offset[:, :2]
+        shift[:, 2] = 0.0
+        self.ref_yaw[env_ids], self.ref_shift[env_ids] = yaw + offset[:, 2], shift
+        self._reference_moved = True
+        moved = self._placed(self.library.state(self.clip_ids[env_ids], self.times[env_ids] + self.dt),
+                             self.ref_yaw[env_ids], shift)
+        for field in dataclasses.fields(ReferenceState):
+            getattr(self.ref_next, field.name)[env_ids] = getattr(moved, field.name)
+
     def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
         """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
         worlds keep their clips; with it (a clip removed), each world plays the clip it names."""
