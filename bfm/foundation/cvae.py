@@ -171,7 +171,9 @@ class FoldedBFM(nn.Module):
         self.prior_width, self.config, self.proprio_dim = h, model.config, p
         self.requires_grad_(False)
 
-    def _shared(self, proprio: torch.Tensor) -> torch.Tensor:
+    def shared(self, proprio: torch.Tensor) -> torch.Tensor:
+        """The proprioception's share of the prior's and the decoder's first layers, for ``prior_from`` and
+        ``decode_from`` (one matmul for both)."""
         return F.linear(proprio, self.proprio_weight, self.proprio_bias)
 
     def _prior(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -179,26 +181,30 @@ class FoldedBFM(nn.Module):
         x = torch.cat((goal * e.index_select(-1, self.element_of_dim), e), dim=-1)
         return self.prior_rest(shared[..., :self.prior_width] + F.linear(x, self.goal_weight))
 
-    def _decode(self, shared: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def prior_from(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_sigma = self._prior(shared, goal, mask).chunk(2, dim=-1)
+        lo, hi = self.config.log_sigma_range
+        return mu, log_sigma.clamp(lo, hi).exp()
+
+    def decode_from(self, shared: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.decoder_rest(shared[..., self.prior_width:] + F.linear(z, self.latent_weight))
 
     @torch.inference_mode()
     def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_sigma = self._prior(self._shared(proprio), goal, mask).chunk(2, dim=-1)
-        lo, hi = self.config.log_sigma_range
-        return mu, log_sigma.clamp(lo, hi).exp()
+        return self.prior_from(self.shared(proprio), goal, mask)
 
     @torch.inference_mode()
     def decode(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self._decode(self._shared(proprio), z)
+        return self.decode_from(self.shared(proprio), z)
 
     @torch.inference_mode()
     def act(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Prior mean, then decoder, with the proprioception's matmul done once for both."""
-        shared = self._shared(proprio)
+        shared = self.shared(proprio)
         mu = self._prior(shared, goal, mask)[..., :self.config.latent_dim]
-        return self._decode(shared, mu)
+        return self.decode_from(shared, mu)
 
     forward = act
 

@@ -26,7 +26,7 @@ from bfm.checkpoints import RunFolder, load_checkpoint, save_rotating
 from bfm.configs import to_dict
 from bfm.evaluation import evaluate, fallen, make_eval_env
 from bfm.foundation.config import BFMTrainConfig
-from bfm.foundation.cvae import BFMCVAE, gaussian_kl
+from bfm.foundation.cvae import BFMCVAE, FoldedBFM, gaussian_kl
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
@@ -123,6 +123,10 @@ class DAggerTrainer(RunFolder):
     @torch.no_grad()
     def collect(self) -> dict[str, torch.Tensor]:
         env, model = self.env, self.model
+        # The rollouts' prior and decoder with the normalisers folded in (the same actions to float rounding,
+        # half the operations); the encoder runs only for the worlds that act on z ~ q (prior_worlds first).
+        folded = FoldedBFM(model)
+        sampled = slice(int(self.prior_worlds.sum()), None)
         keys = ("proprio", "goal", "mask", "privileged", "teacher")
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
@@ -132,11 +136,11 @@ class DAggerTrainer(RunFolder):
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
             teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
-            mu_p, _ = model.encode_prior(proprio, goal, self.masks)
-            mu_q, sigma_q = model.encode_posterior(privileged, self.masks, mu_p)
-            z = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
-            z = torch.where(self.prior_worlds[:, None], mu_p, z)
-            action = model.decode(proprio, z)
+            shared = folded.shared(proprio)
+            z, _ = folded.prior_from(shared, goal, self.masks)
+            mu_q, sigma_q = model.encode_posterior(privileged[sampled], self.masks[sampled], z[sampled])
+            z[sampled] = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
+            action = folded.decode_from(shared, z)
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher), strict=True):
                 store[key].append(value)
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
