@@ -25,7 +25,7 @@ from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
-from bfm.rotations import quat_to_rpy
+from bfm.rotations import quat_to_rpy, wrap_angle
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
 
@@ -793,6 +793,10 @@ def test_the_lead_from_the_velocity_error_is_what_the_robot_lacks_of_the_command
     c, s = torch.cos(yaw), torch.sin(yaw)
     local = torch.stack((c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]), -1)
     torch.testing.assert_close(local, 0.3 * (trainer.commands(worlds)[:, :2] - own), atol=1e-4, rtol=0)
+    # the heading leads by its own time: reference_yaw_lead_s x (commanded yaw rate - the robot's)
+    heading = wrap_angle(quat_to_rpy(env.reference().root_quat)[:, 2] - yaw)
+    yaw_lead = cfg.dagger.reference_yaw_lead_s * (trainer.commands(worlds)[:, 2] - robot.root_ang_vel[:, 2])
+    torch.testing.assert_close(heading, yaw_lead.clamp(-1.0, 1.0), atol=1e-4, rtol=0)
     # the average moves towards the robot's velocity by dt / smoothing_s a step
     assert own.norm(dim=-1).max() > 0.05  # the synthetic clips move, so the worlds start moving
     trainer.robot_velocity[:] = 0.0
