@@ -55,7 +55,7 @@ def tiny_config(**kw) -> BFMTrainConfig:
     # no turns on the spot or long-held entries unless a test asks, the standing clip at 0.1: the tests count
     # the added clips
     kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, "entry_holds_s": (0.5,),
-          **kw}
+          "command_switch_rate": 0.0, **kw}
     # no reference kicks unless a test asks: several tests check where the clips are
     return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2,
                                                                        reference_kick_rate=0.0),
@@ -744,6 +744,31 @@ def test_reference_kicks_move_only_the_clips_of_worlds_told_where_to_be(tiny_lib
     with pytest.raises(ValueError, match="reference_kick_rate"):
         DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_kick_rate=-1.0)),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
+def test_command_switches_give_command_worlds_another_steady_clip_where_the_robot_is(tiny_lib, proxy_checkpoint,
+                                                                                       tmp_path):
+    cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,
+                      turning_rates=(0.5,), turning_share=0.3, standing_start_share=0.0)
+    cfg = dataclasses.replace(cfg, command_switch_rate=1.0 / ENV.physics.control_dt)  # every command world, now
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    env = trainer.env
+    trainer.command_worlds[:] = torch.arange(env.num_envs) % 2 == 0
+    before = env.robot.root_pos.clone()
+    env.clip_ids[:] = 0  # a clip with no steady command
+    trainer._switch_commands()
+    told = trainer.command_worlds
+    assert (env.clip_ids[~told] == 0).all()  # the others keep their clip
+    assert trainer.steady_clips[env.clip_ids[told]].all()
+    # the new clip's root is on the robot's, and the robot did not move
+    now = env.reference()
+    torch.testing.assert_close(now.root_pos[told, :2], env.robot.root_pos[told, :2], atol=1e-4, rtol=0)
+    torch.testing.assert_close(env.robot.root_pos, before)
+    with pytest.raises(ValueError, match="clip_ids"):
+        env.switch_clips(torch.arange(2), torch.tensor([0, 99]), torch.zeros(2))
+    with pytest.raises(ValueError, match="command_switch_rate"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), command_switch_rate=-1.0), proxy_checkpoint,
+                      tmp_path / "bad", library=tiny_lib)
 
 
 def test_command_worlds_keep_their_clip_ahead_by_the_command(tiny_lib, proxy_checkpoint, tmp_path):

@@ -228,6 +228,14 @@ class BFMTrainConfig:
     # drives (mean |a_teacher - a_prior| 0.09-0.19) and drift off on its own states as it speeds up (0.6-1.2,
     # then a fall): DAgger's cure is more of those states, i.e. more command episodes.
     command_goal_prob: float = 0.75
+    # Command switches: a command world's clip is swapped, on average command_switch_rate times a second, for
+    # another clip with a steady command (drawn by the episode starts' weights), at a random time of it, the
+    # robot as it is; the goal switches with it. So a robot that walked and stopped is told to turn, or one
+    # walking is told to stand, as in the studio's sequences and drive page. Without them every command
+    # episode had one clip: after walking 0.5 m/s for 5 s and standing 1.5 s, told to turn on the spot at 0.5
+    # rad/s the BFM turned at 0.00-0.14 rad/s, where from a fresh standing start it turned at 0.24-0.55
+    # (iteration 16500, randomisation off). 0: none.
+    command_switch_rate: float = 0.15
     command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
     # The track held for this long at a time (s) at its value mid-span: a user's command is constant for
     # seconds, where the 1 s average still moves with the clip's time. The prior read that: from standing

@@ -87,6 +87,8 @@ class DAggerTrainer(RunFolder):
                                                                config.command_window_s, config.entry_command_step_s,
                                                                config.command_hold_s)
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
+        if config.command_switch_rate < 0:
+            raise ValueError("command_switch_rate must be at least 0")
         if not 0.0 <= config.turning_locomotion_prob <= 1.0:
             raise ValueError("turning_locomotion_prob must be in [0, 1]")
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
@@ -133,6 +135,8 @@ class DAggerTrainer(RunFolder):
         for _ in range(self.config.dagger.num_steps_per_env):
             if self.config.dagger.reference_kick_rate > 0:
                 self._kick_references()
+            if self.config.command_switch_rate > 0:
+                self._switch_commands()
             if self.config.dagger.place_reference:
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
@@ -165,6 +169,19 @@ class DAggerTrainer(RunFolder):
         angle = 2.0 * torch.pi * draw[:, 1]
         offset = torch.stack((reach * torch.cos(angle), reach * torch.sin(angle), yaw * (2.0 * draw[:, 2] - 1.0)), -1)
         env.shift_reference(worlds, offset)
+
+    def _switch_commands(self) -> None:
+        """Swap some command worlds' clips for other clips with steady commands, mid-episode
+        (BFMTrainConfig.command_switch_rate): the robot as it is, told something else."""
+        env = self.env
+        chance = torch.rand(env.num_envs, generator=self.generator) < self.config.command_switch_rate * env.dt
+        worlds = torch.nonzero(chance & self.command_worlds).squeeze(-1)
+        if len(worlds) == 0:
+            return
+        choices = torch.nonzero(self.steady_clips & ~self.entries).squeeze(-1)
+        weights = self.library.weights[choices].float()
+        clips = choices[torch.multinomial(weights, len(worlds), replacement=True, generator=self.generator)]
+        env.switch_clips(worlds, clips, self.library.sample_times(clips, self.generator, end_margin=1.0))
 
     def _place_references(self) -> None:
         """Keep the clips of the worlds whose mask says nothing of place near their place (DAggerConfig:

@@ -292,6 +292,19 @@ class TrackingEnv:
         self.times = torch.as_tensor(times, dtype=torch.float32, device=self.device).expand(self.num_envs).clone()
         self._refresh_reference()
 
+    def switch_clips(self, env_ids: torch.Tensor, clip_ids: torch.Tensor, times: torch.Tensor) -> None:
+        """Play other clips in these worlds from other times, the robots where and as they are: the new clip's
+        root is put on the robot's root and heading (``keep_reference_near_robot``), the episode goes on."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        if len(env_ids) == 0:
+            return
+        clip_ids = torch.as_tensor(clip_ids, device=self.device).long()
+        if clip_ids.shape != env_ids.shape or (clip_ids < 0).any() or (clip_ids >= self.library.num_clips).any():
+            raise ValueError(f"clip_ids must name one clip of the library for each of the {len(env_ids)} worlds")
+        self.clip_ids[env_ids] = clip_ids
+        self.times[env_ids] = torch.as_tensor(times, dtype=torch.float32, device=self.device)
+        self.keep_reference_near_robot(env_ids)
+
     def advance_time(self, seconds: float | torch.Tensor) -> None:
         """Move the worlds' reference clocks (playback speed, scrubbing) without touching their state."""
         self.times += torch.as_tensor(seconds, dtype=torch.float32, device=self.device)
