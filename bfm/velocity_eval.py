@@ -10,6 +10,7 @@ averaged over the frames the robot is upright, and so is the velocity it went at
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -54,7 +55,9 @@ class CommandResult:
 
     def rates(self) -> dict[str, float]:
         return {"falls": self.falls, "world_minutes": self.world_minutes, "falls_per_min": self.falls_per_minute,
-                "speed_err": self.speed_error, "yaw_err": self.yaw_error, "velocity": list(self.velocity)}
+                "speed_err": self.speed_error, "yaw_err": self.yaw_error,
+                # null where there is no one velocity (all commands together, or never upright): strict JSON
+                "velocity": [v if math.isfinite(v) else None for v in self.velocity]}
 
 
 def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> CommandResult:

@@ -515,7 +515,10 @@ def test_velocity_commands_from_a_standing_start(tiny_lib, proxy_checkpoint, tmp
     assert eval_commands(path, worlds=1, seconds=0.2, randomize="on", output=tmp_path / "c.json") == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("commands: falls_per_min=") and " speed_err=" in last and " yaw_err=" in last
-    assert set(json.loads((tmp_path / "c.json").read_text())["on"]["commands"]) == set(COMMANDS)
+    text = (tmp_path / "c.json").read_text()
+    assert set(json.loads(text)["on"]["commands"]) == set(COMMANDS)
+    # strict JSON: no NaN where there is no one velocity (seconds below the settling time, all commands)
+    assert "NaN" not in text and json.loads(text)["on"]["all"]["velocity"] == [None, None, None]
 
 
 def test_the_teacher_reference_of_the_commands(tiny_lib, proxy_checkpoint, tmp_path, capsys):
