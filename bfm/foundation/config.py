@@ -135,7 +135,7 @@ class DAggerConfig:
     # teacher was back within 30 mm after 0.6-1 s; on the unseen forward walk its root strayed 230 mm from
     # the clip's (the teacher's: 33 mm of link error in all). Not in the paper; 0 turns them off.
     reference_kick_rate: float = 0.25
-    reference_kick_size: tuple[float, float] = (0.15, 0.15)
+    reference_kick_size: tuple[float, float] = (0.15, 0.15)  # (m, rad) the largest kick: on the floor, about the root
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:
@@ -234,8 +234,12 @@ class BFMTrainConfig:
     # walking is told to stand, as in the studio's sequences and drive page. Without them every command
     # episode had one clip: after walking 0.5 m/s for 5 s and standing 1.5 s, told to turn on the spot at 0.5
     # rad/s the BFM turned at 0.00-0.14 rad/s, where from a fresh standing start it turned at 0.24-0.55
-    # (iteration 16500, randomisation off). 0: none.
-    command_switch_rate: float = 0.15
+    # (iteration 16500, randomisation off). At 0.15 a second from 16650 the turn after a walk came back (0.21-0.48
+    # rad/s at 18000), but under steady commands from standing the robot surged and fell: 3.7-6.0 falls a minute
+    # (0.33 at 16500), 1.0 m/s told 0.3 m/s left, 1.4 m/s told 0.5 forward turning at 0.3 (randomisation off,
+    # 17000-18000). The new clip's pose starts at another phase of its gait, and the teacher's lunge to it is a
+    # label of what the student cannot see. So 0 (none) by default.
+    command_switch_rate: float = 0.0
     command_window_s: float = 1.0  # the command track's averaging window (s): about one stride of the walks
     # The track held for this long at a time (s) at its value mid-span: a user's command is constant for
     # seconds, where the 1 s average still moves with the clip's time. The prior read that: from standing
