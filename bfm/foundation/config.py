@@ -105,11 +105,11 @@ class DAggerConfig:
     # the samples each); the offset lay along the command by 0.05 m on average, 0.08 m spread. With neither
     # (the clip exactly on the robot) a standing robot stayed standing under a 0.5 m/s command.
     reference_lead_s: float = 0.2
-    # The heading's lead (s; None: reference_lead_s). At 0.2 s the teacher, led by the yaw-rate error on a turn
-    # on the spot (turning_clip, randomisation off, from 3 s), turned at -0.11 told -0.5 rad/s, +0.33 told +0.5,
+    # The heading's lead (s), times the yaw rate's error. At 0.2 s (the place's) the teacher, led so on a turn on
+    # the spot (turning_clip, randomisation off, from 3 s), turned at -0.11 told -0.5 rad/s, +0.33 told +0.5,
     # and at +0.10 told 0; the BFM learned just that (-0.12, +0.34 and +0.08 at iteration 15575). At 0.5 s:
     # -0.29, +0.36 and 0.00; at 1.0 s on the standing clip no better than 0.5 (-0.32, +0.28).
-    reference_yaw_lead_s: float | None = 0.5
+    reference_yaw_lead_s: float = 0.5
     # Bounds of that lead (m, rad). Without them, in the teacher's own episodes the fast commands' leads
     # (0.2 s x 1.3-3 m/s) put the clip 0.26-0.6 m ahead, beyond where the teacher tracks: at iteration 9475
     # the command worlds' deployed-path loss on held-out episodes had a median of 0.06 below 0.2 m/s and 1.1

@@ -96,7 +96,7 @@ class DAggerTrainer(RunFolder):
         if config.dagger.prior_path_weight < 0:
             raise ValueError("prior_path_weight must be at least 0")
         if (config.dagger.reference_lead_s < 0 or min(config.dagger.reference_lead_max) < 0
-                or (config.dagger.reference_yaw_lead_s or 0.0) < 0
+                or config.dagger.reference_yaw_lead_s < 0
                 or config.dagger.reference_velocity_smoothing_s < 0):
             raise ValueError("reference_lead_s, reference_yaw_lead_s, reference_lead_max and "
                              "reference_velocity_smoothing_s must be at least 0")
@@ -199,8 +199,7 @@ class DAggerTrainer(RunFolder):
                 velocity[commanded] = self.commands(worlds[commanded])
             if cfg.reference_lead_from == "velocity_error":
                 velocity = velocity - self.robot_velocity[worlds]
-            yaw_lead_s = cfg.reference_lead_s if cfg.reference_yaw_lead_s is None else cfg.reference_yaw_lead_s
-            lead = velocity * torch.tensor([cfg.reference_lead_s, cfg.reference_lead_s, yaw_lead_s])
+            lead = velocity * torch.tensor([cfg.reference_lead_s, cfg.reference_lead_s, cfg.reference_yaw_lead_s])
             distance, yaw = cfg.reference_lead_max
             planar = lead[:, :2].norm(dim=-1, keepdim=True)
             lead[:, :2] *= (distance / planar.clamp_min(1e-9)).clamp(max=1.0)

@@ -241,6 +241,10 @@ class TrackingEnv:
         excess = (distance - max_distance).clamp_min(0.0) / distance.clamp_min(1e-9)
         shift = shift - offset * excess
         shift[:, 2] = 0.0
+        self._set_placement(env_ids, yaw, shift)
+
+    def _set_placement(self, env_ids: torch.Tensor, yaw: torch.Tensor, shift: torch.Tensor) -> None:
+        """Play these worlds' clips turned by ``yaw`` and shifted by ``shift`` from now on."""
         self.ref_yaw[env_ids], self.ref_shift[env_ids] = yaw, shift
         self._reference_moved = True
         # only the moved worlds' next reference changes: one lookup for them, not the whole batch again
@@ -266,12 +270,7 @@ class TrackingEnv:
         shift = quat_rotate(turn, shift - root) + root
         shift[:, :2] += offset[:, :2]
         shift[:, 2] = 0.0
-        self.ref_yaw[env_ids], self.ref_shift[env_ids] = yaw + offset[:, 2], shift
-        self._reference_moved = True
-        moved = self._placed(self.library.state(self.clip_ids[env_ids], self.times[env_ids] + self.dt),
-                             self.ref_yaw[env_ids], shift)
-        for field in dataclasses.fields(ReferenceState):
-            getattr(self.ref_next, field.name)[env_ids] = getattr(moved, field.name)
+        self._set_placement(env_ids, yaw + offset[:, 2], shift)
 
     def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
         """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
