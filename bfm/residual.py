@@ -184,7 +184,7 @@ class ResidualPolicy:
     def load(cls, path: str | Path) -> ResidualPolicy:
         from bfm.checkpoints import load_checkpoint
         from bfm.foundation.config import BFMTrainConfig
-        from bfm.foundation.cvae import BFMCVAE
+        from bfm.foundation.cvae import BFMCVAE, load_cvae_weights
 
         data = load_checkpoint(path, (CHECKPOINT_KIND,), "residual")
         bfm = None
@@ -192,7 +192,7 @@ class ResidualPolicy:
             bfm_cfg = from_dict(BFMTrainConfig, data["bfm"]["config"])
             dims = data["bfm"]["dims"]
             model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], bfm_cfg.cvae)
-            model.load_state_dict(data["bfm"]["model"])
+            load_cvae_weights(model, data["bfm"]["model"])
             bfm = BFMPolicy(model, bfm_cfg)
         config = from_dict(ResidualTrainConfig, data["config"])
         obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])

@@ -139,6 +139,45 @@ def test_the_robust_loss_is_the_squared_error_near_zero_and_grows_with_its_root_
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
+def test_the_velocity_head_learns_the_robots_own_velocity_and_old_files_load_without_it(
+        tiny_lib, proxy_checkpoint, tmp_path):
+    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    robot = trainer.env.robot
+    first = planar_velocity(robot.root_quat, robot.root_lin_vel)
+    batch = trainer.collect()
+    # each step's label is the robot's planar root velocity in its heading frame as the step starts
+    assert batch["velocity"].shape == (batch["proprio"].shape[0], 2) and batch["velocity"].abs().sum() > 0
+    torch.testing.assert_close(batch["velocity"][:trainer.env.num_envs], first)
+    trainer.model.update_normalizers(batch["proprio"], batch["goal"], batch["privileged"])
+    before = trainer.loss(batch)[1]["velocity"]
+    # it starts at zero: its first estimate is 0 m/s, its error the velocity's own square
+    assert before == pytest.approx(float(batch["velocity"].pow(2).sum(-1).mean()), rel=1e-4)
+    for _ in range(30):
+        loss, _ = trainer.loss(batch)
+        trainer.optimizer.zero_grad()
+        loss.backward()
+        trainer.optimizer.step()
+    assert trainer.loss(batch)[1]["velocity"] < 0.5 * before
+    assert trainer.optimizer.param_groups[1]["params"] == list(trainer.model.velocity_head.parameters())
+    # the deployed path does not use the head: a policy file saved before it existed loads and acts the same
+    policy = trainer.policy()
+    path = policy.save(tmp_path / "bfm.pt")
+    data = torch.load(path, weights_only=False)
+    data["model"] = {k: v for k, v in data["model"].items() if not k.startswith("velocity_head.")}
+    torch.save(data, tmp_path / "old.pt")
+    old = BFMPolicy.load(tmp_path / "old.pt")
+    env_goal = trainer.env.control_goal()
+    proprio, mask = trainer.env.real_proprio(), policy.mask.expand(trainer.env.num_envs, -1)
+    torch.testing.assert_close(old.model.act(proprio, env_goal, mask), policy.model.act(proprio, env_goal, mask))
+    data["model"]["prior.0.weight"] = data["model"].pop("prior.0.weight")[:, :3]
+    torch.save(data, tmp_path / "bad.pt")
+    with pytest.raises(Exception, match="prior.0.weight"):
+        BFMPolicy.load(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="velocity_weight"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(velocity_weight=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
 def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_checkpoint, tmp_path):
     dagger = DAggerConfig(num_steps_per_env=4, num_mini_batches=2, prior_path_weight=1.0)
     trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=dagger), proxy_checkpoint, tmp_path,
@@ -156,7 +195,7 @@ def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_c
         loss.backward()
         trainer.optimizer.step()
     assert trainer.loss(batch)[1]["dagger_prior"] < parts["dagger_prior"]
-    assert set(trainer.update(batch)) == {"dagger", "kl", "dagger_prior"}
+    assert set(trainer.update(batch)) == {"dagger", "kl", "dagger_prior", "velocity"}
     paper = dataclasses.replace(tiny_config(), dagger=dataclasses.replace(dagger, prior_path_weight=0.0))
     assert "dagger_prior" not in DAggerTrainer(paper, proxy_checkpoint, tmp_path / "paper",
                                                library=tiny_lib).loss(batch)[1]  # the paper's objective: off

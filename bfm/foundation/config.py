@@ -146,6 +146,17 @@ class DAggerConfig:
     # path's loss on the other worlds' full-mask samples went 0.469 -> 0.541 squared, 0.468 at c = 0.5; on
     # their locomotion samples 0.826 -> 1.896 and 1.444. The logged losses stay the plain squared errors.
     robust_scale: float | None = 0.5
+    # Weight of the velocity head's loss (BFMCVAE.velocity_head: the squared error of its estimate of the robot's
+    # planar root velocity, m/s, from the prior's last hidden layer); 0 leaves the head untrained. Real
+    # proprioception does not measure that velocity, and the encoder's input has it: on the unseen forward walk
+    # of the test split the encoder's path tracked at 54 mm and the deployed path at 101 mm, its root 0.3 m
+    # behind the clip's as the clip sped up (iteration 16500, randomisation off). A ridge read-out of the
+    # velocity from the prior's last hidden layer, fit on rollouts of the train clips, missed it by 0.14 m/s
+    # there, by 0.35 m/s on the same clips' later steps and by 0.42 m/s on the test clips, where the reference's
+    # own velocity missed it by 0.25: the prior's features knew the train takes, not the robot's speed. Not in
+    # the paper; concurrent state estimation (Ji et al., 2022) trains such a head beside a legged policy.
+    velocity_weight: float = 1.0
+    velocity_learning_rate: float = 1.0e-3  # Adam's rate for the velocity head alone (the networks': learning_rate)
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

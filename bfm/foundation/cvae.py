@@ -6,6 +6,9 @@
 - Encoder eps(z | s^{p,sim}, s^{g,sim}, m): privileged proprioception and goal plus the element mask; its
   mean is a residual added to the prior's mean (ControlVAE / MaskedMimic style), its own sigma is q's.
 - Decoder D(a | s^{p,real}, z): real proprioception and z only, no goal, Gaussian with a fixed variance.
+- Velocity head: a linear read-out of the robot's own planar root velocity from the prior's last hidden
+  layer, trained beside the distillation (``DAggerConfig.velocity_weight``) so that the prior's features
+  carry an estimate of what real proprioception does not measure; the deployed path does not use it.
 Actions are joint targets in the environment's normalised units: (target - default pose) / action_scale.
 """
 
@@ -19,6 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from bfm.interface import INTERFACE, ControlInterface
+
+VELOCITY_DIM = 2  # the velocity head's output: the root's planar velocity (vx, vy) in its heading frame
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,10 +87,14 @@ class BFMCVAE(nn.Module):
         self.prior = _mlp(proprio_dim + 2 * goal_dim, config.prior_hidden, 2 * latent)
         self.encoder = _mlp(privileged_dim + elements, config.encoder_hidden, 2 * latent)
         self.decoder = _mlp(proprio_dim + latent, config.decoder_hidden, action_dim)
+        self.velocity_head = nn.Linear(config.prior_hidden[-1], VELOCITY_DIM)
         self.register_buffer("element_of_dim", interface.element_of_dim.clone())
         # The encoder starts as a zero residual, so q equals the prior at initialisation.
         nn.init.zeros_(self.encoder[-1].weight)
         nn.init.zeros_(self.encoder[-1].bias)
+        # The velocity head starts at zero, so its first gradients reach the prior's layers gently.
+        nn.init.zeros_(self.velocity_head.weight)
+        nn.init.zeros_(self.velocity_head.bias)
 
     # --- inference API (batched; used by DAgger, evaluation, the studio) ---------------------------
     def _split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,6 +111,13 @@ class BFMCVAE(nn.Module):
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mu, sigma) of rho(z | s^{p,real}, g masked by mask); mask is per element (N, E)."""
         return self._split(self.prior(self.prior_input(proprio, goal, mask)))
+
+    def encode_prior_and_velocity(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
+                                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``encode_prior`` and the velocity head's estimate (N, 2) from the same hidden layer."""
+        hidden = self.prior[:-1](self.prior_input(proprio, goal, mask))
+        mu, sigma = self._split(self.prior[-1](hidden))
+        return mu, sigma, self.velocity_head(hidden)
 
     def encode_posterior(self, privileged: torch.Tensor, mask: torch.Tensor, prior_mu: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,6 +152,15 @@ class BFMCVAE(nn.Module):
         self.proprio_norm.update(proprio)
         self.goal_norm.update(goal)
         self.privileged_norm.update(privileged)
+
+
+def load_cvae_weights(model: BFMCVAE, weights: dict) -> None:
+    """A saved CVAE's weights into ``model``; files from before the velocity head load without one (it keeps
+    its initial weights: it is not on the deployed path)."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    missing = [k for k in missing if not k.startswith("velocity_head.")]
+    if missing or unexpected:
+        raise ValueError(f"the saved BFM does not fit this CVAE: missing {missing}, unexpected {unexpected}")
 
 
 class FoldedBFM(nn.Module):

@@ -74,7 +74,13 @@ class DAggerTrainer(RunFolder):
             raise ValueError("ema_decay must be in [0, 1)")
         # the averaged weights the BFM deploys with (None: the trained ones)
         self.ema = copy.deepcopy(self.model).requires_grad_(False) if config.dagger.ema_decay > 0 else None
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.dagger.learning_rate_at(0))
+        # The velocity head in a group of its own at a fixed rate: a two-output read-out that starts at zero
+        # learns in hundreds of steps there, where the networks' late rate (1e-4) would take thousands.
+        head = set(self.model.velocity_head.parameters())
+        self.optimizer = torch.optim.Adam(
+            [{"params": [p for p in self.model.parameters() if p not in head]},
+             {"params": list(head), "lr": config.dagger.velocity_learning_rate}],
+            lr=config.dagger.learning_rate_at(0))
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self.generator = torch.Generator().manual_seed(config.run.seed + 1)
@@ -93,8 +99,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("turning_locomotion_prob must be in [0, 1]")
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
-        if config.dagger.prior_path_weight < 0:
-            raise ValueError("prior_path_weight must be at least 0")
+        if config.dagger.prior_path_weight < 0 or config.dagger.velocity_weight < 0:
+            raise ValueError("prior_path_weight and velocity_weight must be at least 0")
         if (config.dagger.reference_lead_s < 0 or min(config.dagger.reference_lead_max) < 0
                 or config.dagger.reference_yaw_lead_s < 0
                 or config.dagger.reference_velocity_smoothing_s < 0):
@@ -130,7 +136,7 @@ class DAggerTrainer(RunFolder):
         # half the operations); the encoder runs only for the worlds that act on z ~ q (prior_worlds first).
         folded = FoldedBFM(model)
         sampled = slice(int(self.prior_worlds.sum()), None)
-        keys = ("proprio", "goal", "mask", "privileged", "teacher")
+        keys = ("proprio", "goal", "mask", "privileged", "teacher", "velocity")
         store: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(self.config.dagger.num_steps_per_env):
             if self.config.dagger.reference_kick_rate > 0:
@@ -141,12 +147,14 @@ class DAggerTrainer(RunFolder):
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
             teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
+            velocity = planar_velocity(env.robot.root_quat, env.robot.root_lin_vel)  # the velocity head's label
             shared = folded.shared(proprio)
             z, _ = folded.prior_from(shared, goal, self.masks)
             mu_q, sigma_q = model.encode_posterior(privileged[sampled], self.masks[sampled], z[sampled])
             z[sampled] = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
             action = folded.decode_from(shared, z)
-            for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher), strict=True):
+            for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher, velocity),
+                                 strict=True):
                 store[key].append(value)
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
@@ -251,7 +259,7 @@ class DAggerTrainer(RunFolder):
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         model = self.model
-        mu_p, sigma_p = model.encode_prior(batch["proprio"], batch["goal"], batch["mask"])
+        mu_p, sigma_p, velocity = model.encode_prior_and_velocity(batch["proprio"], batch["goal"], batch["mask"])
         mu_q, sigma_q = model.encode_posterior(batch["privileged"], batch["mask"], mu_p)
         z = mu_q + sigma_q * torch.randn_like(mu_q)
         weight = self.config.dagger.prior_path_weight
@@ -264,6 +272,9 @@ class DAggerTrainer(RunFolder):
         kl = gaussian_kl(mu_q, sigma_q, mu_p, sigma_p).mean()
         loss = self._robust(error).mean() + self.config.dagger.kl_weight_at(self.iteration) * kl
         parts = {"dagger": float(error.detach().mean()), "kl": float(kl.detach())}
+        velocity_error = (velocity.float() - batch["velocity"]).pow(2).sum(-1).mean()
+        parts["velocity"] = float(velocity_error.detach())
+        loss = loss + self.config.dagger.velocity_weight * velocity_error
         if weight > 0:
             error_prior = (deployed[0].float() - batch["teacher"]).pow(2).sum(-1)
             loss = loss + weight * self._robust(error_prior).mean()
@@ -349,8 +360,7 @@ class DAggerTrainer(RunFolder):
             t_collect = time.perf_counter() - start
             self.model.train()
             torch.set_num_threads(cfg.run.update_threads)
-            for group in self.optimizer.param_groups:
-                group["lr"] = cfg.dagger.learning_rate_at(self.iteration)
+            self.optimizer.param_groups[0]["lr"] = cfg.dagger.learning_rate_at(self.iteration)
             losses = self.update(batch)
             torch.set_num_threads(cfg.run.torch_threads)
             self.iteration += 1
@@ -460,14 +470,17 @@ class DAggerTrainer(RunFolder):
                              f"{stored['fingerprint']}) than {self.teacher['path']} has now "
                              f"({self.teacher['fingerprint']}); resume with the original teacher file "
                              "(--proxy FILE names a copy)")
+        if not any(key.startswith("velocity_head.") for key in state["model"]):
+            raise ValueError(f"{path} was saved before the BFM had its velocity head, and its optimiser state does "
+                             "not fit; start a new run from its weights: --init-from on its exported file")
         self.model.load_state_dict(state["model"])
         self._reset_ema(state.get("ema"))
         self.optimizer.load_state_dict(state["optimizer"])
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
         # Adam's state carries the rate it ran at; the config's schedule is the one to use (a --take of
         # dagger.learning_rate changes it mid-run, a plain resume keeps the stored value).
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.config.dagger.learning_rate_at(self.iteration)
+        self.optimizer.param_groups[0]["lr"] = self.config.dagger.learning_rate_at(self.iteration)
+        self.optimizer.param_groups[1]["lr"] = self.config.dagger.velocity_learning_rate
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))

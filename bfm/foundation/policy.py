@@ -18,7 +18,7 @@ import torch
 from bfm.checkpoints import load_checkpoint, save_policy_file
 from bfm.configs import from_dict
 from bfm.foundation.config import BFMTrainConfig
-from bfm.foundation.cvae import BFMCVAE
+from bfm.foundation.cvae import BFMCVAE, load_cvae_weights
 from bfm.foundation.latent import LatentRule
 from bfm.foundation.modes import mode_mask
 from bfm.sim.env import TrackingEnv
@@ -123,7 +123,7 @@ class BFMPolicy:
         model = BFMCVAE(dims["proprio"], dims["privileged"], dims["action"], config.cvae)
         # A training checkpoint's averaged weights are the deployed ones (DAggerConfig.ema_decay).
         weights = data["ema"] if "ema" in data else data["model"]
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
+        load_cvae_weights(model, {k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
         return cls(model, config)
 
 
