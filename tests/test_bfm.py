@@ -54,7 +54,8 @@ def proxy_checkpoint(tiny_lib, tmp_path_factory):
 def tiny_config(**kw) -> BFMTrainConfig:
     # no turns on the spot or long-held entries unless a test asks, the standing clip at 0.1: the tests count
     # the added clips
-    kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "standing_share": 0.1, "entry_holds_s": (0.5,),
+    kw = {"run": RunConfig(update_threads=1), "turning_share": 0.0, "reaching_share": 0.0, "standing_share": 0.1,
+          "entry_holds_s": (0.5,),
           "command_switch_rate": 0.0, **kw}
     # no reference kicks unless a test asks: several tests check where the clips are
     return BFMTrainConfig(env=ENV, cvae=TINY_CVAE, dagger=DAggerConfig(num_steps_per_env=4, num_mini_batches=2,
@@ -691,6 +692,15 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     late = turning.command_table[start + 200: start + 300]  # after the ramp: the rate itself, held
     torch.testing.assert_close(late[:, 2], torch.full((100,), 0.8), atol=1e-3, rtol=0)
     assert late[:, :2].abs().max() < 1e-6
+    # reaches from standing take the VR mode's mask at reaching_vr_prob, and give no command goals
+    reaching = DAggerTrainer(tiny_config(standing_start_share=0.0, reaching_clips=("forward_right", "side_both"),
+                                         reaching_share=0.1, reaching_vr_prob=1.0),
+                             proxy_checkpoint, tmp_path / "reaching", library=MotionLibrary(tiny_lib.clips))
+    assert reaching.library.names[-2:] == ["reaching@forward_right", "reaching@side_both"]
+    assert (reaching.library.weights / reaching.library.weights.sum()).tolist()[-2:] == pytest.approx([0.05, 0.05])
+    assert not reaching.steady_clips[-2:].any()
+    reaching.env.clip_ids[:] = reaching.library.num_clips - 1
+    assert (reaching._episode_masks(worlds) == torch.as_tensor(mode_mask("vr"))).all()
     # named clips mirrored left-right take theirs, and count as their clip's takes for command goals
     mirrored = DAggerTrainer(tiny_config(standing_start_share=0.0, mirrored_clips=("walk",), mirrored_share=0.1),
                              proxy_checkpoint, tmp_path / "mirrored", library=MotionLibrary(tiny_lib.clips))
@@ -705,8 +715,10 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                 {"turning_share": 0.9, "standing_share": 0.1}, {"turning_locomotion_prob": 1.5},
                 {"standing_start_category": "dancing"}, {"retimed_clips": ("moonwalk",)},
                 {"retimed_clips": ("walk",), "retime_factors": (1.1, 0.0)}, {"retimed_share": 0.9},
-                {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)}):
-        with pytest.raises(ValueError, match="standing|category|retime|stride|clip|turning"):
+                {"strided_clips": ("walk",), "stride_factors": (1.5,)}, {"strided_clips": ("moonwalk",)},
+                {"reaching_clips": ("wave_right",), "reaching_share": 0.1}, {"reaching_vr_prob": -0.1},
+                {"reaching_share": 0.9, "standing_share": 0.1}):
+        with pytest.raises(ValueError, match="standing|category|retime|stride|clip|turning|reaching"):
             DAggerTrainer(tiny_config(**bad), proxy_checkpoint, tmp_path / "bad", library=MotionLibrary(tiny_lib.clips))
 
 

@@ -194,6 +194,38 @@ def test_a_strided_clip_takes_shorter_steps_at_the_same_cadence():
             clip.strided(bad)
 
 
+def test_a_reach_raises_one_arm_to_its_pose_holds_it_and_comes_back():
+    from bfm.kinematics import BODY_NAMES, G1Kinematics
+    from bfm.motion.clip import REACH_POSES, ClipError, reaching_clip, standing_clip
+    from bfm.robot import JOINT_NAMES_29
+
+    clip = reaching_clip("forward", "right", seconds=8.0, reach_s=1.0, hold_s=3.0)
+    still = standing_clip(8.0)
+    assert clip.name == "reaching@forward_right" and clip.num_frames == still.num_frames
+    np.testing.assert_allclose(clip.root_pos, still.root_pos)
+    pitch = JOINT_NAMES_29.index("right_shoulder_pitch_joint")
+    others = [i for i, n in enumerate(JOINT_NAMES_29) if not n.startswith("right_")]
+    np.testing.assert_allclose(clip.joint_pos[:, others], still.joint_pos[:, others])  # one arm only
+    np.testing.assert_allclose(clip.joint_pos[:50], still.joint_pos[:50])  # standing for the first second
+    np.testing.assert_allclose(clip.joint_pos[100:250, pitch], REACH_POSES["forward"]["shoulder_pitch"])  # held
+    np.testing.assert_allclose(clip.joint_pos[-50:], still.joint_pos[-50:])  # and back
+    poses, _ = G1Kinematics.from_assets().body_poses(clip.root_pos[[0, 150]], clip.root_quat[[0, 150]],
+                                                      clip.joint_pos[[0, 150]])
+    hand = BODY_NAMES.index("right_wrist_yaw_link")
+    assert poses[1, hand, 2] - poses[0, hand, 2] > 0.4  # the hand 0.44 m higher
+    # the left arm's reach is the right one's mirror image
+    both = reaching_clip("side", "both")
+    left, right = (BODY_NAMES.index(f"{s}_wrist_yaw_link") for s in ("left", "right"))
+    poses, _ = G1Kinematics.from_assets().body_poses(both.root_pos[[200]], both.root_quat[[200]],
+                                                      both.joint_pos[[200]])
+    np.testing.assert_allclose(poses[0, left] * [1, -1, 1], poses[0, right], atol=1e-4)  # the model: to 0.01 mm
+    for bad in (("wave", "right"), ("forward", "middle")):
+        with pytest.raises(ClipError, match="pose"):
+            reaching_clip(*bad)
+    with pytest.raises(ClipError, match="does not fit"):
+        reaching_clip("forward", "left", seconds=3.0)
+
+
 def test_a_turn_on_the_spot_turns_its_heading_at_its_rate_from_standing():
     from bfm.motion.clip import ClipError, standing_clip, turning_clip
 

@@ -198,7 +198,7 @@ class BFMTrainConfig:
     # saw a zero velocity command or still VR targets: in locomotion mode it fell ~2.5 s after a standing
     # start under every command, while the teacher stood 10 s on the same clip. Its sampling weight is
     # pinned to this share; hard-negative mining reweights the other clips.
-    standing_share: float = 0.06
+    standing_share: float = 0.04
     # Share of episode starts on the split's clips of this category (motions/splits.json; "all": every
     # clip; "": none) entered from standing still (bfm.motion.transitions.standing_start), shared equally.
     # The fetched loops start mid-gait, so a standing robot given a velocity command had nothing in the
@@ -323,6 +323,19 @@ class BFMTrainConfig:
                                        "walk_arc_cw_loop_002__A046", "jog_arc_cw_loop_004__A045",
                                        "idle_turn_270_001__A048", "step_rotate_idle_000_002__A026")
     mirrored_share: float = 0.06  # the mirrors' share of episode starts, all together
+    # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
+    # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides
+    # left, right, both). The fetched clips swing the arms at the sides and never raise a hand: in the studio's
+    # VR mode, a right-hand target 0.4 m above the hand raised it 0.1 m and the left hand as much (iteration
+    # 16500). The teacher tracks these eleven (37-72 mm, randomisation off); it loses both arms forward at
+    # once. Taken from standing_share (0.06 before): the reaches stand too.
+    reaching_clips: tuple[str, ...] = ("forward_low_right", "forward_low_left", "forward_low_both", "forward_right",
+                                       "forward_left", "side_right", "side_left", "side_both", "across_right",
+                                       "across_left", "across_both")
+    reaching_share: float = 0.05
+    # Episodes on the reaches take the VR mode's mask with this probability (else the curriculum's), as the
+    # turns on the spot take the locomotion mode's: the VR targets are what a reach is for.
+    reaching_vr_prob: float = 0.5
     # Modes whose falls, besides full tracking's, raise a clip's mining weight: each mining evaluation also
     # runs the deployed BFM in one of them, in turn, judged by falling, and a clip counts as failed if it
     # fails in either. Mining on full tracking alone never saw the clips the masked modes lose (the jogs and

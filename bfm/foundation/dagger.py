@@ -33,7 +33,7 @@ from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, 
 from bfm.foundation.training_clips import added_clips, command_tracks
 from bfm.goals import command_goals
 from bfm.metrics import planar_velocity
-from bfm.motion.clip import TURNING_MARK
+from bfm.motion.clip import REACHING_MARK, TURNING_MARK
 from bfm.motion.library import MotionLibrary
 from bfm.motion.transitions import ENTRY_SUFFIX
 from bfm.proxy.config import mixed_precision_enabled
@@ -68,6 +68,7 @@ class DAggerTrainer(RunFolder):
         self.entries = torch.tensor([c.name.endswith(ENTRY_SUFFIX) for c in self.library.clips], dtype=torch.bool)
         self.library.from_start = self.entries.clone()
         self.turns = torch.tensor([c.name.startswith(TURNING_MARK) for c in self.library.clips], dtype=torch.bool)
+        self.reaches = torch.tensor([c.name.startswith(REACHING_MARK) for c in self.library.clips], dtype=torch.bool)
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         if not 0.0 <= config.dagger.ema_decay < 1.0:
@@ -97,6 +98,8 @@ class DAggerTrainer(RunFolder):
             raise ValueError("command_switch_rate must be at least 0")
         if not 0.0 <= config.turning_locomotion_prob <= 1.0:
             raise ValueError("turning_locomotion_prob must be in [0, 1]")
+        if not 0.0 <= config.reaching_vr_prob <= 1.0:
+            raise ValueError("reaching_vr_prob must be in [0, 1]")
         if not 0.0 <= config.dagger.prior_rollout_fraction <= 1.0:
             raise ValueError("prior_rollout_fraction must be in [0, 1]")
         if config.dagger.prior_path_weight < 0 or config.dagger.velocity_weight < 0:
@@ -311,15 +314,20 @@ class DAggerTrainer(RunFolder):
 
     def _episode_masks(self, worlds: torch.Tensor) -> torch.Tensor:
         """New episodes' masks: the curriculum's; on an entry from standing or a turn on the spot, the locomotion
-        mode's with ``standing_start_locomotion_prob`` or ``turning_locomotion_prob``."""
+        mode's with ``standing_start_locomotion_prob`` or ``turning_locomotion_prob``; on a reach, the VR mode's
+        with ``reaching_vr_prob``."""
         masks = self.masks_curriculum.sample(len(worlds), self.env.interface, self.generator)
         clips = self.env.clip_ids[worlds]
         odds = torch.zeros(len(worlds))
         odds[self.entries[clips]] = self.config.standing_start_locomotion_prob
         odds[self.turns[clips]] = self.config.turning_locomotion_prob
-        walk = torch.rand(len(worlds), generator=self.generator) < odds
+        reach_odds = torch.where(self.reaches[clips], self.config.reaching_vr_prob, 0.0)
+        draw = torch.rand(len(worlds), generator=self.generator)
+        walk, reach = draw < odds, draw < reach_odds
         if walk.any():
             masks[walk] = torch.as_tensor(mode_mask("locomotion", self.env.interface))
+        if reach.any():
+            masks[reach] = torch.as_tensor(mode_mask("vr", self.env.interface))
         return masks
 
     @torch.no_grad()

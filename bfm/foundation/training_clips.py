@@ -1,5 +1,5 @@
 """The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
-spot, entries from standing, retimed, strided and mirrored takes) with each added take's share of episode
+spot, reaches from standing, entries from standing, retimed, strided and mirrored takes) with each added take's share of episode
 starts, and the command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ import torch
 
 from bfm.foundation.config import BFMTrainConfig
 from bfm.goals import command_track
-from bfm.motion.clip import RETIMED_MARK, STANDING_NAME, STRIDED_MARK, TURNING_MARK, standing_clip, turning_clip
+from bfm.motion.clip import (RETIMED_MARK, STANDING_NAME, STRIDED_MARK, TURNING_MARK, ClipError, reaching_clip,
+                             standing_clip, turning_clip)
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
 from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, HOLD_MARK, entry_hold, standing_start
@@ -69,17 +70,17 @@ def take_base_name(name: str) -> str:
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
-    """The clips appended to the split's (standing still; turns on the spot; the chosen category entered from
+    """The clips appended to the split's (standing still; turns on the spot; reaches; the chosen category entered from
     standing at each hold; the named clips played faster and slower; the named walks with shorter strides,
     and their entries; the named clips mirrored) and each one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
-                    config.strided_share, config.mirrored_share, config.turning_share)
+                    config.strided_share, config.mirrored_share, config.turning_share, config.reaching_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
-        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share, mirrored_share and "
-                         "turning_share must be in [0, 1)")
+        raise ValueError("standing_share, standing_start_share, retimed_share, strided_share, mirrored_share, "
+                         "turning_share and reaching_share must be in [0, 1)")
     if sum(added_shares) >= 1.0:
         raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share + "
-                         "turning_share must leave a share for the split's clips")
+                         "turning_share + reaching_share must leave a share for the split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -87,6 +88,9 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     if config.turning_share > 0 and config.turning_rates:
         clips += [turning_clip(rate, STANDING_SECONDS) for rate in config.turning_rates]
         shares += [config.turning_share / len(config.turning_rates)] * len(config.turning_rates)
+    reaches = reaching_clips(config)
+    clips += reaches
+    shares += [config.reaching_share / len(reaches)] * len(reaches) if reaches else []
     category = config.standing_start_category
     if config.standing_start_share > 0 and category:
         names = category_names(category, split)
@@ -123,6 +127,20 @@ def retimed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
         raise ValueError(f"retime_factors must be positive numbers, got {list(config.retime_factors)}")
     return [c.retimed(f) for c in _named_clips(config.retimed_clips, "retimed_clips", split)
             for f in config.retime_factors]
+
+
+def reaching_clips(config: BFMTrainConfig) -> list:
+    """The ``reaching_clips``: each "<pose>_<side>" a reach from standing (``bfm.motion.clip.reaching_clip``)."""
+    if config.reaching_share <= 0:
+        return []
+    clips = []
+    for name in config.reaching_clips:
+        pose, _, side = name.rpartition("_")
+        try:
+            clips.append(reaching_clip(pose, side, STANDING_SECONDS / 2))
+        except ClipError as error:
+            raise ValueError(f"reaching_clips: {name!r} is not <pose>_<side> ({error})") from None
+    return clips
 
 
 def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:

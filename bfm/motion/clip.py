@@ -292,6 +292,50 @@ def turning_clip(rate: float, seconds: float = 10.0, ramp_s: float = 1.0, fps: f
                       joint_pos=still.joint_pos, source=f"default pose turning at {rate:g} rad/s")
 
 
+REACHING_MARK = "reaching@"  # a reach from standing's name: reaching@<pose name>
+
+# Arm poses (joint angles, rad) a reach goes to from the default pose: the VR hand targets a user drags, which
+# the fetched clips (walks, jogs, turns, a fall and get-up: arms swinging at the sides) never hold. Negative
+# shoulder pitch raises the arm forward; the right arm's roll is negative outwards; left poses are mirrors.
+# The hand rises 0.22 m (forward_low), 0.44 m (forward), 0.2 m (side, across). Higher the teacher does not
+# follow: with a shoulder pitch of -1.8 to -2.4 (hand 0.55-0.63 m up) it lost every arm and both within 3-4 s.
+REACH_POSES: dict[str, dict[str, float]] = {
+    "forward_low": {"shoulder_pitch": -0.6, "elbow": 0.3},
+    "forward": {"shoulder_pitch": -1.3, "elbow": 0.2},
+    "side": {"shoulder_roll": -1.2, "elbow": 0.3},
+    "across": {"shoulder_pitch": -1.0, "shoulder_yaw": 0.6, "elbow": 0.9},
+}
+
+
+def reaching_clip(pose: str, side: str, seconds: float = 10.0, reach_s: float = 1.0, hold_s: float = 4.0,
+                  fps: float = 50.0) -> MotionClip:
+    """Standing in the default pose at the origin while one arm (``side`` "left" or "right") or both ("both")
+    goes to a pose of REACH_POSES in ``reach_s`` (smoothstep) after 1 s, holds it ``hold_s`` and comes back as
+    fast: a hand raised by a VR target. Named ``reaching@<pose>_<side>``."""
+    if pose not in REACH_POSES or side not in ("left", "right", "both"):
+        raise ClipError(f"a reach needs a pose of {sorted(REACH_POSES)} and a side (left, right or both), got "
+                        f"{pose!r}, {side!r}")
+    if not (reach_s > 0 and hold_s >= 0 and seconds >= 1.0 + 2 * reach_s + hold_s):
+        raise ClipError(f"a reach of {reach_s} s each way held {hold_s} s does not fit in {seconds} s")
+    still = standing_clip(seconds, fps)
+    t = np.arange(still.num_frames) / fps
+    up = np.clip((t - 1.0) / reach_s, 0.0, 1.0)
+    down = np.clip((t - 1.0 - reach_s - hold_s) / reach_s, 0.0, 1.0)
+    amount = up * up * (3 - 2 * up) - down * down * (3 - 2 * down)  # 0 -> 1, held, -> 0, each a smoothstep
+    joints = still.joint_pos.copy()
+    for arm in (("left", "right") if side == "both" else (side,)):
+        # the right arm's roll and yaw as written; the left's mirrored (the sign of those two flips)
+        sign = {"shoulder_roll": 1.0, "shoulder_yaw": 1.0} if arm == "right" else {"shoulder_roll": -1.0,
+                                                                                     "shoulder_yaw": -1.0}
+        for joint, angle in REACH_POSES[pose].items():
+            index = JOINT_NAMES_29.index(f"{arm}_{joint}_joint")
+            target = angle * sign.get(joint, 1.0)
+            joints[:, index] += amount * (target - joints[:, index])
+    return MotionClip(name=f"{REACHING_MARK}{pose}_{side}", fps=fps, root_pos=still.root_pos,
+                      root_quat=still.root_quat, joint_pos=joints,
+                      source=f"default pose, {side} arm{'s' if side == 'both' else ''} reaching {pose}")
+
+
 def finite_difference(x: np.ndarray, fps: float) -> np.ndarray:
     """Central differences inside, one-sided at the ends (numpy.gradient), per second."""
     return np.gradient(np.asarray(x, dtype=np.float64), 1.0 / fps, axis=0)
