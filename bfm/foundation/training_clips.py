@@ -1,6 +1,6 @@
 """The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
-spot, reaches from standing, entries from standing, retimed, strided and mirrored takes) with each added take's share of episode
-starts, and the command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
+spot, reaches from standing, entries from standing, retimed, strided and mirrored takes) with each added
+take's share of episode starts, and the command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,16 @@ import torch
 
 from bfm.foundation.config import BFMTrainConfig
 from bfm.goals import command_track
-from bfm.motion.clip import (RETIMED_MARK, STANDING_NAME, STRIDED_MARK, TURNING_MARK, ClipError, reaching_clip,
-                             standing_clip, turning_clip)
+from bfm.motion.clip import (
+    RETIMED_MARK,
+    STANDING_NAME,
+    STRIDED_MARK,
+    TURNING_MARK,
+    ClipError,
+    reaching_clip,
+    standing_clip,
+    turning_clip,
+)
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
 from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, HOLD_MARK, entry_hold, standing_start
