@@ -1,6 +1,7 @@
 """The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
 spot, reaches from standing, entries from standing, retimed, strided and mirrored takes) with each added
-take's share of episode starts, and the command tracks that command worlds are given (``BFMTrainConfig`` says which and how many)."""
+take's share of episode starts, and the command tracks that command worlds are given (``BFMTrainConfig``
+says which and how many)."""
 
 from __future__ import annotations
 
