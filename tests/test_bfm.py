@@ -179,6 +179,25 @@ def test_the_velocity_head_learns_the_robots_own_velocity_and_old_files_load_wit
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
+def test_bf16_rollouts_store_fp32_samples_with_the_teachers_labels_to_bf16_rounding(tiny_lib, proxy_checkpoint,
+                                                                                     tmp_path):
+    batches = {}
+    for precision in ("off", "on"):  # same seed, so the same first state
+        dagger = DAggerConfig(num_steps_per_env=1, num_mini_batches=2, reference_kick_rate=0.0,
+                              rollout_precision=precision)
+        trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=dagger), proxy_checkpoint,
+                                tmp_path / precision, library=tiny_lib)
+        batches[precision] = trainer.collect()
+    exact, rounded = batches["off"], batches["on"]
+    assert all(value.dtype in (torch.float32, torch.bool) for value in rounded.values())
+    torch.testing.assert_close(rounded["privileged"], exact["privileged"])  # the env's work stays fp32
+    torch.testing.assert_close(rounded["teacher"], exact["teacher"], atol=0.05, rtol=0.02)
+    assert not torch.equal(rounded["teacher"], exact["teacher"])  # the passes did run in bf16
+    with pytest.raises(ValueError, match="auto, on or off"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(rollout_precision="half")),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
 def test_the_deployed_path_term_trains_the_prior_mean_decoding(tiny_lib, proxy_checkpoint, tmp_path):
     dagger = DAggerConfig(num_steps_per_env=4, num_mini_batches=2, prior_path_weight=1.0)
     trainer = DAggerTrainer(dataclasses.replace(tiny_config(), dagger=dagger), proxy_checkpoint, tmp_path,

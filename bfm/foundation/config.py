@@ -160,6 +160,8 @@ class DAggerConfig:
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"
+    # The same for the rollouts' network passes (student and teacher; the env's own tensor work stays fp32)
+    rollout_precision: str = "off"
 
     def kl_weight_at(self, iteration: int) -> float:
         return _ramp(self.kl_weight, self.kl_weight_final, self.kl_ramp, iteration)

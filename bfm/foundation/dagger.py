@@ -84,6 +84,7 @@ class DAggerTrainer(RunFolder):
             lr=config.dagger.learning_rate_at(0))
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
+        self._bf16_rollout = mixed_precision_enabled(config.dagger.rollout_precision)
         self.generator = torch.Generator().manual_seed(config.run.seed + 1)
         self.masks = self._episode_masks(torch.arange(self.env.num_envs))
         if not 0.0 <= config.command_goal_prob <= 1.0:
@@ -149,13 +150,17 @@ class DAggerTrainer(RunFolder):
             if self.config.dagger.place_reference:
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
-            teacher = env.target_to_action(env.action_to_target(self.proxy.act(privileged)))
+            with self._rollout_precision():
+                teacher = self.proxy.act(privileged).float()
+                shared = folded.shared(proprio)
+                z, _ = folded.prior_from(shared, goal, self.masks)
+                mu_q, sigma_q = model.encode_posterior(privileged[sampled], self.masks[sampled], z[sampled])
+            teacher = env.target_to_action(env.action_to_target(teacher))
             velocity = planar_velocity(env.robot.root_quat, env.robot.root_lin_vel)  # the velocity head's label
-            shared = folded.shared(proprio)
-            z, _ = folded.prior_from(shared, goal, self.masks)
-            mu_q, sigma_q = model.encode_posterior(privileged[sampled], self.masks[sampled], z[sampled])
-            z[sampled] = mu_q + sigma_q * torch.randn(mu_q.shape, generator=self.generator)
-            action = folded.decode_from(shared, z)
+            z = z.float()
+            z[sampled] = mu_q.float() + sigma_q.float() * torch.randn(mu_q.shape, generator=self.generator)
+            with self._rollout_precision():
+                action = folded.decode_from(shared, z).float()
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher, velocity),
                                  strict=True):
                 store[key].append(value)
@@ -164,6 +169,10 @@ class DAggerTrainer(RunFolder):
                 done = torch.nonzero(result.done).squeeze(-1)
                 self._start_episodes(done)
         return {k: torch.cat(v) for k, v in store.items()}
+
+    def _rollout_precision(self) -> torch.autocast:
+        """bf16 autocast of the rollouts' network passes (DAggerConfig.rollout_precision), never of the env's."""
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16_rollout)
 
     def _kick_references(self) -> None:
         """Move the clips of some worlds whose mask places the robot (DAggerConfig.reference_kick_rate,
