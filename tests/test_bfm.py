@@ -720,6 +720,13 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert not reaching.steady_clips[-2:].any()
     reaching.env.clip_ids[:] = reaching.library.num_clips - 1
     assert (reaching._episode_masks(worlds) == torch.as_tensor(mode_mask("vr"))).all()
+    # a specialist keeps its one mask there (and on the turns and entries): the baselines' strategies as they are
+    specialist = DAggerTrainer(tiny_config(standing_start_share=0.0, reaching_clips=("forward_right",),
+                                           reaching_share=0.1, reaching_vr_prob=1.0,
+                                           masks=MaskCurriculumConfig(strategy="fixed", mode="tracking")),
+                               proxy_checkpoint, tmp_path / "specialist", library=MotionLibrary(tiny_lib.clips))
+    specialist.env.clip_ids[:] = specialist.library.num_clips - 1
+    assert (specialist._episode_masks(worlds) == torch.as_tensor(mode_mask("tracking"))).all()
     # named clips mirrored left-right take theirs, and count as their clip's takes for command goals
     mirrored = DAggerTrainer(tiny_config(standing_start_share=0.0, mirrored_clips=("walk",), mirrored_share=0.1),
                              proxy_checkpoint, tmp_path / "mirrored", library=MotionLibrary(tiny_lib.clips))

@@ -324,8 +324,10 @@ class DAggerTrainer(RunFolder):
     def _episode_masks(self, worlds: torch.Tensor) -> torch.Tensor:
         """New episodes' masks: the curriculum's; on an entry from standing or a turn on the spot, the locomotion
         mode's with ``standing_start_locomotion_prob`` or ``turning_locomotion_prob``; on a reach, the VR mode's
-        with ``reaching_vr_prob``."""
+        with ``reaching_vr_prob`` (the BFM's Bernoulli masks only)."""
         masks = self.masks_curriculum.sample(len(worlds), self.env.interface, self.generator)
+        if self.config.masks.strategy != "bernoulli":
+            return masks  # a specialist's one mask, HOVER's two stages: the baselines' own strategies, unchanged
         clips = self.env.clip_ids[worlds]
         odds = torch.zeros(len(worlds))
         odds[self.entries[clips]] = self.config.standing_start_locomotion_prob
