@@ -31,6 +31,7 @@ class TableModels:
 
     proxy: str = "checkpoints/proxy/proxy.pt"
     bfm: str = "checkpoints/bfm/bfm.pt"
+    bfm_matched: str = ""  # the BFM's recipe trained from scratch to the baselines' budget (train_baselines.sh)
     specialist_tracking: str = ""
     specialist_vr: str = ""
     specialist_locomotion: str = ""
@@ -73,7 +74,8 @@ def table3_rows(lambdas: tuple[float, ...]) -> list[Row]:
     rows = [Row("", "Proxy agent", "proxy", "tracking")]
     for section, mode in (("VR teleoperation", "vr"), ("Motion tracking", "tracking")):
         rows += [Row(section, "Specialist", f"specialist_{mode}", mode), Row(section, "HOVER-style", "hover", mode),
-                 Row(section, "BFM (RL from scratch)", "scratch", mode), Row(section, "BFM", "bfm", mode)]
+                 Row(section, "BFM (RL from scratch)", "scratch", mode),
+                 Row(section, "BFM, baselines' budget", "bfm_matched", mode), Row(section, "BFM", "bfm", mode)]
     rows += [Row("Motion tracking", f"BFM, lambda = {lam:g}", "bfm", "tracking", lam) for lam in lambdas]
     return rows
 
@@ -82,6 +84,7 @@ def table4_rows() -> list[Row]:
     return [Row("Locomotion", "Specialist", "specialist_locomotion", "locomotion"),
             Row("Locomotion", "HOVER-style", "hover", "locomotion"),
             Row("Locomotion", "BFM (RL from scratch)", "scratch", "locomotion"),
+            Row("Locomotion", "BFM, baselines' budget", "bfm_matched", "locomotion"),
             Row("Locomotion", "BFM", "bfm", "locomotion")]
 
 

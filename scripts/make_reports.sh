@@ -29,7 +29,7 @@ for step in "${STEPS[@]}"; do
   case "$step" in
     tables)
       models=(--config.models.proxy "$PROXY_FILE" --config.models.bfm "$BFM_FILE")
-      for name in specialist_tracking specialist_vr specialist_locomotion hover scratch; do
+      for name in bfm_matched specialist_tracking specialist_vr specialist_locomotion hover scratch; do
         var="BASELINE_${name^^}"
         file=${!var:-}
         [ -z "$file" ] && [ -n "${BASELINES:-}" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"

@@ -55,9 +55,9 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
     assert {p.name for p in written} == {"table3.md", "table3.csv", "table4.md", "table4.csv", "tables.json"}
     rows = list(csv.DictReader(open(tmp_path / "table3.csv")))
     methods = {r["method"] for r in rows}
-    assert {"Proxy agent", "Specialist", "HOVER-style", "BFM (RL from scratch)", "BFM",
+    assert {"Proxy agent", "Specialist", "HOVER-style", "BFM (RL from scratch)", "BFM, baselines' budget", "BFM",
             "BFM, lambda = 0.5", "BFM, lambda = 2"} <= methods
-    assert len(rows) == (1 + 4 + 4 + 2) * 2  # rows x sets
+    assert len(rows) == (1 + 5 + 5 + 2) * 2  # rows x sets
     for r in rows:
         if r["model"] in ("proxy", "bfm", "hover"):
             assert r["trained"] == "True" and np.isfinite(float(r["mpkpe"])) and 0 <= float(r["success"]) <= 1
@@ -73,7 +73,7 @@ def test_tables_have_every_row_and_set_and_mark_untrained_models(libraries, poli
     lam2 = next(e for e in data if e["method"] == "BFM, lambda = 2" and e["set"] == "train")
     assert plain["mpjpe"] != lam2["mpjpe"]
     table4 = list(csv.DictReader(open(tmp_path / "table4.csv")))
-    assert {"e_lin_xy", "e_ang_z"} <= set(table4[0]) and len(table4) == 4 * 2
+    assert {"e_lin_xy", "e_ang_z"} <= set(table4[0]) and len(table4) == 5 * 2
     bfm_loco = next(r for r in table4 if r["model"] == "bfm")
     assert np.isfinite(float(bfm_loco["e_lin_xy"])) and 0 <= float(bfm_loco["success"]) <= 1
 
