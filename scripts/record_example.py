@@ -3,7 +3,7 @@
 from a standing start, recorded at 50 fps and written as the project's npz (with the goals, masks and
 latents that drove it), BVH on the G1's skeleton and CSV.
 
-    python scripts/record_example.py [--sequence motions/examples/stand_walk_turn_reach.json]
+    python scripts/record_example.py [--sequence motions/examples/stand_turn_walk_reach.json]
         [--checkpoint checkpoints/bfm/bfm.pt] [--output motions/examples]
 
 The sequence file is what `PUT /api/sequence` takes (and `GET /api/sequence` gives back), so the same
@@ -23,7 +23,7 @@ from studio.routes.sequence import SequenceRequest
 from studio.session import Session, SessionConfig
 
 
-def main(sequence: Path = Path("motions/examples/stand_walk_turn_reach.json"),
+def main(sequence: Path = Path("motions/examples/stand_turn_walk_reach.json"),
          checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path("motions/examples")) -> int:
     request = SequenceRequest.model_validate(json.loads(sequence.read_text()))
     if any(segment.clip for segment in request.segments):
