@@ -3,9 +3,9 @@
 #   the paper's Tables III and IV (reports/tables), the composition sweep (reports/composition), the t-SNE
 #   of latents (reports/tsne), and residual learning versus PPO from scratch on a held-out clip
 #   (reports/residual). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
-#   scripts/train_baselines.sh), or every <name>.pt found in BASELINES=<dir>; rows without one say "not
-#   trained". TABLES_OUT picks the tables' folder (default reports/tables); TABLES_ARGS adds options to
-#   `bfm eval tables` (e.g. "--config.randomize" for randomisation on).
+#   scripts/train_baselines.sh), or every <name>.pt found in BASELINES=<dir> (default checkpoints/baselines);
+#   rows without one say "not trained". TABLES_OUT picks the tables' folder (default reports/tables);
+#   TABLES_ARGS adds options to `bfm eval tables` (e.g. "--config.randomize" for randomisation on).
 #
 #   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/proxy/proxy.pt scripts/make_reports.sh [tables compose tsne residual]
 set -euo pipefail
@@ -20,6 +20,7 @@ read -r -a COMPOSE_CLIPS <<< "${COMPOSE_CLIPS:-$COMPOSE_DEFAULT}"
 RESIDUAL_CLIP=${RESIDUAL_CLIP:-jog_backward_loop_003__A023}  # test split: never seen in training
 RESIDUAL_ITERATIONS=${RESIDUAL_ITERATIONS:-300}
 RUNS=${RUNS:-runs}
+BASELINES=${BASELINES:-checkpoints/baselines}  # the committed baselines (checkpoints/baselines/MODEL_CARD.md)
 TABLES_OUT=${TABLES_OUT:-reports/tables}
 read -r -a TABLES_ARGS <<< "${TABLES_ARGS:-}"
 STEPS=("$@")
@@ -32,7 +33,7 @@ for step in "${STEPS[@]}"; do
       for name in bfm_matched specialist_tracking specialist_vr specialist_locomotion hover scratch; do
         var="BASELINE_${name^^}"
         file=${!var:-}
-        [ -z "$file" ] && [ -n "${BASELINES:-}" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"
+        [ -z "$file" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"
         [ -n "$file" ] && models+=(--config.models."${name//_/-}" "$file")
       done
       "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --output "$TABLES_OUT" ;;
