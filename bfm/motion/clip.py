@@ -292,7 +292,7 @@ def turning_clip(rate: float, seconds: float = 10.0, ramp_s: float = 1.0, fps: f
                       joint_pos=still.joint_pos, source=f"default pose turning at {rate:g} rad/s")
 
 
-REACHING_MARK = "reaching@"  # a reach from standing's name: reaching@<pose name>
+REACHING_MARK = "reaching@"  # a reach from standing's name: reaching@<pose>_<side>
 
 # Arm poses (joint angles, rad) a reach goes to from the default pose: the VR hand targets a user drags, which
 # the fetched clips (walks, jogs, turns, a fall and get-up: arms swinging at the sides) never hold. Negative
@@ -322,14 +322,14 @@ def reaching_clip(pose: str, side: str, seconds: float = 10.0, reach_s: float = 
     up = np.clip((t - 1.0) / reach_s, 0.0, 1.0)
     down = np.clip((t - 1.0 - reach_s - hold_s) / reach_s, 0.0, 1.0)
     amount = up * up * (3 - 2 * up) - down * down * (3 - 2 * down)  # 0 -> 1, held, -> 0, each a smoothstep
+    from bfm.motion.mirror import JOINT_MIRROR_SIGN  # mirror.py builds on this module
+
     joints = still.joint_pos.copy()
     for arm in (("left", "right") if side == "both" else (side,)):
-        # the right arm's roll and yaw as written; the left's mirrored (the sign of those two flips)
-        sign = {"shoulder_roll": 1.0, "shoulder_yaw": 1.0} if arm == "right" else {"shoulder_roll": -1.0,
-                                                                                     "shoulder_yaw": -1.0}
         for joint, angle in REACH_POSES[pose].items():
             index = JOINT_NAMES_29.index(f"{arm}_{joint}_joint")
-            target = angle * sign.get(joint, 1.0)
+            # the poses are the right arm's; the left arm's are their reflection (bfm.motion.mirror)
+            target = angle if arm == "right" else angle * JOINT_MIRROR_SIGN[index]
             joints[:, index] += amount * (target - joints[:, index])
     return MotionClip(name=f"{REACHING_MARK}{pose}_{side}", fps=fps, root_pos=still.root_pos,
                       root_quat=still.root_quat, joint_pos=joints,
