@@ -101,7 +101,7 @@ def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 
         compiled_env = None
         if not no_compile:
             compiled_env = TrackingEnv(dataclasses.replace(cfg, compile_tensor_ops=True), lib)
-            env_steps(compiled_env, 20)  # compilation (and its cache) happens here, untimed
+            env_steps(compiled_env, 150)  # compilation (and its cache) happens here, untimed: falls and resets included
         raws, eagers, compileds = [], [], []
         for _ in range(rounds):
             recorder.records.clear()

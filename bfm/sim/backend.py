@@ -66,6 +66,7 @@ class MujocoRolloutBackend(PhysicsBackend):
         self.sensor_mean = np.zeros((num_envs, model.nsensordata))
         self._out_states: np.ndarray | None = None
         self._out_sensors: np.ndarray | None = None
+        self._control: np.ndarray | None = None  # (N, nstep, nu + nv): ctrl and qfrc_applied, reused
         self._qpos_slice = slice(1, 1 + model.nq)
         self._qvel_slice = slice(1 + model.nq, 1 + model.nq + model.nv)
         for env_id in range(num_envs):
@@ -100,16 +101,14 @@ class MujocoRolloutBackend(PhysicsBackend):
             self._scratch_forward(int(env_id), qpos[k], qvel[k])
 
     def step(self, ctrl: np.ndarray, qfrc_applied: np.ndarray | None, nstep: int) -> np.ndarray:
-        nv = self.model.nv
-        control = np.zeros((self.num_envs, 1, self.model.nu + nv))
-        control[:, 0, : self.model.nu] = ctrl
-        if qfrc_applied is not None:
-            control[:, 0, self.model.nu:] = qfrc_applied
-        control = np.ascontiguousarray(np.broadcast_to(control, (self.num_envs, nstep, control.shape[-1])))
+        nu = self.model.nu
         if self._out_states is None or self._out_states.shape[1] != nstep:
             self._out_states = np.zeros((self.num_envs, nstep, self.nstate))
             self._out_sensors = np.zeros((self.num_envs, nstep, self.model.nsensordata))
-        states, sensors = self._out_states, self._out_sensors
+            self._control = np.zeros((self.num_envs, nstep, nu + self.model.nv))
+        states, sensors, control = self._out_states, self._out_sensors, self._control
+        control[:, :, :nu] = ctrl[:, None]
+        control[:, :, nu:] = 0.0 if qfrc_applied is None else qfrc_applied[:, None]
         # skip_checks needs preallocated outputs; it saves per-call validation of N models.
         self._runner.rollout(
             self.models, self._datas, self.state, control, control_spec=_CONTROL_SPEC, nstep=nstep,
@@ -124,7 +123,8 @@ class MujocoRolloutBackend(PhysicsBackend):
         bad |= np.abs(final[:, self._qvel_slice]).max(axis=1) > _UNSTABLE_SPEED
         self.state[:] = final
         self.sensordata[:] = sensors[:, -1]
-        self.sensor_mean[:] = sensors.mean(axis=1)
+        np.add.reduce(sensors, axis=1, out=self.sensor_mean)
+        self.sensor_mean *= 1.0 / nstep
         return bad
 
     def close(self) -> None:

@@ -19,17 +19,29 @@ from bfm.rotations import projected_gravity, quat_conj, quat_mul, quat_rotate_in
 from bfm.sim.rewards import RobotState
 
 
+def _matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a (N, M, 3) times b (N, 3, K), per world. Eager, one bmm (4x faster than N*M tiny matmuls, measured);
+    under torch.compile, the 3-term products as elementwise work that inductor fuses with its neighbours
+    (0.30 ms instead of 0.98 ms for the privileged observation's products at N=256, measured; eager, the
+    elementwise form is 4x slower than the bmm)."""
+    if torch.compiler.is_compiling():
+        return (a[..., :, None] * b[:, None]).sum(-2)
+    return torch.bmm(a, b)
+
+
 def _left(m: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-    """m (N, 3, 3) times every r (N, B, 3, k): one bmm instead of N*B tiny matmuls (measured 4x faster)."""
+    """m (N, 3, 3) times every r (N, B, 3, k)."""
     n, b, _, k = r.shape
+    if torch.compiler.is_compiling():
+        return (m[:, None, :, :, None] * r[:, :, None, :, :]).sum(-2)
     out = torch.bmm(m, r.permute(0, 2, 1, 3).reshape(n, 3, b * k))
     return out.reshape(n, 3, b, k).permute(0, 2, 1, 3)
 
 
 def _right(r: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Every r (N, B, 3, 3) times m (N, 3, k), as one bmm."""
+    """Every r (N, B, 3, 3) times m (N, 3, k)."""
     n, b = r.shape[:2]
-    return torch.bmm(r.reshape(n, b * 3, 3), m).reshape(n, b, 3, m.shape[-1])
+    return _matmul(r.reshape(n, b * 3, 3), m).reshape(n, b, 3, m.shape[-1])
 
 
 def _tan_norm_columns(m: torch.Tensor) -> torch.Tensor:
@@ -41,9 +53,9 @@ def privileged_proprio(robot: RobotState, last_action: torch.Tensor, default_joi
     n, nb = robot.root_pos.shape[0], robot.body_pos.shape[1]
     heading = yaw_matrix(robot.root_quat)  # (N, 3, 3)
     # Row vectors times R rotate world vectors into the heading frame (v_local = R^T v); one batched
-    # matmul for positions and both velocities.
+    # product for positions and both velocities.
     vectors = torch.cat((robot.body_pos[:, 1:] - robot.root_pos[:, None], robot.body_lin_vel, robot.body_ang_vel), 1)
-    local = torch.bmm(vectors, heading)
+    local = _matmul(vectors, heading)
     xz = quat_to_matrix(robot.body_quat)[..., ::2]  # only the x and z axes are needed
     local_rot = _tan_norm_columns(_left(heading.transpose(1, 2), xz))
     return torch.cat(
@@ -68,7 +80,7 @@ def privileged_goal(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
     vectors = torch.cat(
         (ref.body_pos - robot.body_pos, ref.body_lin_vel - robot.body_lin_vel,
          (ref.body_ang_vel - robot.body_ang_vel) * 0.1, ref.body_pos - robot.root_pos[:, None]), 1)
-    local = torch.bmm(vectors, heading).reshape(n, 4, nb * 3)
+    local = _matmul(vectors, heading).reshape(n, 4, nb * 3)
     ref_rot = quat_to_matrix(ref.body_quat)
     # target (-) current in the heading frame: R_h^T R_target R_current^T R_h; its x and z columns.
     to_body = quat_to_matrix(quat_mul(ref.body_quat, quat_conj(robot.body_quat)))
