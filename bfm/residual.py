@@ -51,6 +51,12 @@ class ResidualTrainConfig:
     run: RunConfig = RunConfig()
     curriculum_interval: int = 1
     normalizer_warmup_steps: int = 24
+    # On the BFM the actor starts as a policy that already acts (a zero residual) and the critic untrained,
+    # the proxy's init-from case: PPO iterations with the residual frozen while the critic alone learns at
+    # critic_warmup_learning_rate, so the first updates do not follow the advantages of a random value
+    # function. From scratch (base "none") the actor is untrained too, and there is no warm-up.
+    critic_warmup_iterations: int = 50
+    critic_warmup_learning_rate: float = 1.0e-3
 
     def termination_for(self, duration_s: float) -> float:
         return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)
@@ -125,6 +131,8 @@ class ResidualTrainer(ProxyTrainer):
             env = dataclasses.replace(config.env, termination_distance=final, action_anchor=bfm_env.action_anchor,
                                       action_scale=bfm_env.action_scale)
         super().__init__(dataclasses.replace(config, env=env), log_dir, library=library)
+        if self.bfm is not None:
+            self.critic_warmup_left = config.critic_warmup_iterations  # a resumed run restores its own count
 
     def build_vec_env(self):
         return ResidualVecEnv(TrackingEnv(self.config.env, self.library), self.bfm)

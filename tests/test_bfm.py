@@ -673,6 +673,12 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                          proxy_checkpoint, tmp_path / "fast", library=MotionLibrary(tiny_lib.clips))
     assert fast.library.names == [*tiny_lib.names, "standing", "walk@x0.85", "walk@x1.15"]
     assert (fast.library.weights / fast.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.05, 0.05])
+    # named clips played backwards take theirs, and count as takes of their clip
+    back = DAggerTrainer(tiny_config(standing_start_share=0.0, reversed_clips=("walk",), reversed_share=0.1),
+                         proxy_checkpoint, tmp_path / "back", library=MotionLibrary(tiny_lib.clips))
+    assert back.library.names == [*tiny_lib.names, "standing", "walk@reversed"]
+    assert (back.library.weights / back.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.1])
+    assert take_base_name("walk@reversed") == "walk"
     # named walks with shorter strides, each take also entered from standing, share theirs
     short = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
                                       strided_share=0.1),

@@ -172,6 +172,22 @@ def test_a_retimed_clip_plays_the_same_poses_faster():
         clip.retimed(0.0)
 
 
+def test_a_reversed_clip_plays_the_motion_backwards_in_time():
+    t = np.linspace(0, 1, 51)[:, None]
+    joints = np.tile(np.sin(3 * t), (1, 29))
+    clip = MotionClip("walk", 50.0, np.c_[t, np.zeros((51, 1)), np.full_like(t, 0.75)],
+                      np.tile([1.0, 0, 0, 0], (51, 1)), joints)
+    back = clip.reversed()
+    assert back.name == "walk@reversed" and back.fps == clip.fps and back.num_frames == clip.num_frames
+    np.testing.assert_allclose(back.root_pos[0], clip.root_pos[-1])  # starts where the walk ended, walks back
+    np.testing.assert_allclose(back.root_lin_vel, -clip.root_lin_vel[::-1])
+    np.testing.assert_allclose(back.joint_vel, -clip.joint_vel[::-1])
+    np.testing.assert_allclose(back.joint_pos, joints[::-1])
+    twice = back.reversed()
+    for key in ("root_pos", "root_quat", "joint_pos", "root_lin_vel", "root_ang_vel", "joint_vel"):
+        np.testing.assert_allclose(getattr(twice, key), getattr(clip, key))
+
+
 def test_a_strided_clip_takes_shorter_steps_at_the_same_cadence():
     t = np.linspace(0, 1, 51)[:, None]
     joints = np.zeros((51, 29))

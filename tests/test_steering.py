@@ -131,6 +131,9 @@ def test_residual_policy_starts_as_the_bfm_and_trains(model, tmp_path, assets):
     env = trainer.env
     torch.testing.assert_close(residual(env), bfm(env))  # delta_a = 0 at initialisation
     trainer.train(2, progress=False)
+    # the critic warms up first, with the residual frozen at zero
+    assert trainer.critic_warmup_left == cfg.critic_warmup_iterations - 2
+    torch.testing.assert_close(trainer.policy()(env), bfm(env))
     path = trainer.policy().save(tmp_path / "residual.pt")
     loaded = ResidualPolicy.load(path)
     torch.testing.assert_close(loaded(env), trainer.policy()(env))

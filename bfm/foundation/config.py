@@ -325,6 +325,15 @@ class BFMTrainConfig:
                                        "walk_arc_cw_loop_002__A046", "jog_arc_cw_loop_004__A045",
                                        "idle_turn_270_001__A048", "step_rotate_idle_000_002__A026")
     mirrored_share: float = 0.06  # the mirrors' share of episode starts, all together
+    # Share of episode starts on these clips of the split played backwards in time (MotionClip.reversed), shared
+    # equally ("" entries or no clips: none). Every student, the encoder's path included, loses the backward jog
+    # of the test split (1.09 m/s on average, 1.87 at the 90th percentile), which the teacher tracks at 113 mm:
+    # the split's one backward jog is slower (0.93 and 1.67) and the teacher loses it played faster than x1.15.
+    # Reversed, the forward jog is a backward jog up to 2.4 m/s that the teacher follows for 303 of its 400
+    # steps; it tracks the other three reversed takes at 47-68 mm (randomisation off). 0: none.
+    reversed_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
+                                       "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
+    reversed_share: float = 0.0
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides
     # left, right, both). The fetched clips swing the arms at the sides and never raise a hand: in the studio's

@@ -1,5 +1,5 @@
 """The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
-spot, reaches from standing, entries from standing, retimed, strided and mirrored takes) with each added
+spot, reaches from standing, entries from standing, retimed, strided, mirrored and reversed takes) with each added
 take's share of episode starts, and the command tracks that command worlds are given (``BFMTrainConfig``
 says which and how many)."""
 
@@ -13,6 +13,7 @@ from bfm.foundation.config import BFMTrainConfig
 from bfm.goals import command_track
 from bfm.motion.clip import (
     RETIMED_MARK,
+    REVERSED_MARK,
     STANDING_NAME,
     STRIDED_MARK,
     TURNING_MARK,
@@ -73,23 +74,25 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
 
 
 def take_base_name(name: str) -> str:
-    """The fetched clip a take was made from: ``name`` less its entry, hold, retiming, stride and mirror marks."""
-    base = name.removesuffix(ENTRY_SUFFIX).split(HOLD_MARK)[0]
+    """The fetched clip a take was made from: ``name`` less its entry, hold, retiming, stride, mirror and
+    reversal marks."""
+    base = name.removesuffix(ENTRY_SUFFIX).split(HOLD_MARK)[0].removesuffix(REVERSED_MARK)
     return base.split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
     """The clips appended to the split's (standing still; turns on the spot; reaches; the chosen category entered from
     standing at each hold; the named clips played faster and slower; the named walks with shorter strides,
-    and their entries; the named clips mirrored) and each one's share of episode starts."""
+    and their entries; the named clips mirrored, and played backwards) and each one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
-                    config.strided_share, config.mirrored_share, config.turning_share, config.reaching_share)
+                    config.strided_share, config.mirrored_share, config.turning_share, config.reaching_share,
+                    config.reversed_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
         raise ValueError("standing_share, standing_start_share, retimed_share, strided_share, mirrored_share, "
-                         "turning_share and reaching_share must be in [0, 1)")
+                         "turning_share, reaching_share and reversed_share must be in [0, 1)")
     if sum(added_shares) >= 1.0:
         raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share + "
-                         "turning_share + reaching_share must leave a share for the split's clips")
+                         "turning_share + reaching_share + reversed_share must leave a share for the split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -109,7 +112,8 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
         shares += [config.standing_start_share / len(entered)] * len(entered) if entered else []
     for takes, share in ((retimed_clips(config, split), config.retimed_share),
                          (strided_clips(config, split), config.strided_share),
-                         (mirrored_clips(config, split), config.mirrored_share)):
+                         (mirrored_clips(config, split), config.mirrored_share),
+                         (reversed_clips(config, split), config.reversed_share)):
         clips += takes
         shares += [share / len(takes)] * len(takes) if takes else []
     return clips, torch.tensor(shares, dtype=torch.float32)
@@ -157,6 +161,13 @@ def mirrored_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
     if config.mirrored_share <= 0:
         return []
     return [mirror_clip(c) for c in _named_clips(config.mirrored_clips, "mirrored_clips", split)]
+
+
+def reversed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """The ``reversed_clips`` of the split played backwards in time."""
+    if config.reversed_share <= 0:
+        return []
+    return [c.reversed() for c in _named_clips(config.reversed_clips, "reversed_clips", split)]
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:

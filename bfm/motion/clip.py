@@ -27,6 +27,7 @@ class ClipError(ValueError):
 STANDING_NAME = "standing"  # the clip of standing still in the default pose (``standing_clip``)
 RETIMED_MARK = "@x"  # a retimed take's name: <clip>@x<factor>
 STRIDED_MARK = "@s"  # a stride-scaled take's name: <clip>@s<factor>
+REVERSED_MARK = "@reversed"  # a take played backwards in time: <clip>@reversed
 # Joints whose swing a stride-scaled take keeps whole: the waist carries the trunk's lean, the wrists are frozen
 _STRIDE_KEPT = tuple(i for i, name in enumerate(JOINT_NAMES_29)
                      if name.startswith(("waist", "left_wrist", "right_wrist")))
@@ -125,6 +126,17 @@ class MotionClip:
                           root_quat=self.root_quat, joint_pos=self.joint_pos,
                           root_lin_vel=self.root_lin_vel * factor, root_ang_vel=self.root_ang_vel * factor,
                           joint_vel=self.joint_vel * factor, source=f"{self.source} [x{factor:g}]")
+
+    def reversed(self) -> MotionClip:
+        """The same motion played backwards in time (frames in reverse order, every velocity negated), named
+        ``<name>@reversed``: a walk forward becomes a walk backward in the same style, a forward jog a backward
+        one at its speed. The shipped proxy tracks the reversed takes of the train split's straight walks and
+        of its backward jog (47-68 mm, randomisation off) and follows the reversed forward jog, a backward jog
+        up to 2.4 m/s where the fetched backward jogs reach 1.7-1.9, for 303 of its 400 steps."""
+        return MotionClip(name=f"{self.name}{REVERSED_MARK}", fps=self.fps, root_pos=self.root_pos[::-1].copy(),
+                          root_quat=self.root_quat[::-1].copy(), joint_pos=self.joint_pos[::-1].copy(),
+                          root_lin_vel=-self.root_lin_vel[::-1], root_ang_vel=-self.root_ang_vel[::-1],
+                          joint_vel=-self.joint_vel[::-1], source=f"{self.source} [reversed]")
 
     def strided(self, factor: float) -> MotionClip:
         """The same gait with strides ``factor`` times as long at the same cadence, named
