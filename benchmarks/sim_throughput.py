@@ -75,7 +75,7 @@ def env_steps(env: TrackingEnv, steps: int) -> float:
 
 
 def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 3, randomize: bool = False,
-         no_compile: bool = False) -> None:
+         no_compile: bool = False, torch_threads: int = 1) -> None:
     """Control steps per second of the env against raw mujoco.rollout, for each world count.
 
     Args:
@@ -85,8 +85,9 @@ def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 
             the machine hits all three; the ratios printed are the medians over rounds.
         randomize: Domain randomisation on in the env.
         no_compile: Measure the eager env only.
+        torch_threads: Threads of the env's tensor work (between physics calls, whose threads then wait).
     """
-    torch.set_num_threads(1)  # the physics threads own the cores; tensor ops are small
+    torch.set_num_threads(torch_threads)
     lib = MotionLibrary.from_split("train")
     print(f"cores: {os.cpu_count()}; control steps of 4 x 5 ms physics; {steps} steps per run, "
           f"median of {rounds} rounds")

@@ -34,12 +34,12 @@ class RunFolder:
     def mine(self) -> None:
         raise NotImplementedError
 
-    def end_iteration(self, mining, save_interval: int, target: int) -> None:
+    def end_iteration(self, mining, save_interval: int, target: int, last: bool = False) -> None:
         """What every trainer does after an iteration: a mining evaluation and a checkpoint when they are due
-        (``self.iteration`` counts the iterations done)."""
+        (``self.iteration`` counts the iterations done; ``last``: the run stops here, on its time limit)."""
         if mining.enabled and self.iteration % mining.interval == 0:
             self.mine()
-        if self.iteration % save_interval == 0 or self.iteration == target:
+        if self.iteration % save_interval == 0 or self.iteration == target or last:
             self.save()
 
     @property
@@ -93,7 +93,7 @@ def stored_config(log_dir: Path, config_type):
 # Settings of how a run uses this machine, not of what it learns: on --resume they come from the command
 # line (e.g. one update thread while another run shares the cores; how far to train), everything else
 # from the checkpoint.
-RUNTIME_FIELDS = ("run.torch_threads", "run.update_threads", "run.max_iterations")
+RUNTIME_FIELDS = ("run.torch_threads", "run.update_threads", "run.max_iterations", "run.max_wall_s")
 RUNTIME_ENV_FIELDS = ("compile_tensor_ops", "nthread")
 
 

@@ -15,10 +15,16 @@ class RunConfig:
     """How long a training run goes and how it uses the machine (nested as ``run`` in each trainer's config)."""
 
     max_iterations: int = 100_000  # iteration count at which a run stops, over all its calls
+    # Training seconds (the run's logged wall_time, evaluations left out) at which it stops, over all its calls;
+    # None: no limit. Comparisons of recipes at equal training time stop on it.
+    max_wall_s: float | None = None
     save_interval: int = 25  # iterations between checkpoints (latest.pt and a numbered model_*.pt)
     torch_threads: int = 1  # while collecting
     update_threads: int = 2  # during the update nothing else runs, so the matmuls get every core
     seed: int = 0
+
+    def out_of_time(self, wall_time: float) -> bool:
+        return self.max_wall_s is not None and wall_time >= self.max_wall_s
 
 
 def to_dict(config: Any) -> dict:

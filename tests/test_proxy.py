@@ -581,3 +581,14 @@ def test_eval_in_windows_judges_each_part_of_long_clips_from_its_reference_state
     result = json.loads((tmp_path / "w.json").read_text())["off"]
     assert [c["clip"] for c in result["clips"]] == ["long@0s", "long@0.5s", "long@1s"]
     assert result["windows"] == {"seconds": 1.0, "stride": 0.5}
+
+
+def test_a_run_stops_on_its_training_time_and_keeps_a_checkpoint_there(tiny_lib, tmp_path):
+    config = dataclasses.replace(TINY, run=dataclasses.replace(TINY.run, max_wall_s=1e-6, save_interval=100))
+    trainer = ProxyTrainer(config, tmp_path, library=tiny_lib)
+    trainer.train(5, progress=False)
+    assert trainer.iteration == 1 and trainer.wall_time >= 1e-6
+    saved = torch.load(trainer.checkpoint_dir / "latest.pt", weights_only=False)
+    assert saved["iteration"] == 1
+    trainer.train(5, progress=False)  # out of time: nothing more
+    assert trainer.iteration == 1

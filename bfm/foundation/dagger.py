@@ -370,7 +370,7 @@ class DAggerTrainer(RunFolder):
         cfg = self.config
         target = min(self.iteration + iterations, cfg.run.max_iterations)
         bar = tqdm(total=target - self.iteration, desc="BFM DAgger", disable=not progress, dynamic_ncols=True)
-        while self.iteration < target:
+        while self.iteration < target and not cfg.run.out_of_time(self.wall_time):
             start = time.perf_counter()
             before = len(self.env.finished_episode_steps)
             self.model.eval()
@@ -404,7 +404,7 @@ class DAggerTrainer(RunFolder):
             bar.update(1)
             bar.set_postfix(loss=f"{losses['dagger']:.3f}", kl=f"{losses['kl']:.2f}",
                             p=f"{self.masks_curriculum.p:.2f}", len=f"{mean_len:.0f}")
-            self.end_iteration(cfg.mining, cfg.run.save_interval, target)
+            self.end_iteration(cfg.mining, cfg.run.save_interval, target, last=cfg.run.out_of_time(self.wall_time))
         bar.close()
 
     def policy(self, mode="tracking") -> BFMPolicy:

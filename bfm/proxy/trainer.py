@@ -233,7 +233,7 @@ class ProxyTrainer(RunFolder):
         obs = self.vec.get_observations()
         target = min(self.iteration + iterations, cfg.run.max_iterations)
         bar = tqdm(total=target - self.iteration, desc="proxy PPO", disable=not progress, dynamic_ncols=True)
-        while self.iteration < target:
+        while self.iteration < target and not cfg.run.out_of_time(self.wall_time):
             start = time.perf_counter()
             lengths_before = len(self.env.finished_episode_steps)
             pushes_before = self.env.pushes_applied
@@ -256,7 +256,7 @@ class ProxyTrainer(RunFolder):
             bar.update(1)
             bar.set_postfix(rew=f"{stats['reward']:.2f}", len=f"{stats['episode_length']:.0f}",
                             fps=f"{stats['fps']:.0f}", lr=f"{self.alg.learning_rate:.1e}")
-            self.end_iteration(cfg.mining, cfg.run.save_interval, target)
+            self.end_iteration(cfg.mining, cfg.run.save_interval, target, last=cfg.run.out_of_time(self.wall_time))
         bar.close()
 
     def _update(self) -> dict:
