@@ -334,7 +334,7 @@ def test_compiled_tensor_ops_match_the_eager_env(train_library):
                                    rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(compiled.control_goal(), eager.control_goal(), rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(compiled.real_proprio(), eager.real_proprio(), rtol=1e-5, atol=1e-5)
-    # resets of one world and of two (the compiled start state is shape-generic): the same placed states
+    # resets of one world and of two: the same placed states and fresh histories
     for ids in (torch.tensor([1]), torch.tensor([0, 2])):
         clips, times = torch.zeros(len(ids), dtype=torch.long), torch.full((len(ids),), 0.7)
         eager.reset_to(ids, clips, times)

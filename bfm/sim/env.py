@@ -159,28 +159,14 @@ class TrackingEnv:
         def state(library, clip_ids, times):
             return library.state(clip_ids, times)
 
-        def frame(robot, normalized, default):
-            return obs_terms.real_proprio_frame(robot, normalized, default)
-
-        def start_state(library, clip_ids, times):
-            """qpos and qvel (float64, the model's layout) of worlds put on their clips at these times."""
-            ref = library.state(clip_ids, times)
-            qpos = torch.cat((ref.root_pos, ref.root_quat, ref.joint_pos), -1)
-            ang_local = quat_rotate_inverse(ref.root_quat, ref.root_ang_vel)
-            qvel = torch.cat((ref.root_lin_vel, ang_local, ref.joint_vel), -1)
-            return qpos.double(), qvel.double()
-
         ops = {"privileged": privileged, "history": history_push, "reward": reward, "state": state,
-               "goal": self.interface.goal_from_reference, "frame": frame, "start_state": start_state}
+               "goal": self.interface.goal_from_reference}
         if compile_ops:
             # The privileged observation's innermost dimensions are 3 and 2 (vector and rotation components),
             # which inductor's vectorised C++ pads to 16 lanes with gathers; its scalar loops are faster there
             # (0.92 ms instead of 1.68 ms at N=256, measured). The other functions gain from the vectors.
             scalar = {"privileged"}
-            # Resets place a few worlds per step, a different number each time: one shape-generic graph.
-            dynamic = {"start_state"}
-            ops = {name: torch.compile(fn, dynamic=name in dynamic,
-                                       options={"cpp.simdlen": 1} if name in scalar else None)
+            ops = {name: torch.compile(fn, dynamic=False, options={"cpp.simdlen": 1} if name in scalar else None)
                    for name, fn in ops.items()}
         return ops
 
@@ -352,8 +338,13 @@ class TrackingEnv:
         self.times[env_ids] = torch.as_tensor(times, device=self.device, dtype=torch.float32)
         self.ref_yaw[env_ids] = 0.0  # a reset plays the clip where it is
         self.ref_shift[env_ids] = 0.0
-        qpos, qvel = self._ops["start_state"](self.library, self.clip_ids[env_ids], self.times[env_ids])
-        self.place(env_ids, qpos.cpu().numpy(), qvel.cpu().numpy())
+        # A few worlds, a different number each step: eager (a shape-generic compiled graph took ~10 s to compile
+        # in the first resets, for 0.2 ms a step)
+        ref = self.library.state(self.clip_ids[env_ids], self.times[env_ids])
+        qpos = torch.cat((ref.root_pos, ref.root_quat, ref.joint_pos), -1).double().cpu().numpy()
+        ang_local = quat_rotate_inverse(ref.root_quat, ref.root_ang_vel)
+        qvel = torch.cat((ref.root_lin_vel, ang_local, ref.joint_vel), -1).double().cpu().numpy()
+        self.place(env_ids, qpos, qvel)
 
     def place(self, env_ids: torch.Tensor, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put worlds in a given physical state (qpos, qvel of the model) with a fresh episode: its joint
@@ -375,10 +366,13 @@ class TrackingEnv:
         self.air_time[env_ids] = 0.0
         self.robot = self._read_robot()
         self.foot_contact[env_ids] = self.robot.foot_force[env_ids] > self.cfg.reward.contact_force
-        # The frame of every world (one full-batch call, no shape of its own per reset), kept for these.
-        frame = self._ops["frame"](self.robot, self.last_target_normalized, self.default_joint_pos)[env_ids]
+        frame = obs_terms.real_proprio_frame(self._robot_subset(env_ids), self.last_target_normalized[env_ids],
+                                             self.default_joint_pos)
         self.history[env_ids] = frame[:, None].expand(-1, self.cfg.history_length, -1)
         self._refresh_reference()
+
+    def _robot_subset(self, env_ids: torch.Tensor) -> RobotState:
+        return RobotState(**{f.name: getattr(self.robot, f.name)[env_ids] for f in dataclasses.fields(RobotState)})
 
     # --- stepping ---------------------------------------------------------------------------------
     def action_to_target(self, action: torch.Tensor, anchor: Literal["reference", "default"] | None = None,
