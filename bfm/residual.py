@@ -56,7 +56,7 @@ class ResidualTrainConfig:
     # critic_warmup_learning_rate, so the first updates do not follow the advantages of a random value
     # function. From scratch (base "none") the actor is untrained too, and there is no warm-up.
     critic_warmup_iterations: int = 50
-    critic_warmup_learning_rate: float = 1.0e-3
+    critic_warmup_learning_rate: float = 1.0e-3  # the critic's Adam rate during that warm-up
 
     def termination_for(self, duration_s: float) -> float:
         return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)

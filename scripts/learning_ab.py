@@ -51,14 +51,29 @@ def train(start: Path, folder: Path, seed: int, options: list[str], *, seconds: 
     command = [*BFM, "train", "proxy", "--log-dir", str(folder), "--iterations", "1000000", "--no-progress",
                "--config.run.seed", str(seed), "--config.run.max-iterations", str(until_iteration), *options]
     if (folder / "checkpoints" / "latest.pt").exists():
-        command += ["--resume"]
+        command += ["--resume"]  # the run's stored config holds the arm's options
     else:
         command += ["--init-from", str(start)]
+        takes = config_paths(options)
+        if takes:  # --init-from takes the policy's ppo, env and mining sections unless told otherwise
+            command += ["--take", *takes]
     if seconds is not None:
         command += ["--config.run.max-wall-s", str(seconds)]
     print("$", shlex.join(command), flush=True)
     subprocess.run(command, check=True)
     return counters(folder / "checkpoints" / "latest.pt")
+
+
+def config_paths(options: list[str]) -> list[str]:
+    """The dotted config fields that ``--config.*`` options set (``--config.ppo.num-learning-epochs`` ->
+    ``ppo.num_learning_epochs``, ``--config.mining.no-enabled`` -> ``mining.enabled``)."""
+    paths = []
+    for option in options:
+        if option.startswith("--config."):
+            *section, name = option[len("--config."):].split(".")
+            name = name.removeprefix("no-").replace("-", "_")
+            paths.append(".".join([*(part.replace("-", "_") for part in section), name]))
+    return paths
 
 
 def counters(checkpoint: Path) -> dict:

@@ -333,7 +333,7 @@ class BFMTrainConfig:
     # steps; it tracks the other three reversed takes at 47-68 mm (randomisation off). 0: none.
     reversed_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
                                        "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
-    reversed_share: float = 0.0
+    reversed_share: float = 0.0  # the reversed takes' share of episode starts, all together
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides
     # left, right, both). The fetched clips swing the arms at the sides and never raise a hand: in the studio's
