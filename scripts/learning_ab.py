@@ -81,13 +81,6 @@ def counters(checkpoint: Path) -> dict:
     return {key: state[key] for key in ("iteration", "env_steps", "wall_time")}
 
 
-def paired(b: dict[int, float], a: dict[int, float]) -> tuple[float, float]:
-    differences = [b[s] - a[s] for s in a if s in b]
-    if len(differences) < 2:
-        return (differences[0] if differences else float("nan")), float("nan")
-    return statistics.fmean(differences), statistics.stdev(differences) / len(differences) ** 0.5
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("start", type=Path, help="proxy policy file both arms start from (--init-from)")
@@ -104,7 +97,7 @@ def main() -> None:
         parser.error(f"no start file {args.start}")
 
     from bfm.motion.library import MotionLibrary, acceptance_clips
-    from bfm.proxy.snapshots import seed_scores
+    from bfm.proxy.snapshots import paired_difference, seed_scores
 
     out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +129,7 @@ def main() -> None:
     for label, per_seed in scores.items():
         print(f"  {label:18s} " + " ".join(f"s{s}={v:.2f}" for s, v in per_seed.items()))
     for label in ("B, equal time", "B, equal samples"):
-        difference, error = paired(scores[label], scores["A"])
+        difference, error = paired_difference(scores[label], scores["A"])  # the pairs: training seeds
         report[f"{label} - A"] = {"difference": difference, "standard_error": error}
         print(f"{label} - A: {difference:+.2f} +- {error:.2f} (paired over {len(scores['A'])} training seeds)")
     (out / "ab.json").write_text(json.dumps(report, indent=2))
