@@ -679,6 +679,14 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert back.library.names == [*tiny_lib.names, "standing", "walk@reversed"]
     assert (back.library.weights / back.library.weights.sum()).tolist()[2:] == pytest.approx([0.1, 0.1])
     assert take_base_name("walk@reversed") == "walk"
+    # style variants of a category's clips take theirs, and count as takes of their clip
+    styled = DAggerTrainer(tiny_config(standing_start_share=0.0, styled_category="all", styles_per_clip=2,
+                                       styled_share=0.2),
+                           proxy_checkpoint, tmp_path / "styled", library=MotionLibrary(tiny_lib.clips))
+    assert styled.library.names == [*tiny_lib.names, "standing", "walk@style0", "walk@style1", "stand@style0",
+                                    "stand@style1"]
+    assert (styled.library.weights / styled.library.weights.sum()).tolist()[2:] == pytest.approx([0.1] + [0.05] * 4)
+    assert take_base_name("walk@style1") == "walk"
     # named walks with shorter strides, each take also entered from standing, share theirs
     short = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
                                       strided_share=0.1),

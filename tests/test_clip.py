@@ -255,3 +255,37 @@ def test_a_turn_on_the_spot_turns_its_heading_at_its_rate_from_standing():
     with pytest.raises(ClipError):
         turning_clip(float("nan"))
 
+
+
+def test_style_variants_change_the_arms_and_keep_the_legs_and_root():
+    from bfm.motion.styles import restyled, style_variants
+    from bfm.robot import G1
+
+    t = np.linspace(0, 1, 51)[:, None]
+    joints = np.tile(0.1 * np.sin(3 * t), (1, 29))
+    clip = MotionClip("walk", 50.0, np.c_[t, np.zeros((51, 1)), np.full_like(t, 0.75)],
+                      np.tile([1.0, 0, 0, 0], (51, 1)), joints)
+    first, second = style_variants(clip, 2, seed=3)
+    assert (first.name, second.name) == ("walk@style0", "walk@style1")
+    again = style_variants(clip, 2, seed=3)[0]  # the same draw on every call: a resumed run has the same takes
+    np.testing.assert_array_equal(again.joint_pos, first.joint_pos)
+    assert not np.allclose(first.joint_pos, second.joint_pos)
+    for variant in (first, second):
+        np.testing.assert_array_equal(variant.root_pos, clip.root_pos)
+        np.testing.assert_array_equal(variant.root_lin_vel, clip.root_lin_vel)
+        moved = ~np.isclose(variant.joint_pos, clip.joint_pos).all(0)
+        names = [n for n, m in zip(JOINT_NAMES_29, moved, strict=True) if m]
+        assert any("elbow" in n for n in names) and any("shoulder" in n for n in names)
+        # the legs' pitch joints, knees, ankles and the frozen wrists keep their angles: the feet their contacts
+        assert not any(k in n for n in names for k in ("hip_pitch", "knee", "ankle", "wrist"))
+        controlled = variant.joint_pos[:, [JOINT_NAMES_29.index(n) for n in JOINT_NAMES]]
+        assert (controlled >= G1.joint_lower - 1e-9).all() and (controlled <= G1.joint_upper + 1e-9).all()
+    same = restyled(clip, np.zeros(29), np.ones(29), "walk@style9")
+    np.testing.assert_allclose(same.joint_pos, clip.joint_pos)
+    np.testing.assert_allclose(same.joint_vel, clip.joint_vel)
+    with pytest.raises(ClipError, match="29 joints"):
+        restyled(clip, np.zeros(23), np.ones(29), "bad")
+    with pytest.raises(ClipError, match="finite"):
+        restyled(clip, np.full(29, np.nan), np.ones(29), "bad")
+    with pytest.raises(ValueError, match=">= 0"):
+        style_variants(clip, -1)

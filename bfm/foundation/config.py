@@ -334,6 +334,17 @@ class BFMTrainConfig:
     reversed_clips: tuple[str, ...] = ("walk_forward_loop_002__A022", "walk_backward_loop_001__A022",
                                        "jog_forward_loop_003__A021", "jog_backward_loop_002__A022")
     reversed_share: float = 0.0  # the reversed takes' share of episode starts, all together
+    # Share of episode starts on style variants of this category's clips of the split (bfm.motion.styles: arm
+    # posture and swing, trunk and hip set drawn per variant; "all": every clip; "": none), styles_per_clip of each,
+    # shared equally. The students learned the takes and not the motions: with the teacher driving, the shipped
+    # BFM's squared action error on the teacher's states was 0.10-0.23 on the train split's walks and jogs and
+    # 2.2-10.5 on the test split's takes of the same motions, which differ from them most in arm posture; the
+    # train backward jog given the test take's mean arm angles raised it from 0.23 to 3.8, the teacher's tracking
+    # error 58.8 to 59.7 mm. The teacher tracks 25 of 26 variants of the 13 walks, jogs and turns (24-91 mm,
+    # randomisation off), on which that error was 1.8-7.3. 0: none.
+    styled_category: str = "locomotion+turning"
+    styles_per_clip: int = 6  # style variants of each of those clips
+    styled_share: float = 0.0  # the style variants' share of episode starts, all together
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides
     # left, right, both). The fetched clips swing the arms at the sides and never raise a hand: in the studio's

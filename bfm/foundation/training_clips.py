@@ -1,7 +1,7 @@
 """The clips the BFM is distilled on: the split's, and the takes built from them (standing still, turns on the
-spot, reaches from standing, entries from standing, retimed, strided, mirrored and reversed takes) with each added
-take's share of episode starts, and the command tracks that command worlds are given (``BFMTrainConfig``
-says which and how many)."""
+spot, reaches from standing, entries from standing, retimed, strided, mirrored, reversed and restyled takes)
+with each added take's share of episode starts, and the command tracks that command worlds are given
+(``BFMTrainConfig`` says which and how many)."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from bfm.motion.clip import (
 )
 from bfm.motion.library import MotionLibrary, load_splits
 from bfm.motion.mirror import MIRROR_SUFFIX, mirror_clip
+from bfm.motion.styles import STYLED_MARK, style_variants
 from bfm.motion.transitions import ENTRY_HOLD_S, ENTRY_SUFFIX, HOLD_MARK, entry_hold, standing_start
 
 STANDING_SECONDS = 20.0  # the standing clip's length: one whole episode (EnvConfig.max_episode_s)
@@ -74,25 +75,27 @@ def command_tracks(library: MotionLibrary, split: MotionLibrary, category: str, 
 
 
 def take_base_name(name: str) -> str:
-    """The fetched clip a take was made from: ``name`` less its entry, hold, retiming, stride, mirror and
-    reversal marks."""
-    base = name.removesuffix(ENTRY_SUFFIX).split(HOLD_MARK)[0].removesuffix(REVERSED_MARK)
+    """The fetched clip a take was made from: ``name`` less its entry, hold, retiming, stride, mirror, reversal
+    and style marks."""
+    base = name.removesuffix(ENTRY_SUFFIX).split(HOLD_MARK)[0].removesuffix(REVERSED_MARK).split(STYLED_MARK)[0]
     return base.split(RETIMED_MARK)[0].split(STRIDED_MARK)[0].removesuffix(MIRROR_SUFFIX)
 
 
 def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, torch.Tensor]:
     """The clips appended to the split's (standing still; turns on the spot; reaches; the chosen category entered from
     standing at each hold; the named clips played faster and slower; the named walks with shorter strides,
-    and their entries; the named clips mirrored, and played backwards) and each one's share of episode starts."""
+    and their entries; the named clips mirrored, and played backwards; style variants of a category) and each
+    one's share of episode starts."""
     added_shares = (config.standing_share, config.standing_start_share, config.retimed_share,
                     config.strided_share, config.mirrored_share, config.turning_share, config.reaching_share,
-                    config.reversed_share)
+                    config.reversed_share, config.styled_share)
     if not all(0.0 <= share < 1.0 for share in added_shares):
         raise ValueError("standing_share, standing_start_share, retimed_share, strided_share, mirrored_share, "
-                         "turning_share, reaching_share and reversed_share must be in [0, 1)")
+                         "turning_share, reaching_share, reversed_share and styled_share must be in [0, 1)")
     if sum(added_shares) >= 1.0:
         raise ValueError("standing_share + standing_start_share + retimed_share + strided_share + mirrored_share + "
-                         "turning_share + reaching_share + reversed_share must leave a share for the split's clips")
+                         "turning_share + reaching_share + reversed_share + styled_share must leave a share for the "
+                         "split's clips")
     clips, shares = [], []
     if config.standing_share > 0:
         clips.append(standing_clip(STANDING_SECONDS))
@@ -113,7 +116,8 @@ def added_clips(config: BFMTrainConfig, split: MotionLibrary) -> tuple[list, tor
     for takes, share in ((retimed_clips(config, split), config.retimed_share),
                          (strided_clips(config, split), config.strided_share),
                          (mirrored_clips(config, split), config.mirrored_share),
-                         (reversed_clips(config, split), config.reversed_share)):
+                         (reversed_clips(config, split), config.reversed_share),
+                         (styled_clips(config, split), config.styled_share)):
         clips += takes
         shares += [share / len(takes)] * len(takes) if takes else []
     return clips, torch.tensor(shares, dtype=torch.float32)
@@ -168,6 +172,16 @@ def reversed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
     if config.reversed_share <= 0:
         return []
     return [c.reversed() for c in _named_clips(config.reversed_clips, "reversed_clips", split)]
+
+
+def styled_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
+    """``styles_per_clip`` style variants (``bfm.motion.styles``) of each clip of ``styled_category``."""
+    if config.styled_share <= 0 or not config.styled_category:
+        return []
+    if config.styles_per_clip < 1:
+        raise ValueError(f"styles_per_clip must be >= 1 where styled_share > 0, got {config.styles_per_clip}")
+    names = category_names(config.styled_category, split)
+    return [v for c in split.clips if c.name in names for v in style_variants(c, config.styles_per_clip)]
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
