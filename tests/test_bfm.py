@@ -992,3 +992,34 @@ def test_worst_of_two_evaluations():
         ("x", 0.0, 0.5, 1.0), ("y", 0.0, 0.3, 2.0)]
     with pytest.raises(ValueError, match="same clips"):
         a.worst_of(EvalResult(a.clips[:1]))
+
+
+def test_the_distillation_gap_compares_the_students_actions_with_the_teachers_on_its_states(
+        tiny_lib, proxy_checkpoint, tmp_path, capsys):
+    from bfm.commands.eval_cmd import eval_gap
+    from bfm.evaluation import make_eval_env
+    from bfm.foundation.distillation_gap import distillation_gap
+
+    clips = tmp_path / "clips"
+    for clip in tiny_lib.clips:
+        clip.save(clips / f"{clip.name}.npz")
+    path = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib).policy().save(tmp_path / "b.pt")
+    out = tmp_path / "gap.json"
+    assert eval_gap(path, proxy=proxy_checkpoint, split="all", motion_dir=clips, output=out) == 0
+    assert "gap: prior=" in capsys.readouterr().out
+    rows = json.loads(out.read_text())["clips"]
+    assert sorted(r["clip"] for r in rows) == sorted(tiny_lib.names)
+    assert all(r["steps"] > 0 and r["prior"] > 0 and np.isfinite(r["posterior"]) for r in rows)
+    # one step, by hand: the teacher's action around the standing pose against the deployed path's
+    student, teacher = BFMPolicy.load(path).with_mode("tracking"), ProxyPolicy.load(proxy_checkpoint)
+    library = MotionLibrary.from_files(sorted(clips.glob("*.npz")))
+    first = distillation_gap(student, teacher, library, max_seconds=0.02)
+    env = make_eval_env(library, teacher.config.env, randomize=False)
+    env.reset_to(torch.arange(2), torch.arange(2), torch.zeros(2))
+    with torch.no_grad():
+        label = env.target_to_action(env.action_to_target(teacher.act(env.privileged_observation())))
+        proprio = env.real_proprio()
+        action = student.model.decode(proprio, student.rule.latent(student.model, proprio, env.control_goal()))
+    expected = (action - label).pow(2).sum(-1)
+    assert [r.steps for r in first] == [1, 1]
+    assert [r.prior for r in first] == pytest.approx(expected.tolist(), rel=1e-4)

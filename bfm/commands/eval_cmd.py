@@ -253,6 +253,48 @@ def eval_commands(checkpoint: Positional[Path], worlds: int = 4, seconds: float 
     return 0
 
 
+def eval_gap(checkpoint: Positional[Path], proxy: Path = Path("checkpoints/proxy/proxy.pt"), mode: str = "tracking",
+             split: Literal["train", "test", "all"] = "test", motion_dir: Path | None = None,
+             output: Path | None = None) -> int:
+    """The distillation gap on the teacher's own states: the teacher tracks each clip (randomisation off) and at
+    every state the BFM's action is compared with the teacher's, on the deployed path and the encoder's. On
+    unseen takes it says whether the BFM learned the motions or the takes (bfm.foundation.distillation_gap).
+
+    Args:
+        checkpoint: A BFM policy file or training checkpoint.
+        proxy: The teacher: a proxy policy file or training checkpoint.
+        mode: The BFM's control mode (the teacher always sees the whole reference).
+        split: Which clips.
+        motion_dir: Clips from this folder instead of the fetched ones.
+        output: Also write the rows as JSON here.
+    """
+    import dataclasses
+
+    import torch
+
+    from bfm.foundation.distillation_gap import distillation_gap
+    from bfm.foundation.policy import BFMPolicy
+    from bfm.motion.library import MotionLibrary
+    from bfm.proxy.policy import ProxyPolicy
+
+    torch.set_num_threads(1)  # one world per clip: the matmuls are tiny (as in _evaluate_and_report)
+    student = BFMPolicy.load(checkpoint).with_mode(mode)
+    rows = distillation_gap(student, ProxyPolicy.load(proxy), MotionLibrary.from_split(split, motion_dir))
+    print(f"BFM ({mode}) on the teacher's states, {motion_dir or split}: squared action error summed over joints")
+    print(f"{'clip':44s} {'steps':>6s} {'teacher mm':>10s} {'prior':>7s} {'posterior':>9s}")
+    for row in rows:
+        print(f"{row.clip[:44]:44s} {row.steps:6d} {row.teacher_mpkpe_mm:10.1f} {row.prior:7.2f} {row.posterior:9.2f}")
+    weights = torch.tensor([float(r.steps) for r in rows])
+    mean = {key: float((torch.tensor([getattr(r, key) for r in rows]) * weights).sum() / weights.sum())
+            for key in ("prior", "posterior")}
+    print(f"gap: prior={mean['prior']:.3f} posterior={mean['posterior']:.3f} (per step, over all clips)")
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps({"mode": mode, "split": str(motion_dir or split), "mean": mean,
+                                      "clips": [dataclasses.asdict(r) for r in rows]}, indent=2))
+    return 0
+
+
 def eval_snapshots(checkpoints: Positional[list[Path]], seeds: tuple[int, ...] = (), repeats: int = 4,
                    motion_dir: Path | None = None, output_dir: Path | None = None) -> int:
     """Score proxy snapshots side by side on the acceptance clips (locomotion + turning) over many seeds of
@@ -288,4 +330,4 @@ def eval_snapshots(checkpoints: Positional[list[Path]], seeds: tuple[int, ...] =
 
 
 COMMANDS = {"proxy": eval_proxy, "snapshots": eval_snapshots, "bfm": eval_bfm, "commands": eval_commands,
-            "tables": eval_tables, "compose": eval_compose}
+            "gap": eval_gap, "tables": eval_tables, "compose": eval_compose}
