@@ -168,6 +168,19 @@ def test_partial_reset_touches_only_ended_worlds(small_lib):
     env.close()
 
 
+def test_a_reset_leaves_the_callers_action_as_it_was(small_lib):
+    # a PPO rollout stores the tensor it stepped with after the step: a reset must not zero its rows
+    env = make_env(small_lib, n=3)
+    env.reset_to(torch.arange(3), torch.tensor([0, 0, 0]), torch.tensor([1.0, 1.0, 1.0]))
+    env.backend.qpos[0, 0] += 2.0  # world 0 ends this step and resets
+    action = torch.full((3, 23), 0.1)
+    result = env.step(action)
+    assert result.terminated.tolist() == [True, False, False]
+    assert torch.equal(action, torch.full((3, 23), 0.1))
+    assert env.action[0].abs().sum() == 0 and torch.equal(env.action[1:], action[1:])  # the env's own copy reset
+    env.close()
+
+
 def test_nan_in_the_simulation_is_caught_and_reset(small_lib):
     env = make_env(small_lib, n=2)
     env.backend.qvel[1, 3] = np.nan

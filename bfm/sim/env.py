@@ -412,7 +412,10 @@ class TrackingEnv:
             action = normalized
         if not torch.all(torch.isfinite(targets)):
             raise ValueError("joint targets contain NaN or infinite values")
-        self.last_action, self.action = self.action, action
+        # The env keeps its own copy: resets zero their worlds' rows of it, and the caller's tensor is what a
+        # PPO rollout stores as the action taken (rsl-rl copies it after the step), so zeroing it in place
+        # stored zeros for every world that reset, with the log-probability of the action sampled.
+        self.last_action, self.action = self.action, action.clone()
         self._apply_pushes()
         qfrc = self.randomizer.torque_injection(self.num_envs, self.backend.model.nv)
         unstable = torch.from_numpy(
