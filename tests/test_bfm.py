@@ -1023,3 +1023,22 @@ def test_the_distillation_gap_compares_the_students_actions_with_the_teachers_on
     expected = (action - label).pow(2).sum(-1)
     assert [r.steps for r in first] == [1, 1]
     assert [r.prior for r in first] == pytest.approx(expected.tolist(), rel=1e-4)
+
+
+def test_history_dropout_cuts_histories_to_their_last_frames(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config()
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
+    length, n = trainer.env.cfg.history_length, 64
+    frames = torch.arange(length, dtype=torch.float32)[None, :, None].expand(n, length, 3)  # frame t holds t
+    cut = trainer._cut_history(frames.reshape(n, -1), 0.5).reshape(n, length, 3)
+    assert torch.equal(cut[:, -1], frames[:, -1])  # the newest frame always stays
+    first = cut[:, 0, 0]  # the oldest frame kept, copied back to the start
+    expected = torch.maximum(torch.arange(length)[None].float(), first[:, None])
+    assert torch.equal(cut[..., 0], expected)
+    changed = first > 0
+    assert 10 < int(changed.sum()) < 54  # about half the rows
+    assert torch.equal(cut[~changed], frames[~changed])
+    # training runs with it
+    trainer = DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, history_dropout=0.5)),
+                            proxy_checkpoint, tmp_path / "d", library=tiny_lib)
+    trainer.train(1, progress=False)

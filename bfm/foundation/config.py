@@ -157,6 +157,13 @@ class DAggerConfig:
     # the paper; concurrent state estimation (Ji et al., 2022) trains such a head beside a legged policy.
     velocity_weight: float = 1.0
     velocity_learning_rate: float = 1.0e-3  # Adam's rate for the velocity head alone (the networks': learning_rate)
+    # Share of each minibatch's samples whose proprioception history is cut to its last K frames (K drawn from
+    # 1 to history_length - 1 per sample), the older frames filled with the oldest one kept, as a reset fills
+    # them; the labels stay the teacher's. The full history lets the student recognise the take it is on
+    # rather than read the goal: with the teacher driving, the shipped BFM's squared action error on its
+    # states went from 0.23 to 2.05 on the train backward jog when its history was cut to the last 5 frames,
+    # and from 10.7 to 11.3 on the test take of that jog, where the history told it nothing. 0: none.
+    history_dropout: float = 0.0
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

@@ -309,8 +309,11 @@ class DAggerTrainer(RunFolder):
             order = torch.randperm(n, generator=self.generator)
             for k in range(cfg.num_mini_batches):
                 idx = order[k * size:(k + 1) * size]
+                minibatch = {key: value[idx] for key, value in batch.items()}
+                if cfg.history_dropout > 0:
+                    minibatch["proprio"] = self._cut_history(minibatch["proprio"], cfg.history_dropout)
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16):
-                    loss, parts = self.loss({key: value[idx] for key, value in batch.items()})
+                    loss, parts = self.loss(minibatch)
                 self.optimizer.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
@@ -320,6 +323,18 @@ class DAggerTrainer(RunFolder):
                     totals[key] = totals.get(key, 0.0) + value
                 count += 1
         return {k: v / count for k, v in totals.items()}
+
+    def _cut_history(self, proprio: torch.Tensor, share: float) -> torch.Tensor:
+        """``proprio`` (N, H * F) with a ``share`` of its rows cut to their last K frames (K uniform in 1..H-1),
+        the older frames copies of the oldest kept (DAggerConfig.history_dropout)."""
+        length = self.env.cfg.history_length
+        n = proprio.shape[0]
+        frames = proprio.reshape(n, length, -1)
+        cut = torch.rand(n, generator=self.generator) < share
+        kept = torch.randint(1, length, (n,), generator=self.generator)
+        first = torch.where(cut, length - kept, torch.zeros_like(kept))  # the oldest frame kept
+        source = torch.maximum(torch.arange(length)[None], first[:, None])  # (N, H)
+        return frames.gather(1, source[..., None].expand_as(frames)).reshape(n, -1)
 
     def _episode_masks(self, worlds: torch.Tensor) -> torch.Tensor:
         """New episodes' masks: the curriculum's; on an entry from standing or a turn on the spot, the locomotion
