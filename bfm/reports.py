@@ -32,10 +32,16 @@ def _smooth(values, k=10):
     return out
 
 
+# "Early" in a run's summary: this share of its samples (the paper's residual claim is about early training).
+EARLY_FRACTION = 0.25
+
+
 def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str = "") -> tuple[Path, dict]:
     """Mean keypoint deviation (mean link distance over the tracked bodies) and mean episode length over
-    samples for several runs side by side: the paper's residual-learning-versus-scratch figure. Returns the
-    PNG and a summary (per run: samples, final and best values)."""
+    samples for several runs side by side, and where runs evaluated their clip (``evals.jsonl`` of residual
+    runs) the share of it tracked and the MPKPE at each evaluation: the paper's residual-learning-versus-scratch
+    figure. Returns the PNG and a summary (per run: samples, final, best and early values, the samples to the
+    first evaluation that tracked the clip to its end)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -43,7 +49,9 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
 
     if len(labels) != len(runs):
         raise ValueError(f"{len(runs)} runs but {len(labels)} labels")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
+    evals = {run: read_jsonl(run / "evals.jsonl") if (run / "evals.jsonl").exists() else [] for run in runs}
+    panels = 4 if any(evals.values()) else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5 * panels, 3.6), dpi=110)
     summary = {}
     for run, label in zip(runs, labels, strict=True):
         rows = read_jsonl(run / "progress.jsonl")
@@ -58,12 +66,26 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
         axes[0].plot(steps, dev, label=label)
         axes[1].plot(steps, length, label=label)
         finite = [d for d in dev if d == d]
+        early = min(range(len(rows)), key=lambda i: abs(rows[i]["env_steps"] - EARLY_FRACTION * rows[-1]["env_steps"]))
+        early_dev = next((d for d in reversed(dev[: early + 1]) if d == d), None)
+        tracked = [e for e in evals[run] if e["success"] >= 1.0]
         summary[label] = {"run": str(run), "env_steps": rows[-1]["env_steps"],
                           "final_deviation_mm": finite[-1] if finite else None,
                           "best_deviation_mm": min(finite) if finite else None,
-                          "final_episode_length": next((v for v in reversed(length) if v == v), None)}
+                          "final_episode_length": next((v for v in reversed(length) if v == v), None),
+                          "early_env_steps": rows[early]["env_steps"], "early_deviation_mm": early_dev,
+                          "early_episode_length": next((v for v in reversed(length[: early + 1]) if v == v), None),
+                          "evaluations": len(evals[run]),
+                          "first_tracked_env_steps": tracked[0]["env_steps"] if tracked else None}
+        if panels == 4 and evals[run]:
+            x = [e["env_steps"] / 1e6 for e in evals[run]]
+            axes[2].plot(x, [e["tracked"] for e in evals[run]], marker=".", label=label)
+            axes[3].plot(x, [e["mpkpe_mm"] for e in evals[run]], marker=".", label=label)
     axes[0].set_ylabel("mean keypoint deviation (mm)")
     axes[1].set_ylabel("mean episode length (control steps)")
+    if panels == 4:
+        axes[2].set_ylabel("share of the clip tracked (evaluation)")
+        axes[3].set_ylabel("MPKPE at evaluation (mm)")
     for ax in axes:
         ax.set_xlabel("environment steps (millions)")
         ax.grid(alpha=0.3)

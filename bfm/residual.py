@@ -15,6 +15,7 @@ proprioception and the clip's full goal instead of z, and its action is the whol
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import torch
@@ -23,6 +24,7 @@ from tensordict import TensorDict
 
 from bfm.checkpoints import deployable
 from bfm.configs import RunConfig, from_dict, to_dict
+from bfm.evaluation import evaluate, make_eval_env
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, BFMPolicy
 from bfm.motion.library import MotionLibrary
@@ -57,6 +59,10 @@ class ResidualTrainConfig:
     # function. From scratch (base "none") the actor is untrained too, and there is no warm-up.
     critic_warmup_iterations: int = 50
     critic_warmup_learning_rate: float = 1.0e-3  # the critic's Adam rate during that warm-up
+    # Iterations between evaluations of the clip (the residual policy from its start, randomisation off, one
+    # world), each a row of evals.jsonl: the success and error curves against samples and the samples it took to
+    # first track the clip to its end. 0: none.
+    eval_interval: int = 25
 
     def termination_for(self, duration_s: float) -> float:
         return min(self.termination_base + self.termination_per_second * duration_s, self.termination_max)
@@ -133,6 +139,7 @@ class ResidualTrainer(ProxyTrainer):
         super().__init__(dataclasses.replace(config, env=env), log_dir, library=library)
         if self.bfm is not None:
             self.critic_warmup_left = config.critic_warmup_iterations  # a resumed run restores its own count
+        self._clip_eval_env: TrackingEnv | None = None  # built at the first evaluation
 
     def build_vec_env(self):
         return ResidualVecEnv(TrackingEnv(self.config.env, self.library), self.bfm)
@@ -150,6 +157,25 @@ class ResidualTrainer(ProxyTrainer):
 
     def mine(self) -> None:  # one clip: nothing to reweight
         return None
+
+    def end_iteration(self, mining, save_interval: int, target: int, last: bool = False) -> None:
+        interval = self.config.eval_interval
+        if interval > 0 and (self.iteration % interval == 0 or self.iteration == target or last):
+            self.evaluate_clip()
+        super().end_iteration(mining, save_interval, target, last)
+
+    def evaluate_clip(self) -> dict:
+        """The clip tracked by the current policy from its start, randomisation off; appended to evals.jsonl."""
+        if self._clip_eval_env is None:
+            self._clip_eval_env = make_eval_env(self.library, self.config.env, randomize=False)
+        result = evaluate(self.policy(), self._clip_eval_env)
+        row = {"iteration": self.iteration, "env_steps": self.env_steps, "success": result.success_rate,
+               "tracked": result.tracked_share, "mpkpe_mm": result.mean("mpkpe")}
+        with open(self.log_dir / "evals.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        self.writer.add_scalar("eval/success", row["success"], self.iteration)
+        self.writer.add_scalar("eval/mpkpe_mm", row["mpkpe_mm"], self.iteration)
+        return row
 
 
 class ResidualPolicy:

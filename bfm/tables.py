@@ -159,6 +159,9 @@ class TableBuilder:
                     entry["success"] = result.success_rate
                     entry["tracked"] = result.tracked_share
                     entry.update({m: result.mean(m) for m in metrics})
+                    # per clip (or window), for comparisons paired over clips (bfm.claims)
+                    entry["clips"] = {c.clip: {"success": c.success, "tracked": c.tracked,
+                                               **{m: c.metrics[m] for m in metrics}} for c in result.clips}
                 out.append(entry)
         return out
 

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Everything under reports/ that comes from a trained BFM, in one go (the command the reports name):
 #   the paper's Tables III and IV (reports/tables), the composition sweep (reports/composition), the t-SNE
-#   of latents (reports/tsne), and residual learning versus PPO from scratch on a held-out clip
-#   (reports/residual). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
+#   of latents (reports/tsne), residual learning versus PPO from scratch on a held-out clip
+#   (reports/residual), and the paper's claims checked against all of these (reports/claims.md and the
+#   table in reports/README.md). The tables are made with randomisation off (TABLES_OUT) and on
+#   (TABLES_OUT/randomized). Baseline rows come from policy files given as BASELINE_<NAME>=path (see
 #   scripts/train_baselines.sh), or every <name>.pt found in BASELINES=<dir> (default checkpoints/baselines);
 #   rows without one say "not trained". TABLES_OUT picks the tables' folder (default reports/tables);
-#   TABLES_ARGS adds options to `bfm eval tables` (e.g. "--config.randomize" for randomisation on).
+#   TABLES_ARGS adds options to `bfm eval tables` (e.g. "--config.max-seconds 10" for quick tables).
 #
-#   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/proxy/proxy.pt scripts/make_reports.sh [tables compose tsne residual]
+#   BFM=checkpoints/bfm/bfm.pt PROXY=checkpoints/proxy/proxy.pt scripts/make_reports.sh [tables compose tsne residual claims]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BFM_FILE=${BFM:-checkpoints/bfm/bfm.pt}
@@ -24,7 +26,7 @@ BASELINES=${BASELINES:-checkpoints/baselines}  # the committed baselines (checkp
 TABLES_OUT=${TABLES_OUT:-reports/tables}
 read -r -a TABLES_ARGS <<< "${TABLES_ARGS:-}"
 STEPS=("$@")
-[ ${#STEPS[@]} -eq 0 ] && STEPS=(tables compose tsne residual)
+[ ${#STEPS[@]} -eq 0 ] && STEPS=(tables compose tsne residual claims)
 B=.venv/bin/bfm
 for step in "${STEPS[@]}"; do
   case "$step" in
@@ -36,7 +38,8 @@ for step in "${STEPS[@]}"; do
         [ -z "$file" ] && [ -f "$BASELINES/$name.pt" ] && file="$BASELINES/$name.pt"
         [ -n "$file" ] && models+=(--config.models."${name//_/-}" "$file")
       done
-      "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --output "$TABLES_OUT" ;;
+      "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --output "$TABLES_OUT"
+      "$B" eval tables "${models[@]}" "${TABLES_ARGS[@]}" --config.randomize --output "$TABLES_OUT/randomized" ;;
     compose)
       "$B" eval compose "$BFM_FILE" --clips "${COMPOSE_CLIPS[@]}" --output reports/composition ;;
     tsne)
@@ -55,6 +58,9 @@ for step in "${STEPS[@]}"; do
         --labels "residual on the frozen BFM" "PPO from scratch" \
         --title "New clip $RESIDUAL_CLIP: residual learning vs scratch, same budget" \
         --output reports/residual/residual_vs_scratch.png ;;
-    *) echo "unknown step '$step' (tables, compose, tsne, residual)" >&2; exit 2 ;;
+    claims)
+      "$B" report claims --tables "$TABLES_OUT/tables.json" "$TABLES_OUT/randomized/tables.json" \
+        --residual reports/residual/residual_vs_scratch.json --readme reports/README.md ;;
+    *) echo "unknown step '$step' (tables, compose, tsne, residual, claims)" >&2; exit 2 ;;
   esac
 done

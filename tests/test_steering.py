@@ -178,6 +178,10 @@ def test_from_scratch_comparison_run_and_the_curves_figure(tmp_path, assets):
     obs = trainer.vec.get_observations()["policy"]
     assert obs.shape[-1] == trainer.env.real_proprio_dim + trainer.env.interface.goal_dim  # proprio + goal, no z
     trainer.train(2, progress=False)
+    # the run's last iteration evaluates the clip (randomisation off): a row of evals.jsonl
+    evals = [json.loads(line) for line in (tmp_path / "scratch" / "evals.jsonl").read_text().splitlines()]
+    assert [e["iteration"] for e in evals] == [2] and evals[0]["env_steps"] == 2 * 4 * 4
+    assert 0.0 <= evals[0]["success"] <= evals[0]["tracked"] <= 1.0 and evals[0]["mpkpe_mm"] > 0
     policy = ResidualPolicy.load(trainer.policy().save(tmp_path / "scratch.pt"))
     torch.testing.assert_close(policy(trainer.env), trainer.policy()(trainer.env))
     with pytest.raises(ValueError, match="base"):
@@ -189,9 +193,15 @@ def test_from_scratch_comparison_run_and_the_curves_figure(tmp_path, assets):
     (other / "progress.jsonl").write_text("".join(
         json.dumps({"iteration": i, "env_steps": 16 * i, "episode_length": 3.0 + i if i > 1 else float("nan"),
                     "mean_link_distance_mm": 90.0 - i if i > 1 else 5.0}) + "\n" for i in range(1, 5)))
+    (other / "evals.jsonl").write_text("".join(
+        json.dumps({"iteration": i, "env_steps": 16 * i, "success": float(i >= 3), "tracked": min(1.0, i / 3),
+                    "mpkpe_mm": 80.0 - i}) + "\n" for i in (2, 3, 4)))
     png, summary = compare_runs([tmp_path / "scratch", other], ["scratch", "residual"], tmp_path / "cmp.png")
     assert png.stat().st_size > 1000
     assert summary["residual"]["best_deviation_mm"] == pytest.approx(87.0)  # of the 10-iteration running mean
     assert summary["scratch"]["env_steps"] == 2 * 4 * 4
+    # first tracked at the first evaluation with success 1; "early" is the row nearest a quarter of the samples
+    assert summary["residual"]["first_tracked_env_steps"] == 48 and summary["residual"]["evaluations"] == 3
+    assert summary["residual"]["early_env_steps"] == 16 and summary["residual"]["early_deviation_mm"] is None
     with pytest.raises(ValueError, match="labels"):
         compare_runs([other], ["a", "b"], tmp_path / "x.png")

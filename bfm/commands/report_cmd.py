@@ -122,4 +122,38 @@ def tsne(checkpoint: Path = Path("checkpoints/bfm/bfm.pt"), output: Path = Path(
     return 0
 
 
-COMMANDS = {"curve": curve, "compare": compare, "mining": mining, "archive": archive}
+def claims(tables: tuple[Path, ...] = (Path("reports/tables/tables.json"),),
+           composition: Path | None = Path("reports/composition/composition.json"),
+           tsne: Path | None = Path("reports/tsne/tsne.json"),
+           residual: Path | None = Path("reports/residual/residual_vs_scratch.json"),
+           output: Path = Path("reports/claims.md"), readme: Path | None = None) -> int:
+    """The paper's five claims checked against the reports' files: per claim agrees / partly / no / not
+    measured, the numbers and the spread (paired standard errors over clips); the rules are in ``bfm.claims``.
+
+    Args:
+        tables: tables.json files of `bfm eval tables` (e.g. randomisation off and on).
+        composition: composition.json of `bfm eval compose` (missing: claim (c) not measured).
+        tsne: tsne.json of `bfm tsne` (missing: claim (e) not measured).
+        residual: The summary JSON of `bfm report compare` over the residual and scratch runs.
+        output: The markdown table to write.
+        readme: Also put the table into this markdown file, between the lines `<!-- claims -->` and
+            `<!-- /claims -->` (which it must hold).
+    """
+    from bfm.claims import check_claims, to_markdown
+
+    table = to_markdown(check_claims(list(tables), composition, tsne, residual))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(table)
+    if readme is not None:
+        text = readme.read_text()
+        start, end = "<!-- claims -->", "<!-- /claims -->"
+        if start not in text or end not in text:
+            raise SystemExit(f"{readme} has no '{start}' ... '{end}' block for the claims table")
+        head, rest = text.split(start, 1)
+        readme.write_text(head + start + "\n" + table + end + rest.split(end, 1)[1])
+    print(table, end="")
+    print(f"wrote {output}" + (f" and the table in {readme}" if readme else ""))
+    return 0
+
+
+COMMANDS = {"claims": claims, "curve": curve, "compare": compare, "mining": mining, "archive": archive}
