@@ -840,6 +840,35 @@ def test_reference_kicks_move_only_the_clips_of_worlds_told_where_to_be(tiny_lib
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
 
 
+def test_a_spread_out_kick_moves_its_clip_by_equal_parts_until_done(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="tracking"), standing_share=0.0)
+    dt = ENV.physics.control_dt
+    cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, place_reference=False,
+                                                              reference_kick_rate=1.0 / dt,
+                                                              reference_kick_size=(0.12, 0.0),
+                                                              reference_kick_duration_s=4 * dt))
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / "drift", library=MotionLibrary(tiny_lib.clips))
+    env = trainer.env
+    trainer._kick_references()  # every world draws a kick and takes its first quarter
+    first = env.ref_shift[:, :2].clone()
+    planned = trainer._drift[:, :2] * 4
+    torch.testing.assert_close(first, planned / 4)
+    assert (planned.norm(dim=-1) >= 0.04 - 1e-5).all() and (planned.norm(dim=-1) <= 0.12 + 1e-5).all()
+    trainer.config = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, reference_kick_rate=0.0))
+    for _ in range(5):  # no new kicks: the three parts left, then nothing more
+        trainer._kick_references()
+    torch.testing.assert_close(env.ref_shift[:, :2], planned)
+    assert (trainer._drift_steps == 0).all()
+    # a kick under way stops when its world's episode starts again
+    trainer.config = cfg
+    trainer._kick_references()
+    trainer._start_episodes(torch.tensor([0]))
+    assert trainer._drift_steps[0] == 0 and (trainer._drift_steps[1:] == 3).all()
+    with pytest.raises(ValueError, match="reference_kick_duration_s"):
+        DAggerTrainer(dataclasses.replace(tiny_config(), dagger=DAggerConfig(reference_kick_duration_s=-1.0)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
 def test_command_switches_give_command_worlds_another_steady_clip_where_the_robot_is(tiny_lib, proxy_checkpoint,
                                                                                        tmp_path):
     cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode="locomotion"), command_goal_prob=1.0,

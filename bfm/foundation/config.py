@@ -136,6 +136,11 @@ class DAggerConfig:
     # the clip's (the teacher's: 33 mm of link error in all). Not in the paper; 0 turns them off.
     reference_kick_rate: float = 0.25
     reference_kick_size: tuple[float, float] = (0.15, 0.15)  # (m, rad) the largest kick: on the floor, about the root
+    # A kick spread over this long (s): the clip drifts from the robot at a steady rate, as an unseen take that
+    # moves faster or slower than the student expects draws away. On the test split's walk forward the
+    # deployed path fell 0.2-0.3 m behind its clip while speeding up and the backward jog 0.5 m, where the
+    # teacher kept within 0.04 and 0.17 m. 0: at once.
+    reference_kick_duration_s: float = 0.0
     # Scale c (in the squared error's units) of a pseudo-Huber loss on each sample's squared action error e,
     # 2c (sqrt(1 + e / c) - 1): e below c counts as e, far above as 2 sqrt(c e), so a sample's pull grows with
     # its error's norm rather than its square. None: the plain squared error. The errors are heavy-tailed:

@@ -117,8 +117,13 @@ class DAggerTrainer(RunFolder):
         # rate), restarted from the robot's own velocity when its episode starts
         self.robot_velocity = torch.zeros(self.env.num_envs, 3)
         self._fresh_velocity = torch.ones(self.env.num_envs, dtype=torch.bool)
-        if config.dagger.reference_kick_rate < 0 or min(config.dagger.reference_kick_size) < 0:
-            raise ValueError("reference_kick_rate and reference_kick_size must be at least 0")
+        if (config.dagger.reference_kick_rate < 0 or min(config.dagger.reference_kick_size) < 0
+                or config.dagger.reference_kick_duration_s < 0):
+            raise ValueError("reference_kick_rate, reference_kick_size and reference_kick_duration_s must be "
+                             "at least 0")
+        # a spread-out kick's offset per control step, and the steps it has left, per world
+        self._drift = torch.zeros(self.env.num_envs, 3)
+        self._drift_steps = torch.zeros(self.env.num_envs, dtype=torch.long)
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -176,19 +181,25 @@ class DAggerTrainer(RunFolder):
 
     def _kick_references(self) -> None:
         """Move the clips of some worlds whose mask places the robot (DAggerConfig.reference_kick_rate,
-        reference_kick_size): the teacher's label from there is a catch-up the goal shows."""
+        reference_kick_size): the teacher's label from there is a catch-up the goal shows. A kick spread over
+        reference_kick_duration_s moves its clip by an equal part every control step until it is done."""
         env, cfg = self.env, self.config.dagger
         n = env.num_envs
         chance = torch.rand(n, generator=self.generator) < cfg.reference_kick_rate * env.dt
         worlds = torch.nonzero(chance & env.interface.places(self.masks)).squeeze(-1)
-        if len(worlds) == 0:
-            return
-        distance, yaw = cfg.reference_kick_size
-        draw = torch.rand(len(worlds), 3, generator=self.generator)
-        reach = distance * (1.0 + 2.0 * draw[:, 0]) / 3.0
-        angle = 2.0 * torch.pi * draw[:, 1]
-        offset = torch.stack((reach * torch.cos(angle), reach * torch.sin(angle), yaw * (2.0 * draw[:, 2] - 1.0)), -1)
-        env.shift_reference(worlds, offset)
+        if len(worlds):
+            distance, yaw = cfg.reference_kick_size
+            draw = torch.rand(len(worlds), 3, generator=self.generator)
+            reach = distance * (1.0 + 2.0 * draw[:, 0]) / 3.0
+            angle = 2.0 * torch.pi * draw[:, 1]
+            offset = torch.stack((reach * torch.cos(angle), reach * torch.sin(angle),
+                                  yaw * (2.0 * draw[:, 2] - 1.0)), -1)
+            steps = max(1, round(cfg.reference_kick_duration_s / env.dt))
+            self._drift[worlds], self._drift_steps[worlds] = offset / steps, steps
+        drifting = torch.nonzero(self._drift_steps > 0).squeeze(-1)
+        if len(drifting):
+            env.shift_reference(drifting, self._drift[drifting])
+            self._drift_steps[drifting] -= 1
 
     def _switch_commands(self) -> None:
         """Swap some command worlds' clips for other clips with steady commands, mid-episode
@@ -261,6 +272,7 @@ class DAggerTrainer(RunFolder):
         self.masks[worlds] = self._episode_masks(worlds)
         self.command_worlds[worlds] = self._command_flags(worlds)
         self._fresh_velocity[worlds] = True
+        self._drift_steps[worlds] = 0  # a kick under way ends with its episode
 
     def _command_flags(self, worlds: torch.Tensor) -> torch.Tensor:
         """Which of these worlds, in the locomotion mode's mask on a clip with a steady command, are given
