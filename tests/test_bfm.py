@@ -16,7 +16,7 @@ from bfm.foundation.dagger import DAggerTrainer
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
 from bfm.foundation.policy import BFMPolicy
-from bfm.foundation.training_clips import take_base_name
+from bfm.foundation.training_clips import styled_clips, take_base_name
 from bfm.goals import command_track
 from bfm.interface import INTERFACE
 from bfm.metrics import planar_velocity
@@ -25,6 +25,7 @@ from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
+from bfm.robot import JOINT_NAMES_29
 from bfm.rotations import quat_to_rpy, wrap_angle
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
@@ -687,6 +688,15 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                                     "stand@style1"]
     assert (styled.library.weights / styled.library.weights.sum()).tolist()[2:] == pytest.approx([0.1] + [0.05] * 4)
     assert take_base_name("walk@style1") == "walk"
+    # with style_leg_bend each variant also bends its knees by a draw from the range
+    bent = styled_clips(tiny_config(styled_category="all", styles_per_clip=2, styled_share=0.2,
+                                    style_leg_bend=(0.1, 0.1)), MotionLibrary(tiny_lib.clips))
+    plain = styled_clips(tiny_config(styled_category="all", styles_per_clip=2, styled_share=0.2),
+                         MotionLibrary(tiny_lib.clips))
+    knee = JOINT_NAMES_29.index("left_knee_joint")
+    assert [c.name for c in bent] == [c.name for c in plain]
+    for b, p in zip(bent, plain, strict=True):
+        np.testing.assert_allclose(b.joint_pos[:, knee] - p.joint_pos[:, knee], 0.1, atol=1e-6)
     # named walks with shorter strides, each take also entered from standing, share theirs
     short = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
                                       strided_share=0.1),

@@ -289,3 +289,39 @@ def test_style_variants_change_the_arms_and_keep_the_legs_and_root():
         restyled(clip, np.full(29, np.nan), np.ones(29), "bad")
     with pytest.raises(ValueError, match=">= 0"):
         style_variants(clip, -1)
+
+
+def test_bent_legs_keep_the_feet_on_the_floor_and_their_pitch(assets):
+    from bfm.kinematics import G1Kinematics
+    from bfm.motion.styles import leg_bent, style_variants
+    from bfm.robot import BODY_NAMES
+
+    t = np.linspace(0, 1, 51)[:, None]
+    joints = np.zeros((51, 29))
+    knees = [JOINT_NAMES_29.index(n) for n in ("left_knee_joint", "right_knee_joint")]
+    joints[:, knees] = 0.3 + 0.2 * np.sin(6 * t)  # a gait-like knee swing
+    clip = MotionClip("walk", 50.0, np.c_[t, np.zeros((51, 1)), np.full_like(t, 0.75)],
+                      np.tile([1.0, 0, 0, 0], (51, 1)), joints)
+    kinematics = G1Kinematics.from_assets()
+    bent = leg_bent(clip, 0.2, "walk@bent", kinematics)
+    moved = bent.joint_pos - clip.joint_pos
+    for name, share in (("left_knee_joint", 1.0), ("left_hip_pitch_joint", -0.5), ("right_ankle_pitch_joint", -0.5),
+                        ("left_shoulder_pitch_joint", 0.0), ("left_hip_roll_joint", 0.0)):
+        np.testing.assert_allclose(moved[:, JOINT_NAMES_29.index(name)], 0.2 * share, atol=1e-9)
+    feet = [BODY_NAMES.index(f) for f in ("left_ankle_roll_link", "right_ankle_roll_link")]
+    before, after = (kinematics.body_poses(c.root_pos, c.root_quat, c.joint_pos)[0][:, feet, 2].min(-1)
+                     for c in (clip, bent))
+    np.testing.assert_allclose(after, before, atol=1e-9)  # the lower foot where it was: the root came down
+    assert (bent.root_pos[:, 2] < clip.root_pos[:, 2] - 0.005).all()
+    np.testing.assert_allclose(bent.root_lin_vel[1:-1, 2], np.gradient(bent.root_pos[:, 2], 0.02)[1:-1], atol=1e-6)
+    # variants without a bend are those of before; with one, their other draws are the same
+    plain = style_variants(clip, 2, seed=3)
+    with_bend = style_variants(clip, 2, seed=3, leg_bend=(0.05, 0.15), kinematics=kinematics)
+    arms = [i for i, n in enumerate(JOINT_NAMES_29) if "elbow" in n]
+    np.testing.assert_allclose(with_bend[0].joint_pos[:, arms], plain[0].joint_pos[:, arms])
+    extra = with_bend[0].joint_pos[:, knees[0]] - plain[0].joint_pos[:, knees[0]]
+    assert 0.05 <= extra.mean() <= 0.15 and np.ptp(extra) < 1e-9
+    with pytest.raises(ValueError, match="leg_bend"):
+        style_variants(clip, 1, leg_bend=(0.2, 0.1))
+    with pytest.raises(ClipError, match="finite"):
+        leg_bent(clip, float("nan"), "bad", kinematics)

@@ -356,6 +356,11 @@ class BFMTrainConfig:
     # randomisation off), on which that error was 1.8-7.3. 0: none.
     styled_category: str = "locomotion+turning"
     styles_per_clip: int = 6  # style variants of each of those clips
+    # Range (rad) of the extra knee bend drawn per style variant, hips and ankles pitched back by half of it each
+    # and the root lowered by what the feet rose (bfm.motion.styles.leg_bent). The test split's backward jog
+    # stands 0.14 rad deeper in the knees than the train take; the teacher tracks the walks, jogs and sidestep
+    # bent by -0.08 to +0.25 (29-68 mm, randomisation off). (0, 0): the legs as they are.
+    style_leg_bend: tuple[float, float] = (0.0, 0.0)
     styled_share: float = 0.0  # the style variants' share of episode starts, all together
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides

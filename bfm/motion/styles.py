@@ -11,7 +11,9 @@ these do not change what the legs must do.
 
 Each variant offsets every joint of a group by a constant drawn from +-``offset`` (rad) and scales its swing
 about the clip's mean by a factor drawn from [1 - swing, 1 + swing], within the joint's limits; the root, the
-legs' pitch joints, the knees and the ankles stay as they are, so the feet keep their contacts.
+legs' pitch joints, the knees and the ankles stay as they are, so the feet keep their contacts. A variant may also
+bend its legs (``leg_bent``: the test takes of the jogs stand up to 0.14 rad deeper in the knees): the knees, hips
+and ankles move together and the root is lowered by what the feet rose.
 """
 
 from __future__ import annotations
@@ -74,13 +76,57 @@ def restyled(clip: MotionClip, offset: np.ndarray, swing: np.ndarray, name: str)
                       joint_vel=joint_vel, source=f"{clip.source} [style]")
 
 
+# The joints a leg bend moves: the knee by the bend, the hip's and the ankle's pitch each by half of it the other
+# way, so the foot keeps its pitch to the pelvis.
+_BEND_SHARES = {"hip_pitch": -0.5, "knee": 1.0, "ankle_pitch": -0.5}
+_FEET = ("left_ankle_roll_link", "right_ankle_roll_link")
+
+
+def leg_bent(clip: MotionClip, bend: float, name: str, kinematics=None) -> MotionClip:
+    """``clip`` with both knees bent ``bend`` rad more (less where negative), hips and ankles pitched back by
+    half of it each, within the joints' limits, and the root lowered at every frame by what its lower foot
+    rose, so the feet keep meeting the floor; the root's vertical velocity follows."""
+    from bfm.kinematics import G1Kinematics
+    from bfm.robot import BODY_NAMES
+
+    if not np.isfinite(bend):
+        raise ClipError(f"clip '{clip.name}': a leg bend must be finite, got {bend}")
+    offset = np.zeros(len(JOINT_NAMES_29))
+    for i, joint in enumerate(JOINT_NAMES_29):
+        offset[i] = next((share * bend for part, share in _BEND_SHARES.items() if part in joint), 0.0)
+    bent = restyled(clip, offset, np.ones(len(JOINT_NAMES_29)), name)
+    kinematics = kinematics if kinematics is not None else G1Kinematics.from_assets()
+    feet = [BODY_NAMES.index(f) for f in _FEET]
+    before = kinematics.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)[0][:, feet, 2].min(-1)
+    after = kinematics.body_poses(clip.root_pos, clip.root_quat, bent.joint_pos)[0][:, feet, 2].min(-1)
+    drop = after - before  # (T,) how far the lower foot rose with the bend
+    root_pos = clip.root_pos.copy()
+    root_pos[:, 2] -= drop
+    root_lin_vel = clip.root_lin_vel.copy()
+    root_lin_vel[:, 2] -= np.gradient(drop, 1.0 / clip.fps) if len(drop) > 1 else 0.0
+    return MotionClip(name=name, fps=clip.fps, root_pos=root_pos, root_quat=clip.root_quat,
+                      joint_pos=bent.joint_pos, root_lin_vel=root_lin_vel, root_ang_vel=clip.root_ang_vel,
+                      joint_vel=bent.joint_vel, source=f"{clip.source} [leg bend]")
+
+
 def style_variants(clip: MotionClip, count: int, seed: int = 0,
-                   styles: tuple[JointStyle, ...] = DEFAULT_STYLES) -> list[MotionClip]:
+                   styles: tuple[JointStyle, ...] = DEFAULT_STYLES, leg_bend: tuple[float, float] = (0.0, 0.0),
+                   kinematics=None) -> list[MotionClip]:
     """``count`` variants of ``clip``, ``<name>@style<k>``, each with its own draw of every group's offsets and
-    swings. The draws depend on ``seed`` and the clip's name only, so a run gets the same variants on resume."""
+    swings, and where ``leg_bend`` spans a range, a leg bend drawn from it (``leg_bent``). The draws depend on
+    ``seed`` and the clip's name only, so a run gets the same variants on resume; the bends come from a stream
+    of their own, so the other draws are those of variants without bends."""
     if count < 0:
         raise ValueError(f"a clip's number of style variants must be >= 0, got {count}")
+    low, high = leg_bend
+    if not (np.isfinite(low) and np.isfinite(high) and low <= high):
+        raise ValueError(f"leg_bend must be a finite range (low, high), got {leg_bend}")
     rng = np.random.default_rng([seed, *clip.name.encode()])
+    bends = np.random.default_rng([seed, 1, *clip.name.encode()]).uniform(low, high, count)
+    if (low, high) != (0.0, 0.0) and kinematics is None:
+        from bfm.kinematics import G1Kinematics
+
+        kinematics = G1Kinematics.from_assets()
     variants = []
     for k in range(count):
         offset, swing = np.zeros(len(JOINT_NAMES_29)), np.ones(len(JOINT_NAMES_29))
@@ -89,5 +135,8 @@ def style_variants(clip: MotionClip, count: int, seed: int = 0,
                    if any(part in n for part in style.joints) and "wrist" not in n]
             offset[idx] = rng.uniform(-style.offset, style.offset, len(idx))
             swing[idx] = rng.uniform(1.0 - style.swing, 1.0 + style.swing, len(idx))
-        variants.append(restyled(clip, offset, swing, f"{clip.name}{STYLED_MARK}{k}"))
+        variant = restyled(clip, offset, swing, f"{clip.name}{STYLED_MARK}{k}")
+        if (low, high) != (0.0, 0.0):
+            variant = leg_bent(variant, float(bends[k]), variant.name, kinematics)
+        variants.append(variant)
     return variants
