@@ -67,10 +67,8 @@ class Comparison:
 
     def close(self) -> bool:
         """Not behind by more than the specialist margins."""
-        se_share = self.tracked_se if math.isfinite(self.tracked_se) else 0.0
-        se_error = self.error_se if math.isfinite(self.error_se) else 0.0
-        return (self.tracked >= -max(CLOSE_SHARE, 2 * se_share)
-                and self.error <= max(CLOSE_ERROR * abs(self.error_b), 2 * se_error))
+        return (self.tracked >= -max(CLOSE_SHARE, 2 * _known(self.tracked_se))
+                and self.error <= max(CLOSE_ERROR * abs(self.error_b), 2 * _known(self.error_se)))
 
     def text(self, error_name: str) -> str:
         return (f"tracked {self.tracked:+.2f} +- {_se(self.tracked_se)}, {error_name} {self.error:+.3g} +- "
@@ -86,14 +84,19 @@ class Claim:
     spread: str
 
 
+def _known(se: float) -> float:
+    """A standard error, 0 where it is unknown (one clip in common)."""
+    return se if math.isfinite(se) else 0.0
+
+
 def _beyond(difference: float, se: float) -> int:
     """+1 / -1 when the difference exceeds one standard error (any nonzero one when SE is unknown), else 0."""
-    bound = se if math.isfinite(se) else 0.0
+    bound = _known(se)
     return 1 if difference > bound else -1 if difference < -bound else 0
 
 
-def _se(value: float, spec: str = ".2f") -> str:
-    return format(value, spec) if math.isfinite(value) else "n/a"
+def _se(value: float | None, spec: str = ".2f") -> str:
+    return format(value, spec) if value is not None and math.isfinite(value) else "n/a"
 
 
 def _verdict(checks: list[bool]) -> str:
@@ -218,8 +221,7 @@ def claim_d(residual: dict | None) -> Claim:
         first = r.get("first_tracked_env_steps")
         deviation, length = r.get("early_deviation_mm"), r.get("early_episode_length")
         return (f"at {EARLY_FRACTION:.0%} of {r['env_steps'] / 1e6:.2f} M samples deviation "
-                f"{_se(deviation if deviation is not None else float('nan'), '.1f')} mm, episodes "
-                f"{_se(length if length is not None else float('nan'), '.0f')} steps; "
+                f"{_se(deviation, '.1f')} mm, episodes {_se(length, '.0f')} steps; "
                 + (f"first tracked at {first / 1e6:.2f} M" if first is not None else "never tracked"))
 
     return Claim("d", statement, _verdict(checks), f"residual: {one(res)}<br>scratch: {one(scratch)}",
@@ -236,8 +238,7 @@ def claim_e(tsne: dict | None) -> Claim:
     ratio = (latent.get("mirror") or {}).get("ratio")
     checks = [c for c in (None if sil is None else sil >= SILHOUETTE_BAR,
                           None if ratio is None else ratio < MIRROR_BAR) if c is not None]
-    numbers = (f"silhouette {_se(sil if sil is not None else float('nan'))} (bar {SILHOUETTE_BAR}), "
-               f"mirror ratio {_se(ratio if ratio is not None else float('nan'))} (bar < {MIRROR_BAR:g})")
+    numbers = f"silhouette {_se(sil)} (bar {SILHOUETTE_BAR}), mirror ratio {_se(ratio)} (bar < {MIRROR_BAR:g})"
     return Claim("e", statement, _verdict(checks), numbers, "one checkpoint")
 
 
@@ -258,6 +259,18 @@ def check_claims(tables: list[Path], composition: Path | None = None, tsne: Path
         raise FileNotFoundError(f"no tables at {missing}: make them with `bfm eval tables`")
     return [claim_a(loaded), claim_b(loaded), claim_c(read_optional(composition)),
             claim_d(read_optional(residual)), claim_e(read_optional(tsne))]
+
+
+README_START, README_END = "<!-- claims -->", "<!-- /claims -->"
+
+
+def put_into_readme(readme: Path, table: str) -> None:
+    """Replace what ``readme`` holds between the lines README_START and README_END with ``table``."""
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        raise ValueError(f"{readme} has no '{README_START}' ... '{README_END}' block for the claims table")
+    head, rest = text.split(README_START, 1)
+    readme.write_text(head + README_START + "\n" + table + README_END + rest.split(README_END, 1)[1])
 
 
 def to_markdown(claims: list[Claim]) -> str:

@@ -32,6 +32,11 @@ def _smooth(values, k=10):
     return out
 
 
+def _last_finite(values: list[float], upto: int | None = None) -> float | None:
+    """The last value that is not NaN (of the first ``upto + 1``), or None."""
+    return next((v for v in reversed(values[: None if upto is None else upto + 1]) if v == v), None)
+
+
 # "Early" in a run's summary: this share of its samples (the paper's residual claim is about early training).
 EARLY_FRACTION = 0.25
 
@@ -67,14 +72,13 @@ def compare_runs(runs: list[Path], labels: list[str], output: Path, title: str =
         axes[1].plot(steps, length, label=label)
         finite = [d for d in dev if d == d]
         early = min(range(len(rows)), key=lambda i: abs(rows[i]["env_steps"] - EARLY_FRACTION * rows[-1]["env_steps"]))
-        early_dev = next((d for d in reversed(dev[: early + 1]) if d == d), None)
         tracked = [e for e in evals[run] if e["success"] >= 1.0]
         summary[label] = {"run": str(run), "env_steps": rows[-1]["env_steps"],
                           "final_deviation_mm": finite[-1] if finite else None,
                           "best_deviation_mm": min(finite) if finite else None,
-                          "final_episode_length": next((v for v in reversed(length) if v == v), None),
-                          "early_env_steps": rows[early]["env_steps"], "early_deviation_mm": early_dev,
-                          "early_episode_length": next((v for v in reversed(length[: early + 1]) if v == v), None),
+                          "final_episode_length": _last_finite(length),
+                          "early_env_steps": rows[early]["env_steps"], "early_deviation_mm": _last_finite(dev, early),
+                          "early_episode_length": _last_finite(length, early),
                           "evaluations": len(evals[run]),
                           "first_tracked_env_steps": tracked[0]["env_steps"] if tracked else None}
         if panels == 4 and evals[run]:

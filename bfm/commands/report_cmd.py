@@ -139,18 +139,16 @@ def claims(tables: tuple[Path, ...] = (Path("reports/tables/tables.json"),),
         readme: Also put the table into this markdown file, between the lines `<!-- claims -->` and
             `<!-- /claims -->` (which it must hold).
     """
-    from bfm.claims import check_claims, to_markdown
+    from bfm.claims import check_claims, put_into_readme, to_markdown
 
     table = to_markdown(check_claims(list(tables), composition, tsne, residual))
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(table)
     if readme is not None:
-        text = readme.read_text()
-        start, end = "<!-- claims -->", "<!-- /claims -->"
-        if start not in text or end not in text:
-            raise SystemExit(f"{readme} has no '{start}' ... '{end}' block for the claims table")
-        head, rest = text.split(start, 1)
-        readme.write_text(head + start + "\n" + table + end + rest.split(end, 1)[1])
+        try:
+            put_into_readme(readme, table)
+        except ValueError as error:
+            raise SystemExit(str(error)) from None
     print(table, end="")
     print(f"wrote {output}" + (f" and the table in {readme}" if readme else ""))
     return 0

@@ -181,14 +181,8 @@ def styled_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
     if config.styles_per_clip < 1:
         raise ValueError(f"styles_per_clip must be >= 1 where styled_share > 0, got {config.styles_per_clip}")
     names = category_names(config.styled_category, split)
-    kinematics = None
-    if tuple(config.style_leg_bend) != (0.0, 0.0):
-        from bfm.kinematics import G1Kinematics
-
-        kinematics = G1Kinematics.from_assets()
     return [v for c in split.clips if c.name in names
-            for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend),
-                                    kinematics=kinematics)]
+            for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend))]
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:

@@ -19,6 +19,7 @@ and ankles move together and the root is lowered by what the feet rose.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -82,11 +83,19 @@ _BEND_SHARES = {"hip_pitch": -0.5, "knee": 1.0, "ankle_pitch": -0.5}
 _FEET = ("left_ankle_roll_link", "right_ankle_roll_link")
 
 
+@functools.lru_cache(maxsize=1)
+def _fetched_kinematics():
+    """The fetched G1's kinematics, built once per process for every bend."""
+    from bfm.kinematics import G1Kinematics
+
+    return G1Kinematics.from_assets()
+
+
 def leg_bent(clip: MotionClip, bend: float, name: str, kinematics=None) -> MotionClip:
     """``clip`` with both knees bent ``bend`` rad more (less where negative), hips and ankles pitched back by
     half of it each, within the joints' limits, and the root lowered at every frame by what its lower foot
-    rose, so the feet keep meeting the floor; the root's vertical velocity follows."""
-    from bfm.kinematics import G1Kinematics
+    rose, so the feet keep meeting the floor; the root's vertical velocity follows. ``kinematics``: a
+    ``G1Kinematics`` (default: the fetched robot's)."""
     from bfm.robot import BODY_NAMES
 
     if not np.isfinite(bend):
@@ -95,7 +104,7 @@ def leg_bent(clip: MotionClip, bend: float, name: str, kinematics=None) -> Motio
     for i, joint in enumerate(JOINT_NAMES_29):
         offset[i] = next((share * bend for part, share in _BEND_SHARES.items() if part in joint), 0.0)
     bent = restyled(clip, offset, np.ones(len(JOINT_NAMES_29)), name)
-    kinematics = kinematics if kinematics is not None else G1Kinematics.from_assets()
+    kinematics = kinematics if kinematics is not None else _fetched_kinematics()
     feet = [BODY_NAMES.index(f) for f in _FEET]
     before = kinematics.body_poses(clip.root_pos, clip.root_quat, clip.joint_pos)[0][:, feet, 2].min(-1)
     after = kinematics.body_poses(clip.root_pos, clip.root_quat, bent.joint_pos)[0][:, feet, 2].min(-1)
@@ -123,10 +132,6 @@ def style_variants(clip: MotionClip, count: int, seed: int = 0,
         raise ValueError(f"leg_bend must be a finite range (low, high), got {leg_bend}")
     rng = np.random.default_rng([seed, *clip.name.encode()])
     bends = np.random.default_rng([seed, 1, *clip.name.encode()]).uniform(low, high, count)
-    if (low, high) != (0.0, 0.0) and kinematics is None:
-        from bfm.kinematics import G1Kinematics
-
-        kinematics = G1Kinematics.from_assets()
     variants = []
     for k in range(count):
         offset, swing = np.zeros(len(JOINT_NAMES_29)), np.ones(len(JOINT_NAMES_29))
