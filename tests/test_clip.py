@@ -289,6 +289,18 @@ def test_style_variants_change_the_arms_and_keep_the_legs_and_root():
         restyled(clip, np.full(29, np.nan), np.ones(29), "bad")
     with pytest.raises(ValueError, match=">= 0"):
         style_variants(clip, -1)
+    # with a retime range each variant also plays at its own speed: same poses, frame rate and velocities scaled
+    paced = style_variants(clip, 2, seed=3, retime=(0.8, 1.2))
+    for variant, plain in zip(paced, (first, second), strict=True):
+        factor = variant.fps / clip.fps
+        assert 0.8 <= factor <= 1.2 and variant.name == plain.name
+        np.testing.assert_allclose(variant.joint_pos, plain.joint_pos)
+        np.testing.assert_allclose(variant.joint_vel, plain.joint_vel * factor)
+        np.testing.assert_allclose(variant.root_lin_vel, plain.root_lin_vel * factor)
+    assert paced[0].fps != paced[1].fps
+    for bad in ((1.2, 0.8), (0.0, 1.0), (1.0, float("inf"))):
+        with pytest.raises(ValueError, match="retime"):
+            style_variants(clip, 1, retime=bad)
 
 
 def test_bent_legs_keep_the_feet_on_the_floor_and_their_pitch(assets):

@@ -361,6 +361,10 @@ class BFMTrainConfig:
     # stands 0.14 rad deeper in the knees than the train take; the teacher tracks the walks, jogs and sidestep
     # bent by -0.08 to +0.25 (29-68 mm, randomisation off). (0, 0): the legs as they are.
     style_leg_bend: tuple[float, float] = (0.0, 0.0)
+    # Range of the speed factor drawn per style variant (MotionClip.retimed). The test takes of the walks and jogs
+    # go 0.85-1.18x the speed of the train takes of the same motions, at 0.96-1.25x their cadence; the
+    # retimed_clips above are played faster or slower but keep the train take's posture. (1, 1): as recorded.
+    style_retime: tuple[float, float] = (1.0, 1.0)
     styled_share: float = 0.0  # the style variants' share of episode starts, all together
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides

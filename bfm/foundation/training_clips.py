@@ -182,7 +182,8 @@ def styled_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
         raise ValueError(f"styles_per_clip must be >= 1 where styled_share > 0, got {config.styles_per_clip}")
     names = category_names(config.styled_category, split)
     return [v for c in split.clips if c.name in names
-            for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend))]
+            for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend),
+                                      retime=tuple(config.style_retime))]
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:

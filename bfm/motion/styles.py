@@ -13,7 +13,9 @@ Each variant offsets every joint of a group by a constant drawn from +-``offset`
 about the clip's mean by a factor drawn from [1 - swing, 1 + swing], within the joint's limits; the root, the
 legs' pitch joints, the knees and the ankles stay as they are, so the feet keep their contacts. A variant may also
 bend its legs (``leg_bent``: the test takes of the jogs stand up to 0.14 rad deeper in the knees): the knees, hips
-and ankles move together and the root is lowered by what the feet rose.
+and ankles move together and the root is lowered by what the feet rose. And it may be played faster or slower
+(``style_variants``' ``retime``: the test takes walk and jog 10-25% faster or slower, at another cadence, than
+the train takes of the same motions), so that posture, bend and pace vary together as another performer's do.
 """
 
 from __future__ import annotations
@@ -118,20 +120,29 @@ def leg_bent(clip: MotionClip, bend: float, name: str, kinematics=None) -> Motio
                       joint_vel=bent.joint_vel, source=f"{clip.source} [leg bend]")
 
 
+def _checked_range(value: tuple[float, float], what: str, positive: bool = False) -> tuple[float, float]:
+    low, high = value
+    if not (np.isfinite(low) and np.isfinite(high) and low <= high) or (positive and low <= 0):
+        raise ValueError(f"{what} must be a finite range (low, high){' of positive numbers' if positive else ''}, "
+                         f"got {value}")
+    return float(low), float(high)
+
+
 def style_variants(clip: MotionClip, count: int, seed: int = 0,
                    styles: tuple[JointStyle, ...] = DEFAULT_STYLES, leg_bend: tuple[float, float] = (0.0, 0.0),
-                   kinematics=None) -> list[MotionClip]:
+                   retime: tuple[float, float] = (1.0, 1.0), kinematics=None) -> list[MotionClip]:
     """``count`` variants of ``clip``, ``<name>@style<k>``, each with its own draw of every group's offsets and
-    swings, and where ``leg_bend`` spans a range, a leg bend drawn from it (``leg_bent``). The draws depend on
-    ``seed`` and the clip's name only, so a run gets the same variants on resume; the bends come from a stream
-    of their own, so the other draws are those of variants without bends."""
+    swings; where ``leg_bend`` spans a range, a leg bend drawn from it (``leg_bent``); where ``retime`` does,
+    played at a speed factor drawn from it (``MotionClip.retimed``: poses as they were, velocities scaled). The
+    draws depend on ``seed`` and the clip's name only, so a run gets the same variants on resume; bends and
+    speeds come from streams of their own, so the other draws are those of variants without them."""
     if count < 0:
         raise ValueError(f"a clip's number of style variants must be >= 0, got {count}")
-    low, high = leg_bend
-    if not (np.isfinite(low) and np.isfinite(high) and low <= high):
-        raise ValueError(f"leg_bend must be a finite range (low, high), got {leg_bend}")
+    low, high = _checked_range(leg_bend, "leg_bend")
+    slow, fast = _checked_range(retime, "retime", positive=True)
     rng = np.random.default_rng([seed, *clip.name.encode()])
     bends = np.random.default_rng([seed, 1, *clip.name.encode()]).uniform(low, high, count)
+    speeds = np.random.default_rng([seed, 2, *clip.name.encode()]).uniform(slow, fast, count)
     variants = []
     for k in range(count):
         offset, swing = np.zeros(len(JOINT_NAMES_29)), np.ones(len(JOINT_NAMES_29))
@@ -143,5 +154,7 @@ def style_variants(clip: MotionClip, count: int, seed: int = 0,
         variant = restyled(clip, offset, swing, f"{clip.name}{STYLED_MARK}{k}")
         if (low, high) != (0.0, 0.0):
             variant = leg_bent(variant, float(bends[k]), variant.name, kinematics)
+        if (slow, fast) != (1.0, 1.0):
+            variant = dataclasses.replace(variant.retimed(float(speeds[k])), name=variant.name)
         variants.append(variant)
     return variants
