@@ -1081,3 +1081,20 @@ def test_history_dropout_cuts_histories_to_their_last_frames(tiny_lib, proxy_che
     trainer = DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, history_dropout=0.5)),
                             proxy_checkpoint, tmp_path / "d", library=tiny_lib)
     trainer.train(1, progress=False)
+
+
+def test_action_noise_moves_the_executed_actions_and_keeps_the_labels(tiny_lib, proxy_checkpoint, tmp_path):
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, num_steps_per_env=1))
+    plain = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / "plain", library=tiny_lib)
+    noisy = DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, action_noise=0.5)),
+                          proxy_checkpoint, tmp_path / "noisy", library=tiny_lib)
+    noisy.model.load_state_dict(plain.model.state_dict())
+    first, second = plain.collect(), noisy.collect()
+    for key in ("proprio", "privileged", "teacher"):  # the same start, so the same states and labels
+        torch.testing.assert_close(first[key], second[key])
+    moved = noisy.env.action - plain.env.action  # what each env executed
+    assert 0.4 < float(moved.std()) < 0.6
+    with pytest.raises(ValueError, match="action_noise"):
+        DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, action_noise=-0.1)),
+                      proxy_checkpoint, tmp_path / "bad", library=tiny_lib)

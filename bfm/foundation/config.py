@@ -169,6 +169,14 @@ class DAggerConfig:
     # states went from 0.23 to 2.05 on the train backward jog when its history was cut to the last 5 frames,
     # and from 10.7 to 11.3 on the test take of that jog, where the history told it nothing. 0: none.
     history_dropout: float = 0.0
+    # Std of Gaussian noise added to each rollout world's executed action (the student's action units; targets
+    # move by action_scale times it), drawn afresh each control step; the labels stay the teacher's on the
+    # states the noisy actions reach (DART, Laskey et al., 2017). With the teacher driving on the test takes,
+    # the encoder's path erred about as much as the deployed one (squared action error per step 4.16 and 4.49
+    # at iteration 21625; the train takes: 0.1-0.3): the privileged state did not help it, so the students
+    # lacked states like those, not information. Their per-joint error there is ~0.35, on the train takes
+    # ~0.09. 0: the actions as decoded.
+    action_noise: float = 0.0
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)
     mixed_precision: str = "auto"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -124,6 +125,8 @@ class DAggerTrainer(RunFolder):
         # a spread-out kick's offset per control step, and the steps it has left, per world
         self._drift = torch.zeros(self.env.num_envs, 3)
         self._drift_steps = torch.zeros(self.env.num_envs, dtype=torch.long)
+        if not (math.isfinite(config.dagger.action_noise) and config.dagger.action_noise >= 0):
+            raise ValueError(f"action_noise must be a finite std >= 0, got {config.dagger.action_noise}")
         if config.dagger.robust_scale is not None and not config.dagger.robust_scale > 0:
             raise ValueError("robust_scale must be > 0 (or None for the plain squared error)")
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
@@ -169,6 +172,8 @@ class DAggerTrainer(RunFolder):
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher, velocity),
                                  strict=True):
                 store[key].append(value)
+            if self.config.dagger.action_noise > 0:  # explores states near the student's own (the labels stay)
+                action = action + self.config.dagger.action_noise * torch.randn(action.shape, generator=self.generator)
             result = env.step_targets(env.action_to_target(action, ACTION_ANCHOR), action=action)
             if result.done.any():
                 done = torch.nonzero(result.done).squeeze(-1)
