@@ -11,7 +11,7 @@ from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
-from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl, load_cvae_weights
 from bfm.foundation.dagger import DAggerTrainer
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
@@ -297,16 +297,20 @@ def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tm
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
-def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_checkpoint, tmp_path):
+@pytest.mark.parametrize("skips", [False, True])
+def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_checkpoint, tmp_path, skips):
     from bfm.foundation.cvae import FoldedBFM
 
-    trainer = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    config = dataclasses.replace(tiny_config(), cvae=dataclasses.replace(TINY_CVAE, linear_skips=skips))
+    trainer = DAggerTrainer(config, proxy_checkpoint, tmp_path, library=tiny_lib)
     batch = trainer.collect()
     model = trainer.model
     # normaliser means and spreads away from 0 and 1, so that a fold that drops them shows
     model.update_normalizers(batch["proprio"], batch["goal"] * 3.0 + 1.0, batch["privileged"])
     with torch.no_grad():  # trained-looking weights on every input, the mask flags' columns included
-        for layer in (model.prior[0], model.decoder[0]):
+        layers = [model.prior[0], model.decoder[0]]
+        layers += [model.prior_skip, model.decoder_skip] if skips else []
+        for layer in layers:
             layer.weight.normal_(0.0, 0.05)
     folded = FoldedBFM(model)
     proprio, goal, mask = batch["proprio"][:9], batch["goal"][:9], batch["mask"][:9]
@@ -545,6 +549,15 @@ def test_a_run_starts_from_a_policy_file_of_the_same_teacher(tiny_lib, proxy_che
         assert torch.equal(a, b)
     fresh.train(1, progress=False)
     assert fresh.iteration == 3
+    # a run that adds linear skips starts from a file without them: the same actions, the skips at zero
+    skipped = DAggerTrainer(dataclasses.replace(tiny_config(), cvae=dataclasses.replace(TINY_CVAE, linear_skips=True)),
+                            proxy_checkpoint, tmp_path / "skips", library=MotionLibrary(tiny_lib.clips))
+    skipped.init_from_policy(tmp_path / "bfm.pt")
+    assert not skipped.model.prior_skip.weight.any() and not skipped.model.decoder_skip.weight.any()
+    proprio, goal, mask = skipped.env.real_proprio(), skipped.env.control_goal(), skipped.masks
+    torch.testing.assert_close(skipped.model.act(proprio, goal, mask), first.deployed_model.act(proprio, goal, mask))
+    skipped.train(1, progress=False)
+    assert skipped.model.decoder_skip.weight.any()  # and then they learn
     # another teacher's (or an unrecorded) fingerprint is refused
     changed = ProxyPolicy.load(proxy_checkpoint)
     with torch.no_grad():
@@ -1098,3 +1111,22 @@ def test_action_noise_moves_the_executed_actions_and_keeps_the_labels(tiny_lib, 
     with pytest.raises(ValueError, match="action_noise"):
         DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, action_noise=-0.1)),
                       proxy_checkpoint, tmp_path / "bad", library=tiny_lib)
+
+
+def test_linear_skips_start_at_zero_and_load_from_files_without_them(tmp_path):
+    plain = BFMCVAE(P, S, 23, TINY_CVAE)
+    skipped = BFMCVAE(P, S, 23, dataclasses.replace(TINY_CVAE, linear_skips=True))
+    load_cvae_weights(skipped, plain.state_dict())  # a file from before the skips: they stay at zero
+    proprio, goal = torch.randn(4, P), torch.randn(4, INTERFACE.goal_dim)
+    mask = torch.ones(4, INTERFACE.num_elements, dtype=torch.bool)
+    torch.testing.assert_close(skipped.act(proprio, goal, mask), plain.act(proprio, goal, mask))
+    with torch.no_grad():
+        skipped.prior_skip.weight.normal_(0.0, 0.05)
+        skipped.decoder_skip.weight.normal_(0.0, 0.05)
+    mu, _ = skipped.encode_prior(proprio, goal, mask)
+    mu_plain, _ = plain.encode_prior(proprio, goal, mask)
+    torch.testing.assert_close(mu - mu_plain, skipped.prior_skip(skipped.prior_input(proprio, goal, mask)))
+    z = torch.randn(4, TINY_CVAE.latent_dim)
+    torch.testing.assert_close(skipped.decode(proprio, z) - plain.decode(proprio, z), skipped.decoder_skip(z))
+    both = skipped.decode_latents(proprio, (z, mu))
+    torch.testing.assert_close(both[1], skipped.decode(proprio, mu))

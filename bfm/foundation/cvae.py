@@ -6,6 +6,9 @@
 - Encoder eps(z | s^{p,sim}, s^{g,sim}, m): privileged proprioception and goal plus the element mask; its
   mean is a residual added to the prior's mean (ControlVAE / MaskedMimic style), its own sigma is q's.
 - Decoder D(a | s^{p,real}, z): real proprioception and z only, no goal, Gaussian with a fixed variance.
+- Linear skips (``CVAEConfig.linear_skips``): the prior's mean plus a linear map of its whole input, the
+  decoder's action plus a linear map of z, so a goal's joint angles and keypoints can reach the action along a
+  linear path as well as through the networks. Both start at zero (the networks' function unchanged).
 - Velocity head: a linear read-out of the robot's own planar root velocity from the prior's last hidden
   layer, trained beside the distillation (``DAggerConfig.velocity_weight``) so that the prior's features
   carry an estimate of what real proprioception does not measure; the deployed path does not use it.
@@ -34,6 +37,13 @@ class CVAEConfig:
     decoder_hidden: tuple[int, ...] = (256, 256)
     log_sigma_range: tuple[float, float] = (-5.0, 1.0)
     decoder_sigma: float = 0.1  # fixed std of the decoder's Gaussian (only scales the likelihood)
+    # A linear path beside the prior's and the decoder's MLPs (zero at the start). With the teacher driving on
+    # the train backward jog given the test take's mean arm angles (up to 0.3 rad off), the deployed path at
+    # iteration 24900 moved its arm actions by 55-75% of what the teacher's labels moved (right elbow: +0.62
+    # of +1.12), a constant bias that was 45% of its squared error there: the MLPs extrapolate a posture a few
+    # of its normalised stds away from the takes' as a fraction of it. A linear map extrapolates in proportion.
+    # Not in the paper; the deployed path is still the prior's mean on (s^{p,real}, masked g), then D(s^p, z).
+    linear_skips: bool = False
 
 
 def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -87,6 +97,12 @@ class BFMCVAE(nn.Module):
         self.prior = _mlp(proprio_dim + 2 * goal_dim, config.prior_hidden, 2 * latent)
         self.encoder = _mlp(privileged_dim + elements, config.encoder_hidden, 2 * latent)
         self.decoder = _mlp(proprio_dim + latent, config.decoder_hidden, action_dim)
+        self.prior_skip = self.decoder_skip = None
+        if config.linear_skips:
+            self.prior_skip = nn.Linear(proprio_dim + 2 * goal_dim, latent, bias=False)
+            self.decoder_skip = nn.Linear(latent, action_dim, bias=False)
+            nn.init.zeros_(self.prior_skip.weight)
+            nn.init.zeros_(self.decoder_skip.weight)
         self.velocity_head = nn.Linear(config.prior_hidden[-1], VELOCITY_DIM)
         self.register_buffer("element_of_dim", interface.element_of_dim.clone())
         # The encoder starts as a zero residual, so q equals the prior at initialisation.
@@ -110,13 +126,17 @@ class BFMCVAE(nn.Module):
     def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mu, sigma) of rho(z | s^{p,real}, g masked by mask); mask is per element (N, E)."""
-        return self._split(self.prior(self.prior_input(proprio, goal, mask)))
+        mu, sigma, _ = self.encode_prior_and_velocity(proprio, goal, mask)
+        return mu, sigma
 
     def encode_prior_and_velocity(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``encode_prior`` and the velocity head's estimate (N, 2) from the same hidden layer."""
-        hidden = self.prior[:-1](self.prior_input(proprio, goal, mask))
+        x = self.prior_input(proprio, goal, mask)
+        hidden = self.prior[:-1](x)
         mu, sigma = self._split(self.prior[-1](hidden))
+        if self.prior_skip is not None:
+            mu = mu + self.prior_skip(x)
         return mu, sigma, self.velocity_head(hidden)
 
     def encode_posterior(self, privileged: torch.Tensor, mask: torch.Tensor, prior_mu: torch.Tensor
@@ -128,7 +148,8 @@ class BFMCVAE(nn.Module):
 
     def decode(self, proprio: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Mean action of D(a | s^{p,real}, z)."""
-        return self.decoder(torch.cat((self.proprio_norm(proprio), z), dim=-1))
+        action = self.decoder(torch.cat((self.proprio_norm(proprio), z), dim=-1))
+        return action if self.decoder_skip is None else action + self.decoder_skip(z)
 
     def decode_latents(self, proprio: torch.Tensor, latents: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         """Mean actions for several latents on the same proprioception, as ``decode`` gives each: the
@@ -138,7 +159,10 @@ class BFMCVAE(nn.Module):
         p = self.proprio_dim
         shared = F.linear(self.proprio_norm(proprio), first.weight[:, :p], first.bias)
         hidden = torch.cat([shared + F.linear(z, first.weight[:, p:]) for z in latents])
-        return list(self.decoder[1:](hidden).split(proprio.shape[0]))
+        actions = self.decoder[1:](hidden)
+        if self.decoder_skip is not None:
+            actions = actions + self.decoder_skip(torch.cat(latents))
+        return list(actions.split(proprio.shape[0]))
 
     @torch.no_grad()
     def act(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor, deterministic: bool = True,
@@ -158,7 +182,8 @@ def load_cvae_weights(model: BFMCVAE, weights: dict) -> None:
     """A saved CVAE's weights into ``model``; files from before the velocity head load without one (it keeps
     its initial weights: it is not on the deployed path)."""
     missing, unexpected = model.load_state_dict(weights, strict=False)
-    missing = [k for k in missing if not k.startswith("velocity_head.")]
+    # the velocity head is not on the deployed path; linear skips missing from a file start at zero, as new ones do
+    missing = [k for k in missing if not k.startswith(("velocity_head.", "prior_skip.", "decoder_skip."))]
     if missing or unexpected:
         raise ValueError(f"the saved BFM does not fit this CVAE: missing {missing}, unexpected {unexpected}")
 
@@ -172,27 +197,35 @@ class FoldedBFM(nn.Module):
     Folding: the prior's first layer sees [(p - m_p) / s_p, ((g - m_g) / s_g) * d, d], d the mask expanded
     to the goal's dimensions. With W = [W_p, W_g, W_d] that is W_p / s_p p + (W_g / s_g)(g * d) + C e + b',
     where e is the element mask, C sums (W_d - W_g m_g / s_g) over each element's dimensions, and b' takes
-    the proprioception's mean. The decoder's first layer folds the same way on p.
+    the proprioception's mean. The decoder's first layer folds the same way on p. A prior skip is folded with
+    the first layer, as rows of its own whose outputs join the mean without the MLP.
     """
 
     def __init__(self, model: BFMCVAE):
         super().__init__()
         p, g, h = model.proprio_dim, model.interface.goal_dim, model.config.prior_hidden[0]
         first, dec = model.prior[0], model.decoder[0]
+        skip = model.prior_skip
         with torch.no_grad():
+            # the first layer's rows, then the skip's (no bias of its own): both read the same normalised input
+            weight = first.weight if skip is None else torch.cat((first.weight, skip.weight))
+            bias = first.bias if skip is None else torch.cat((first.bias, torch.zeros(skip.out_features)))
             inv_p = 1.0 / (model.proprio_norm.var.sqrt() + model.proprio_norm.eps)
             inv_g = 1.0 / (model.goal_norm.var.sqrt() + model.goal_norm.eps)
-            w_p, w_g, w_d = first.weight[:, :p] * inv_p, first.weight[:, p:p + g] * inv_g, first.weight[:, p + g:]
+            w_p, w_g, w_d = weight[:, :p] * inv_p, weight[:, p:p + g] * inv_g, weight[:, p + g:]
             d_p, d_z = dec.weight[:, :p] * inv_p, dec.weight[:, p:]
             mean_p = model.proprio_norm.mean
             per_element = F.one_hot(model.element_of_dim, model.interface.num_elements).to(w_g.dtype)
             self.register_buffer("proprio_weight", torch.cat((w_p, d_p)).contiguous())
-            self.register_buffer("proprio_bias", torch.cat((first.bias - w_p @ mean_p, dec.bias - d_p @ mean_p)))
+            self.register_buffer("proprio_bias", torch.cat((bias - w_p @ mean_p, dec.bias - d_p @ mean_p)))
             self.register_buffer("goal_weight", torch.cat((w_g, (w_d - w_g * model.goal_norm.mean) @ per_element), 1)
                                  .contiguous())
             self.register_buffer("latent_weight", d_z.contiguous())
+            self.register_buffer("decoder_skip_weight", None if model.decoder_skip is None
+                                 else model.decoder_skip.weight.detach().clone().contiguous())
         self.register_buffer("element_of_dim", model.element_of_dim.clone())
         self.prior_rest, self.decoder_rest = copy.deepcopy(model.prior[1:]), copy.deepcopy(model.decoder[1:])
+        self.skip_width = 0 if skip is None else skip.out_features
         self.prior_width, self.config, self.proprio_dim = h, model.config, p
         self.requires_grad_(False)
 
@@ -204,7 +237,12 @@ class FoldedBFM(nn.Module):
     def _prior(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         e = mask.to(goal.dtype)
         x = torch.cat((goal * e.index_select(-1, self.element_of_dim), e), dim=-1)
-        return self.prior_rest(shared[..., :self.prior_width] + F.linear(x, self.goal_weight))
+        h, s = self.prior_width, self.skip_width
+        pre = shared[..., :h + s] + F.linear(x, self.goal_weight)
+        out = self.prior_rest(pre[..., :h])
+        if s:  # the skip joins the mean (the first latent_dim outputs), not the log-sigma
+            out = torch.cat((out[..., :s] + pre[..., h:], out[..., s:]), dim=-1)
+        return out
 
     def prior_from(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -213,7 +251,8 @@ class FoldedBFM(nn.Module):
         return mu, log_sigma.clamp(lo, hi).exp()
 
     def decode_from(self, shared: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.decoder_rest(shared[..., self.prior_width:] + F.linear(z, self.latent_weight))
+        action = self.decoder_rest(shared[..., self.prior_width + self.skip_width:] + F.linear(z, self.latent_weight))
+        return action if self.decoder_skip_weight is None else action + F.linear(z, self.decoder_skip_weight)
 
     @torch.inference_mode()
     def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor

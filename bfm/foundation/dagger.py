@@ -27,7 +27,7 @@ from bfm.checkpoints import RunFolder, load_checkpoint, save_rotating
 from bfm.configs import to_dict
 from bfm.evaluation import evaluate, fallen, make_eval_env
 from bfm.foundation.config import BFMTrainConfig
-from bfm.foundation.cvae import BFMCVAE, FoldedBFM, gaussian_kl
+from bfm.foundation.cvae import BFMCVAE, FoldedBFM, gaussian_kl, load_cvae_weights
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
@@ -555,7 +555,7 @@ class DAggerTrainer(RunFolder):
             raise ValueError(f"{path} records {found} in its card, but the teacher {self.teacher['path']} has "
                              f"fingerprint {self.teacher['fingerprint']}; start from a policy distilled from this "
                              "teacher (or name its teacher with --proxy)")
-        self.model.load_state_dict(BFMPolicy.from_data(data).model.state_dict())
+        load_cvae_weights(self.model, BFMPolicy.from_data(data).model.state_dict())  # linear skips it lacks start at 0
         self._reset_ema()
         restored = ["weights and normalisers"]
         if "mask_p" in card:
