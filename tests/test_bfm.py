@@ -701,6 +701,17 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
                                     "stand@style1"]
     assert (styled.library.weights / styled.library.weights.sum()).tolist()[2:] == pytest.approx([0.1] + [0.05] * 4)
     assert take_base_name("walk@style1") == "walk"
+    # with styled_placed_only a variant's episode never takes a mask that does not place the robot
+    placed = DAggerTrainer(tiny_config(standing_start_share=0.0, styled_category="all", styles_per_clip=2,
+                                       styled_share=0.2, styled_placed_only=True),
+                           proxy_checkpoint, tmp_path / "placed", library=MotionLibrary(tiny_lib.clips))
+    worlds = torch.arange(placed.env.num_envs)
+    for trainer in (styled, placed):
+        trainer.masks_curriculum.p = 0.0  # empty masks (but the named modes): most place nothing
+        trainer.env.clip_ids[:] = trainer.library.clip_index("walk@style0")
+        trainer._start_episodes(worlds)
+    assert not styled.env.interface.places(styled.masks).all()  # without it, some do not
+    assert placed.env.interface.places(placed.masks).all()
     # with style_leg_bend each variant also bends its knees by a draw from the range
     bent = styled_clips(tiny_config(styled_category="all", styles_per_clip=2, styled_share=0.2,
                                     style_leg_bend=(0.1, 0.1)), MotionLibrary(tiny_lib.clips))
@@ -1090,10 +1101,16 @@ def test_history_dropout_cuts_histories_to_their_last_frames(tiny_lib, proxy_che
     changed = first > 0
     assert 10 < int(changed.sum()) < 54  # about half the rows
     assert torch.equal(cut[~changed], frames[~changed])
-    # training runs with it
-    trainer = DAggerTrainer(dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, history_dropout=0.5)),
-                            proxy_checkpoint, tmp_path / "d", library=tiny_lib)
-    trainer.train(1, progress=False)
+    # only the cuttable rows when told which
+    cuttable = torch.arange(n) % 2 == 0
+    cut = trainer._cut_history(frames.reshape(n, -1), 1.0, cuttable).reshape(n, length, 3)
+    assert torch.equal(cut[~cuttable], frames[~cuttable]) and (cut[cuttable, 0, 0] > 0).all()
+    # training runs with it, on every sample or on those whose mask places the robot
+    for samples in ("all", "placed"):
+        dagger = dataclasses.replace(cfg.dagger, history_dropout=0.5, history_dropout_samples=samples)
+        trainer = DAggerTrainer(dataclasses.replace(cfg, dagger=dagger), proxy_checkpoint, tmp_path / samples,
+                                library=tiny_lib)
+        trainer.train(1, progress=False)
 
 
 def test_action_noise_moves_the_executed_actions_and_keeps_the_labels(tiny_lib, proxy_checkpoint, tmp_path):

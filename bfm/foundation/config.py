@@ -169,6 +169,12 @@ class DAggerConfig:
     # states went from 0.23 to 2.05 on the train backward jog when its history was cut to the last 5 frames,
     # and from 10.7 to 11.3 on the test take of that jog, where the history told it nothing. 0: none.
     history_dropout: float = 0.0
+    # Which samples history_dropout may cut: "all", or "placed", those whose mask says where the robot should be
+    # (root place or keypoints: tracking, VR). Under a mask that does not (a velocity command, joints only, the
+    # empty mask) the history is what tells the student the gait it is in. From iteration 21625 (history dropout
+    # 0.5 and style variants from then on) the locomotion mode's share of train clips walked without a fall
+    # went 0.86 (22000), 0.71 (23000), 0.57 (24200, 25175), randomisation off.
+    history_dropout_samples: Literal["all", "placed"] = "all"
     # Std of Gaussian noise added to each rollout world's executed action (the student's action units; targets
     # move by action_scale times it), drawn afresh each control step; the labels stay the teacher's on the
     # states the noisy actions reach (DART, Laskey et al., 2017). With the teacher driving on the test takes,
@@ -374,6 +380,10 @@ class BFMTrainConfig:
     # retimed_clips above are played faster or slower but keep the train take's posture. (1, 1): as recorded.
     style_retime: tuple[float, float] = (1.0, 1.0)
     styled_share: float = 0.0  # the style variants' share of episode starts, all together
+    # Style-variant episodes whose drawn mask says nothing of where the robot should be take the full tracking
+    # mask instead: a variant's posture and pace, which such a goal does not show, would otherwise be labels that
+    # differ for the same command (see history_dropout_samples for what the locomotion mode lost).
+    styled_placed_only: bool = False
     # Share of episode starts on reaches from standing (bfm.motion.clip.reaching_clip: an arm or both raised to
     # a pose and held), shared equally, named "<pose>_<side>" (poses of bfm.motion.clip.REACH_POSES; sides
     # left, right, both). The fetched clips swing the arms at the sides and never raise a hand: in the studio's

@@ -36,6 +36,7 @@ from bfm.goals import command_goals
 from bfm.metrics import planar_velocity
 from bfm.motion.clip import REACHING_MARK, TURNING_MARK
 from bfm.motion.library import MotionLibrary
+from bfm.motion.styles import STYLED_MARK
 from bfm.motion.transitions import ENTRY_SUFFIX
 from bfm.proxy.config import mixed_precision_enabled
 from bfm.proxy.mining import HardNegativeMiner
@@ -70,6 +71,7 @@ class DAggerTrainer(RunFolder):
         self.library.from_start = self.entries.clone()
         self.turns = torch.tensor([c.name.startswith(TURNING_MARK) for c in self.library.clips], dtype=torch.bool)
         self.reaches = torch.tensor([c.name.startswith(REACHING_MARK) for c in self.library.clips], dtype=torch.bool)
+        self.styled = torch.tensor([STYLED_MARK in c.name for c in self.library.clips], dtype=torch.bool)
         self.env = TrackingEnv(env_cfg, self.library)
         self.model = BFMCVAE(self.env.real_proprio_dim, self.env.privileged_dim, G1.num_joints, config.cvae)
         if not 0.0 <= config.dagger.ema_decay < 1.0:
@@ -328,7 +330,9 @@ class DAggerTrainer(RunFolder):
                 idx = order[k * size:(k + 1) * size]
                 minibatch = {key: value[idx] for key, value in batch.items()}
                 if cfg.history_dropout > 0:
-                    minibatch["proprio"] = self._cut_history(minibatch["proprio"], cfg.history_dropout)
+                    cuttable = (None if cfg.history_dropout_samples == "all"
+                                else self.env.interface.places(minibatch["mask"]))
+                    minibatch["proprio"] = self._cut_history(minibatch["proprio"], cfg.history_dropout, cuttable)
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16):
                     loss, parts = self.loss(minibatch)
                 self.optimizer.zero_grad()
@@ -341,13 +345,16 @@ class DAggerTrainer(RunFolder):
                 count += 1
         return {k: v / count for k, v in totals.items()}
 
-    def _cut_history(self, proprio: torch.Tensor, share: float) -> torch.Tensor:
-        """``proprio`` (N, H * F) with a ``share`` of its rows cut to their last K frames (K uniform in 1..H-1),
-        the older frames copies of the oldest kept (DAggerConfig.history_dropout)."""
+    def _cut_history(self, proprio: torch.Tensor, share: float, cuttable: torch.Tensor | None = None) -> torch.Tensor:
+        """``proprio`` (N, H * F) with a ``share`` of its rows (of the ``cuttable`` ones, (N,) bool, if given) cut
+        to their last K frames (K uniform in 1..H-1), the older frames copies of the oldest kept
+        (DAggerConfig.history_dropout)."""
         length = self.env.cfg.history_length
         n = proprio.shape[0]
         frames = proprio.reshape(n, length, -1)
         cut = torch.rand(n, generator=self.generator) < share
+        if cuttable is not None:
+            cut &= cuttable
         kept = torch.randint(1, length, (n,), generator=self.generator)
         first = torch.where(cut, length - kept, torch.zeros_like(kept))  # the oldest frame kept
         source = torch.maximum(torch.arange(length)[None], first[:, None])  # (N, H)
@@ -371,6 +378,9 @@ class DAggerTrainer(RunFolder):
             masks[walk] = torch.as_tensor(mode_mask("locomotion", self.env.interface))
         if reach.any():
             masks[reach] = torch.as_tensor(mode_mask("vr", self.env.interface))
+        if self.config.styled_placed_only:
+            unplaced = self.styled[clips] & ~self.env.interface.places(masks)
+            masks[unplaced] = torch.as_tensor(mode_mask("tracking", self.env.interface))
         return masks
 
     @torch.no_grad()
