@@ -173,15 +173,15 @@ class DAggerConfig:
     # (root place or keypoints: tracking, VR). Under a mask that does not (a velocity command, joints only, the
     # empty mask) the history is what tells the student the gait it is in. From iteration 21625 (history dropout
     # 0.5 and style variants from then on) the locomotion mode's share of train clips walked without a fall
-    # went 0.86 (22000), 0.71 (23000), 0.57 (24200, 25175), randomisation off.
+    # went 0.86 (22000), 0.71 (23000), 0.57 (24200, 25175), randomisation off; with "placed" and styled_placed_only
+    # from 25375, 0.64 at 25600, 26000 and 27000 (one clip more: not a recovery).
     history_dropout_samples: Literal["all", "placed"] = "all"
     # Std of Gaussian noise added to each rollout world's executed action (the student's action units; targets
     # move by action_scale times it), drawn afresh each control step; the labels stay the teacher's on the
-    # states the noisy actions reach (DART, Laskey et al., 2017). With the teacher driving on the test takes,
-    # the encoder's path erred about as much as the deployed one (squared action error per step 4.16 and 4.49
-    # at iteration 21625; the train takes: 0.1-0.3): the privileged state did not help it, so the students
-    # lacked states like those, not information. Their per-joint error there is ~0.35, on the train takes
-    # ~0.09. 0: the actions as decoded.
+    # states the noisy actions reach (DART, Laskey et al., 2017). The deployed path's per-joint error on the
+    # teacher's states of the test takes is ~0.35, on the train takes ~0.09. At 0.2 from iteration 24400 the
+    # distillation gap on the test takes was the same after 500 iterations (2.79 with and without), so it is
+    # off. 0: the actions as decoded.
     action_noise: float = 0.0
     max_grad_norm: float = 1.0  # gradients clipped to this norm in each minibatch step
     # bf16 autocast of the update's forward pass, as for the proxy's PPO update ("auto": where oneDNN has bf16)

@@ -126,18 +126,24 @@ class BFMCVAE(nn.Module):
     def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mu, sigma) of rho(z | s^{p,real}, g masked by mask); mask is per element (N, E)."""
-        mu, sigma, _ = self.encode_prior_and_velocity(proprio, goal, mask)
+        _, mu, sigma = self._prior_pass(proprio, goal, mask)
         return mu, sigma
 
     def encode_prior_and_velocity(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``encode_prior`` and the velocity head's estimate (N, 2) from the same hidden layer."""
+        hidden, mu, sigma = self._prior_pass(proprio, goal, mask)
+        return mu, sigma, self.velocity_head(hidden)
+
+    def _prior_pass(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The prior's last hidden layer, mu (with the linear skip's part) and sigma."""
         x = self.prior_input(proprio, goal, mask)
         hidden = self.prior[:-1](x)
         mu, sigma = self._split(self.prior[-1](hidden))
         if self.prior_skip is not None:
             mu = mu + self.prior_skip(x)
-        return mu, sigma, self.velocity_head(hidden)
+        return hidden, mu, sigma
 
     def encode_posterior(self, privileged: torch.Tensor, mask: torch.Tensor, prior_mu: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor]:
