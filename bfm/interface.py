@@ -200,6 +200,23 @@ class ControlInterface:
             keypoints.reshape(n, -1), ref.joint_pos,
         ), dim=-1)
 
+    def goal_rate_from_reference(self, ref, robot_root_quat: torch.Tensor) -> torch.Tensor:
+        """(N, goal_dim) how fast each element of ``goal_from_reference`` changes as the reference moves (per
+        second), the robot held where it is: the reference's root velocity (root.pos), its root's angular
+        velocity in its heading frame (root.rpy, to first order), zero for the velocity elements, its links'
+        velocities in the robot's heading frame (keypoints) and its joint velocities (joints). A goal tells
+        where the reference is; its rate tells where it is going, which one frame of targets cannot."""
+        n = ref.root_pos.shape[0]
+        robot_heading = yaw_quat(robot_root_quat)
+        links = ref.body_lin_vel[:, 1:]
+        return torch.cat((
+            quat_rotate_inverse(robot_heading, ref.root_lin_vel),
+            quat_rotate_inverse(yaw_quat(ref.root_quat), ref.root_ang_vel),
+            torch.zeros(n, 6, dtype=ref.root_pos.dtype, device=ref.root_pos.device),
+            quat_rotate_inverse(robot_heading[:, None].expand(-1, links.shape[1], -1), links).reshape(n, -1),
+            ref.joint_vel,
+        ), dim=-1)
+
     def masked(self, goal: torch.Tensor, element_mask: torch.Tensor) -> torch.Tensor:
         """Goal with masked-out dimensions set to zero."""
         return goal * self.expand(element_mask).to(goal.dtype)

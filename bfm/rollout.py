@@ -20,8 +20,9 @@ GoalSource = Callable[[TrackingEnv, int], torch.Tensor]
 
 
 def clip_goal(env: TrackingEnv, step: int) -> torch.Tensor:
-    """The clip's reference as a full goal; the rule's mask picks what the BFM sees."""
-    return env.control_goal()
+    """The clip's reference as a full goal with its rate (a BFM that reads no rate takes the goal alone); the
+    rule's mask picks what the BFM sees."""
+    return env.control_goal(rate=True)
 
 
 def command_goal(commands: torch.Tensor) -> GoalSource:

@@ -64,21 +64,29 @@ _VR_DIMS = INTERFACE.expand(torch.as_tensor(MODES["vr"]))
 _LOCOMOTION_DIMS = INTERFACE.expand(torch.as_tensor(MODES["locomotion"]))
 
 
-def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True) -> torch.Tensor:
+def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True, rate: bool = False) -> torch.Tensor:
     """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied: VR targets
     (``bfm.goals.vr_goal``) and the velocity command (``bfm.goals.velocity_goal``) replace their elements.
     When the overrides supply every element in use, the reference's goal is not computed (zeros instead):
-    driving and VR have no clip to read, and the loop's budget is tight."""
+    driving and VR have no clip to read, and the loop's budget is tight. With ``rate`` (a model that reads the
+    goal's rate), (N, 2 * goal_dim): the clip's rate beside it, zero on the overridden elements (targets as
+    they are now, a steady command)."""
+    g = INTERFACE.goal_dim
     if not overrides:
-        return env.control_goal()
-    goal = env.control_goal() if uses_clip(controls) else torch.zeros(env.num_envs, INTERFACE.goal_dim)
+        return env.control_goal(rate=rate)
+    goal = (env.control_goal(rate=rate) if uses_clip(controls)
+            else torch.zeros(env.num_envs, 2 * g if rate else g))
     robot = env.robot
     if controls.vr_enabled:
         vr, _ = vr_goal(robot.root_pos, robot.root_quat, *tracked_vr_points(controls.vr_targets, robot.root_quat[0]))
-        goal[:, _VR_DIMS] = vr[:, _VR_DIMS]
+        goal[:, :g][:, _VR_DIMS] = vr[:, _VR_DIMS]
+        if rate:
+            goal[:, g:][:, _VR_DIMS] = 0.0
     if controls.velocity_enabled:
         vel, _ = velocity_goal(goal.shape[0], *map(float, controls.velocity))
-        goal[:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
+        goal[:, :g][:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
+        if rate:
+            goal[:, g:][:, _LOCOMOTION_DIMS] = 0.0
     return goal
 
 
@@ -179,15 +187,16 @@ def decide(env: TrackingEnv, policy: LoadedPolicy, controls: Controls, overrides
            previous: tuple[Controls, float] | None = None) -> Decision:
     """The action for the env's next step. ``previous`` (controls, w): a blend-in from other controls,
     z = (1 - w) z(previous) + w z(controls), for a latent model."""
-    goal = build_goal(env, controls, overrides)
+    rate = policy.is_latent and getattr(policy.model, "goal_rate", False)
+    goal = build_goal(env, controls, overrides, rate)
     if policy.is_latent:
         proprio = env.real_proprio()
         z = latent(policy.model, proprio, goal, controls)
         if previous is not None and previous[1] < 1.0:
             before, w = previous
-            z = (1.0 - w) * latent(policy.model, proprio, build_goal(env, before, overrides), before) + w * z
+            z = (1.0 - w) * latent(policy.model, proprio, build_goal(env, before, overrides, rate), before) + w * z
         targets = action_to_targets(env, policy.model, policy.model.decode(proprio, z))
-        return Decision(targets, goal, z)
+        return Decision(targets, goal[:, :INTERFACE.goal_dim], z)
     return Decision(policy.model(env), goal, None)
 
 

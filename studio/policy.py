@@ -96,6 +96,7 @@ class BFMLatent:
         self.model = model
         self.action_anchor = action_anchor
         self.action_scale = action_scale
+        self.goal_rate = bool(getattr(model, "goal_rate", False))  # does it read the goal's rate beside the goal
 
     def encode_prior(self, proprio, goal, mask):
         return self.model.encode_prior(proprio, goal, mask)

@@ -297,19 +297,21 @@ def test_onnx_export_matches_torch_on_real_inputs(tiny_lib, proxy_checkpoint, tm
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("skips", [False, True])
-def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_checkpoint, tmp_path, skips):
+@pytest.mark.parametrize(("skips", "rate"), [(False, False), (True, False), (False, True), (True, True)])
+def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_checkpoint, tmp_path, skips, rate):
     from bfm.foundation.cvae import FoldedBFM
 
-    config = dataclasses.replace(tiny_config(), cvae=dataclasses.replace(TINY_CVAE, linear_skips=skips))
+    config = dataclasses.replace(tiny_config(), cvae=dataclasses.replace(TINY_CVAE, linear_skips=skips, goal_rate=rate))
     trainer = DAggerTrainer(config, proxy_checkpoint, tmp_path, library=tiny_lib)
     batch = trainer.collect()
     model = trainer.model
+    assert batch["goal"].shape[1] == INTERFACE.goal_dim * (2 if rate else 1)
     # normaliser means and spreads away from 0 and 1, so that a fold that drops them shows
     model.update_normalizers(batch["proprio"], batch["goal"] * 3.0 + 1.0, batch["privileged"])
     with torch.no_grad():  # trained-looking weights on every input, the mask flags' columns included
         layers = [model.prior[0], model.decoder[0]]
         layers += [model.prior_skip, model.decoder_skip] if skips else []
+        layers += [model.goal_rate_in] + ([model.goal_rate_skip] if skips else []) if rate else []
         for layer in layers:
             layer.weight.normal_(0.0, 0.05)
     folded = FoldedBFM(model)
@@ -317,6 +319,12 @@ def test_the_folded_deployed_path_computes_what_the_cvae_does(tiny_lib, proxy_ch
     mask[3:6] = torch.as_tensor(mode_mask("vr"))
     mask[6:] = False  # the empty mask: what modulation subtracts
     torch.testing.assert_close(folded.act(proprio, goal, mask), model.act(proprio, goal, mask), atol=1e-4, rtol=1e-4)
+    if rate:  # a goal without its rate is a still one, folded or not
+        still = goal[:, :INTERFACE.goal_dim]
+        zero_rate = torch.cat((still, torch.zeros_like(still)), -1)
+        torch.testing.assert_close(folded.act(proprio, still, mask), model.act(proprio, zero_rate, mask),
+                                   atol=1e-4, rtol=1e-4)
+        assert not torch.allclose(model.act(proprio, still, mask), model.act(proprio, goal, mask), atol=1e-3)
     mu, sigma = model.encode_prior(proprio, goal, mask)
     for got, want in zip(folded.encode_prior(proprio, goal, mask), (mu, sigma), strict=True):
         torch.testing.assert_close(got, want.detach(), atol=1e-4, rtol=1e-4)
@@ -1147,3 +1155,58 @@ def test_linear_skips_start_at_zero_and_load_from_files_without_them(tmp_path):
     torch.testing.assert_close(skipped.decode(proprio, z) - plain.decode(proprio, z), skipped.decoder_skip(z))
     both = skipped.decode_latents(proprio, (z, mu))
     torch.testing.assert_close(both[1], skipped.decode(proprio, mu))
+
+
+def test_the_goal_rate_is_how_fast_the_goal_moves_with_its_reference(tiny_lib):
+    ids = torch.tensor([0, 0, 1])
+    times = torch.tensor([0.7, 1.9, 0.5])
+    robot_pos = torch.tensor([[0.1, -0.2, 0.75], [0.4, 0.3, 0.7], [0.0, 0.0, 0.78]])
+    robot_quat = torch.tensor([[0.9659, 0.0, 0.0, 0.2588], [1.0, 0.0, 0.0, 0.0], [0.7071, 0.0, 0.0, -0.7071]])
+    dt = 1e-3
+    before = INTERFACE.goal_from_reference(tiny_lib.state(ids, times - dt), robot_pos, robot_quat)
+    after = INTERFACE.goal_from_reference(tiny_lib.state(ids, times + dt), robot_pos, robot_quat)
+    rate = INTERFACE.goal_rate_from_reference(tiny_lib.state(ids, times), robot_quat)
+    assert rate.shape == (3, INTERFACE.goal_dim)
+    velocities = torch.cat([torch.arange(e.start, e.start + e.width) for e in INTERFACE.elements
+                            if e.name.startswith(("root.lin_vel", "root.ang_vel"))])
+    assert torch.all(rate[:, velocities] == 0)  # velocity targets have no rate of their own
+    moves = torch.ones(INTERFACE.goal_dim, dtype=torch.bool)
+    moves[velocities] = False
+    # the keypoints', the root's and the joints' rates are the finite differences of the goal (the clips move
+    # at 0.3 m/s, turn at 0.2 rad/s and swing an arm: the tolerance is a tenth of that)
+    torch.testing.assert_close(rate[:, moves], ((after - before) / (2 * dt))[:, moves], atol=0.03, rtol=0.05)
+    assert rate[:2, moves].abs().max() > 0.2
+
+
+def test_a_run_with_the_goal_rate_trains_its_branch_and_a_run_without_continues_with_one(
+        tiny_lib, proxy_checkpoint, tmp_path):
+    plain = DAggerTrainer(tiny_config(), proxy_checkpoint, tmp_path, library=tiny_lib)
+    plain.train(2, progress=False)
+    rated_config = dataclasses.replace(tiny_config(), cvae=dataclasses.replace(TINY_CVAE, goal_rate=True))
+    rated = DAggerTrainer(rated_config, proxy_checkpoint, tmp_path, library=MotionLibrary(tiny_lib.clips))
+    assert rated.resume_latest() and rated.iteration == 2  # the same weights, a branch at zero beside them
+    assert rated.optimizer.param_groups[2]["lr"] == rated_config.dagger.goal_rate_learning_rate
+    env = plain.env
+    goal = env.control_goal(rate=True)
+    assert goal.shape[1] == 2 * INTERFACE.goal_dim
+    mask = torch.ones(env.num_envs, INTERFACE.num_elements, dtype=torch.bool)
+    torch.testing.assert_close(rated.model.act(env.real_proprio(), goal, mask),
+                               plain.model.act(env.real_proprio(), goal, mask))
+    # its goals carry the reference's rate; a command world's is zero (a steady command)
+    rated.command_worlds[:] = False
+    rated.command_worlds[0] = True
+    goals = rated._goals()
+    assert torch.all(goals[0, INTERFACE.goal_dim:] == 0) and goals[1:, INTERFACE.goal_dim:].abs().sum() > 0
+    rated.train(2, progress=False)
+    assert rated.model.goal_rate_in.weight.abs().sum() > 0
+    assert rated.model.goal_rate_norm.count > 0
+    # its policy file keeps the branch and reads the env's goal with its rate
+    path = rated.policy().save(tmp_path / "rated.pt")
+    loaded = BFMPolicy.load(path)
+    assert loaded.model.config.goal_rate
+    torch.testing.assert_close(loaded(env), rated.policy()(env))
+    onnx_path = export_onnx(loaded.model, tmp_path / "rated.onnx")
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    proprio, goal = env.real_proprio(), env.control_goal(rate=True)
+    got = session.run(None, {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()})[0]
+    np.testing.assert_allclose(got, loaded.model.act(proprio, goal, mask).numpy(), atol=1e-5, rtol=0)

@@ -93,6 +93,14 @@ def test_vr_and_velocity_overrides_replace_their_goal_elements(session):
         assert goal[0, INTERFACE.elements[names.index(name)].start] == pytest.approx(value)
     untouched = next(e for e in INTERFACE.elements if e.name == "joints.left_knee").slice
     torch.testing.assert_close(goal[:, untouched], plain[:, untouched])
+    # for a model that reads the goal's rate: the clip's rate beside it, zero where the overrides hold still
+    with_rate = control.build_goal(env, c, rate=True)
+    g = INTERFACE.goal_dim
+    torch.testing.assert_close(with_rate[:, :g], goal)
+    clip_rate = env.control_goal(rate=True)[:, g:]
+    assert torch.all(with_rate[:, g:][:, torso] == 0)
+    torch.testing.assert_close(with_rate[:, g:][:, untouched], clip_rate[:, untouched])
+    assert clip_rate.abs().sum() > 0  # the session's clip moves
 
 
 def test_a_mask_change_is_used_by_the_next_tick(session):

@@ -162,6 +162,9 @@ class DAggerConfig:
     # the paper; concurrent state estimation (Ji et al., 2022) trains such a head beside a legged policy.
     velocity_weight: float = 1.0
     velocity_learning_rate: float = 1.0e-3  # Adam's rate for the velocity head alone (the networks': learning_rate)
+    # Adam's rate for the prior's goal-rate branch alone (CVAEConfig.goal_rate): it starts at zero beside layers
+    # trained for many iterations at the networks' late rate (1e-4), as the velocity head did.
+    goal_rate_learning_rate: float = 1.0e-3
     # Share of each minibatch's samples whose proprioception history is cut to its last K frames (K drawn from
     # 1 to history_length - 1 per sample), the older frames filled with the oldest one kept, as a reset fills
     # them; the labels stay the teacher's. The full history lets the student recognise the take it is on

@@ -9,6 +9,10 @@
 - Linear skips (``CVAEConfig.linear_skips``): the prior's mean plus a linear map of its whole input, the
   decoder's action plus a linear map of z, so a goal's joint angles and keypoints can reach the action along a
   linear path as well as through the networks. Both start at zero (the networks' function unchanged).
+- Goal rate (``CVAEConfig.goal_rate``): the prior may also see how fast each goal element moves
+  (``ControlInterface.goal_rate_from_reference``), masked as the goal is, through a linear branch into its first
+  layer (and its skip). Goals then come as (N, 2 * goal_dim): the goal, then its rate; a goal of goal_dim alone
+  has a rate of zero (targets held still, a steady command). A model without it reads the first half only.
 - Velocity head: a linear read-out of the robot's own planar root velocity from the prior's last hidden
   layer, trained beside the distillation (``DAggerConfig.velocity_weight``) so that the prior's features
   carry an estimate of what real proprioception does not measure; the deployed path does not use it.
@@ -44,6 +48,12 @@ class CVAEConfig:
     # of its normalised stds away from the takes' as a fraction of it. A linear map extrapolates in proportion.
     # Not in the paper; the deployed path is still the prior's mean on (s^{p,real}, masked g), then D(s^p, z).
     linear_skips: bool = False
+    # The goal's rate of change beside the goal, in the prior (zero at the start). The encoder's path tracks
+    # the four unseen test takes (iteration 27000: all four at 73.7 mm); given the reference's link velocities
+    # only as its root's rigid motion, which is what one frame of targets tells the prior, it tracks them at
+    # 105.8 mm, the deployed path's own level (106.2). Not in the paper, whose interface has positions only;
+    # MaskedMimic's goals are several future frames, which carry the same.
+    goal_rate: bool = False
 
 
 def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -104,6 +114,14 @@ class BFMCVAE(nn.Module):
             nn.init.zeros_(self.prior_skip.weight)
             nn.init.zeros_(self.decoder_skip.weight)
         self.velocity_head = nn.Linear(config.prior_hidden[-1], VELOCITY_DIM)
+        self.goal_rate_norm = self.goal_rate_in = self.goal_rate_skip = None
+        if config.goal_rate:  # registered last: a file without them keeps its optimiser's parameter order
+            self.goal_rate_norm = RunningNorm(goal_dim)
+            self.goal_rate_in = nn.Linear(goal_dim, config.prior_hidden[0], bias=False)
+            nn.init.zeros_(self.goal_rate_in.weight)
+            if config.linear_skips:
+                self.goal_rate_skip = nn.Linear(goal_dim, latent, bias=False)
+                nn.init.zeros_(self.goal_rate_skip.weight)
         self.register_buffer("element_of_dim", interface.element_of_dim.clone())
         # The encoder starts as a zero residual, so q equals the prior at initialisation.
         nn.init.zeros_(self.encoder[-1].weight)
@@ -118,10 +136,22 @@ class BFMCVAE(nn.Module):
         lo, hi = self.config.log_sigma_range
         return mu, log_sigma.clamp(lo, hi).exp()
 
+    @property
+    def goal_width(self) -> int:
+        """The width of the goals this model reads: goal_dim, or twice that with the goal's rate."""
+        return self.interface.goal_dim * (2 if self.config.goal_rate else 1)
+
     def prior_input(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         dims = mask.to(goal.dtype).index_select(-1, self.element_of_dim)
-        masked_goal = self.goal_norm(goal) * dims  # masked dimensions are exactly zero, flagged by `dims`
+        # masked dimensions are exactly zero, flagged by `dims`; a goal's rate, if it has one, is not read here
+        masked_goal = self.goal_norm(goal[..., :self.interface.goal_dim]) * dims
         return torch.cat((self.proprio_norm(proprio), masked_goal, dims), dim=-1)
+
+    def goal_rate_input(self, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The normalised, masked rate of a goal (N, 2 * goal_dim), or of a still one (N, goal_dim)."""
+        g = self.interface.goal_dim
+        rate = goal[..., g:] if goal.shape[-1] == 2 * g else torch.zeros_like(goal[..., :g])
+        return self.goal_rate_norm(rate) * mask.to(goal.dtype).index_select(-1, self.element_of_dim)
 
     def encode_prior(self, proprio: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -139,10 +169,17 @@ class BFMCVAE(nn.Module):
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The prior's last hidden layer, mu (with the linear skip's part) and sigma."""
         x = self.prior_input(proprio, goal, mask)
-        hidden = self.prior[:-1](x)
+        pre = self.prior[0](x)
+        rate = None
+        if self.goal_rate_in is not None:
+            rate = self.goal_rate_input(goal, mask)
+            pre = pre + self.goal_rate_in(rate)
+        hidden = self.prior[1:-1](pre)
         mu, sigma = self._split(self.prior[-1](hidden))
         if self.prior_skip is not None:
             mu = mu + self.prior_skip(x)
+        if self.goal_rate_skip is not None:
+            mu = mu + self.goal_rate_skip(rate)
         return hidden, mu, sigma
 
     def encode_posterior(self, privileged: torch.Tensor, mask: torch.Tensor, prior_mu: torch.Tensor
@@ -179,8 +216,11 @@ class BFMCVAE(nn.Module):
         return self.decode(proprio, z)
 
     def update_normalizers(self, proprio: torch.Tensor, goal: torch.Tensor, privileged: torch.Tensor) -> None:
+        g = self.interface.goal_dim
         self.proprio_norm.update(proprio)
-        self.goal_norm.update(goal)
+        self.goal_norm.update(goal[..., :g])
+        if self.goal_rate_norm is not None and goal.shape[-1] == 2 * g:
+            self.goal_rate_norm.update(goal[..., g:])
         self.privileged_norm.update(privileged)
 
 
@@ -188,8 +228,10 @@ def load_cvae_weights(model: BFMCVAE, weights: dict) -> None:
     """A saved CVAE's weights into ``model``; files from before the velocity head load without one (it keeps
     its initial weights: it is not on the deployed path)."""
     missing, unexpected = model.load_state_dict(weights, strict=False)
-    # the velocity head is not on the deployed path; linear skips missing from a file start at zero, as new ones do
-    missing = [k for k in missing if not k.startswith(("velocity_head.", "prior_skip.", "decoder_skip."))]
+    # the velocity head is not on the deployed path; linear skips and a goal-rate branch missing from a file start
+    # at zero, as new ones do (a rate normaliser without a count takes its first batch's statistics)
+    missing = [k for k in missing
+               if not k.startswith(("velocity_head.", "prior_skip.", "decoder_skip.", "goal_rate_"))]
     if missing or unexpected:
         raise ValueError(f"the saved BFM does not fit this CVAE: missing {missing}, unexpected {unexpected}")
 
@@ -204,7 +246,8 @@ class FoldedBFM(nn.Module):
     to the goal's dimensions. With W = [W_p, W_g, W_d] that is W_p / s_p p + (W_g / s_g)(g * d) + C e + b',
     where e is the element mask, C sums (W_d - W_g m_g / s_g) over each element's dimensions, and b' takes
     the proprioception's mean. The decoder's first layer folds the same way on p. A prior skip is folded with
-    the first layer, as rows of its own whose outputs join the mean without the MLP.
+    the first layer, as rows of its own whose outputs join the mean without the MLP. A goal-rate branch folds
+    as the goal does: columns W_r / s_r on the masked rate, its mean's share into C (a still goal: rate 0).
     """
 
     def __init__(self, model: BFMCVAE):
@@ -224,8 +267,17 @@ class FoldedBFM(nn.Module):
             per_element = F.one_hot(model.element_of_dim, model.interface.num_elements).to(w_g.dtype)
             self.register_buffer("proprio_weight", torch.cat((w_p, d_p)).contiguous())
             self.register_buffer("proprio_bias", torch.cat((bias - w_p @ mean_p, dec.bias - d_p @ mean_p)))
-            self.register_buffer("goal_weight", torch.cat((w_g, (w_d - w_g * model.goal_norm.mean) @ per_element), 1)
-                                 .contiguous())
+            constant = w_d - w_g * model.goal_norm.mean
+            columns = [w_g]
+            if model.goal_rate_in is not None:  # rows as the first layer's: the branch's, then its skip's
+                rate = model.goal_rate_in.weight
+                if skip is not None:
+                    rate = torch.cat((rate, model.goal_rate_skip.weight))
+                norm = model.goal_rate_norm
+                w_r = rate / (norm.var.sqrt() + norm.eps)
+                columns.append(w_r)
+                constant = constant - w_r * norm.mean
+            self.register_buffer("goal_weight", torch.cat((*columns, constant @ per_element), 1).contiguous())
             self.register_buffer("latent_weight", d_z.contiguous())
             self.register_buffer("decoder_skip_weight", None if model.decoder_skip is None
                                  else model.decoder_skip.weight.detach().clone().contiguous())
@@ -233,6 +285,7 @@ class FoldedBFM(nn.Module):
         self.prior_rest, self.decoder_rest = copy.deepcopy(model.prior[1:]), copy.deepcopy(model.decoder[1:])
         self.skip_width = 0 if skip is None else skip.out_features
         self.prior_width, self.config, self.proprio_dim = h, model.config, p
+        self.goal_dim, self.goal_rate = g, model.goal_rate_in is not None
         self.requires_grad_(False)
 
     def shared(self, proprio: torch.Tensor) -> torch.Tensor:
@@ -242,9 +295,18 @@ class FoldedBFM(nn.Module):
 
     def _prior(self, shared: torch.Tensor, goal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         e = mask.to(goal.dtype)
-        x = torch.cat((goal * e.index_select(-1, self.element_of_dim), e), dim=-1)
+        dims = e.index_select(-1, self.element_of_dim)
+        g = self.goal_dim
+        weight = self.goal_weight
+        if not self.goal_rate:
+            x = torch.cat((goal[..., :g] * dims, e), dim=-1)
+        elif goal.shape[-1] == 2 * g:
+            x = torch.cat((goal[..., :g] * dims, goal[..., g:] * dims, e), dim=-1)
+        else:  # a still goal: its rate's columns see zeros, so they are left out
+            x = torch.cat((goal * dims, e), dim=-1)
+            weight = torch.cat((weight[:, :g], weight[:, 2 * g:]), 1)
         h, s = self.prior_width, self.skip_width
-        pre = shared[..., :h + s] + F.linear(x, self.goal_weight)
+        pre = shared[..., :h + s] + F.linear(x, weight)
         out = self.prior_rest(pre[..., :h])
         if s:  # the skip joins the mean (the first latent_dim outputs), not the log-sigma
             out = torch.cat((out[..., :s] + pre[..., h:], out[..., s:]), dim=-1)

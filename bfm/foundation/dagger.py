@@ -81,10 +81,14 @@ class DAggerTrainer(RunFolder):
         # The velocity head in a group of its own at a fixed rate: a two-output read-out that starts at zero
         # learns in hundreds of steps there, where the networks' late rate (1e-4) would take thousands.
         head = set(self.model.velocity_head.parameters())
-        self.optimizer = torch.optim.Adam(
-            [{"params": [p for p in self.model.parameters() if p not in head]},
-             {"params": list(head), "lr": config.dagger.velocity_learning_rate}],
-            lr=config.dagger.learning_rate_at(0))
+        # The goal-rate branch too, when there is one: it comes in at zero beside trained layers (goal_rate_learning_rate).
+        branch = {p for m in (self.model.goal_rate_in, self.model.goal_rate_skip) if m is not None for p in m.parameters()}
+        groups = [{"params": [p for p in self.model.parameters() if p not in head | branch]},
+                  {"params": list(head), "lr": config.dagger.velocity_learning_rate}]
+        if branch:
+            groups.append({"params": [p for p in self.model.parameters() if p in branch],
+                           "lr": config.dagger.goal_rate_learning_rate})
+        self.optimizer = torch.optim.Adam(groups, lr=config.dagger.learning_rate_at(0))
         self.masks_curriculum = MaskCurriculum(config.masks)
         self._bf16 = mixed_precision_enabled(config.dagger.mixed_precision)
         self._bf16_rollout = mixed_precision_enabled(config.dagger.rollout_precision)
@@ -259,11 +263,13 @@ class DAggerTrainer(RunFolder):
         the reference's next time (``command_goal_prob``, ``bfm.goals.command_track``) as ``velocity_goal``
         sends it: the deployed goal exactly, its base height and level trunk too (the reference's height and
         tilt swing with the gait phase, a clock that no user's command carries). On an entry from standing
-        the command rises from zero about half a window before the clip moves: a standing robot told to go."""
-        goal = self.env.control_goal()
+        the command rises from zero about half a window before the clip moves: a standing robot told to go.
+        With ``CVAEConfig.goal_rate`` each goal has its rate beside it, a command's zero (it is steady)."""
+        goal = self.env.control_goal(rate=self.config.cvae.goal_rate)
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
-            goal[worlds] = command_goals(self.commands(worlds), interface=self.env.interface)
+            commands = command_goals(self.commands(worlds), interface=self.env.interface)
+            goal[worlds] = torch.cat((commands, torch.zeros_like(commands)), -1) if self.config.cvae.goal_rate else commands
         return goal
 
     def commands(self, worlds: torch.Tensor) -> torch.Tensor:
@@ -534,14 +540,24 @@ class DAggerTrainer(RunFolder):
         if not any(key.startswith("velocity_head.") for key in state["model"]):
             raise ValueError(f"{path} was saved before the BFM had its velocity head, and its optimiser state does "
                              "not fit; start a new run from its weights: --init-from on its exported file")
-        self.model.load_state_dict(state["model"])
-        self._reset_ema(state.get("ema"))
-        self.optimizer.load_state_dict(state["optimizer"])
+        optimizer = state["optimizer"]
+        widened = self.model.goal_rate_in is not None and not any(k.startswith("goal_rate_") for k in state["model"])
+        if widened:  # a run continued with the goal's rate (--take cvae.goal_rate): the branch starts at zero
+            load_cvae_weights(self.model, state["model"])
+            if self.ema is not None:
+                load_cvae_weights(self.ema, state.get("ema") or state["model"])
+            optimizer = _with_new_group(optimizer, self.optimizer.param_groups[-1])
+        else:
+            self.model.load_state_dict(state["model"])
+            self._reset_ema(state.get("ema"))
+        self.optimizer.load_state_dict(optimizer)
         self.iteration, self.env_steps, self.wall_time = state["iteration"], state["env_steps"], state["wall_time"]
         # Adam's state carries the rate it ran at; the config's schedule is the one to use (a --take of
         # dagger.learning_rate changes it mid-run, a plain resume keeps the stored value).
         self.optimizer.param_groups[0]["lr"] = self.config.dagger.learning_rate_at(self.iteration)
         self.optimizer.param_groups[1]["lr"] = self.config.dagger.velocity_learning_rate
+        if len(self.optimizer.param_groups) > 2:
+            self.optimizer.param_groups[2]["lr"] = self.config.dagger.goal_rate_learning_rate
         self.masks_curriculum.p = state["mask_p"]
         self.masks = state["masks"].clone()
         self.command_worlds = self._command_flags(torch.arange(self.env.num_envs))
@@ -591,6 +607,15 @@ class DAggerTrainer(RunFolder):
         if self.ema is None:
             return
         self.ema.load_state_dict(state if state is not None else self.model.state_dict())
+
+
+def _with_new_group(saved: dict, group: dict) -> dict:
+    """A saved optimiser state with ``group`` (a live param group, its parameters the model's last) appended,
+    fresh: Adam starts its moments for them at their first step."""
+    used = sum(len(g["params"]) for g in saved["param_groups"])
+    extra = {k: v for k, v in group.items() if k != "params"}
+    extra["params"] = list(range(used, used + len(group["params"])))
+    return {"state": saved["state"], "param_groups": [*saved["param_groups"], extra]}
 
 
 def mined_clips_only(state: dict, names: list[str]) -> dict:

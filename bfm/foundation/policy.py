@@ -90,7 +90,8 @@ class BFMPolicy:
 
     @torch.no_grad()
     def act(self, env: TrackingEnv, goal: torch.Tensor) -> torch.Tensor:
-        """Joint targets (N, 23) for ``goal`` (N, goal_dim): the rule's mask picks what the prior sees."""
+        """Joint targets (N, 23) for ``goal`` (N, goal_dim, or with its rate N, 2 * goal_dim): the rule's mask
+        picks what the prior sees."""
         proprio = env.real_proprio()
         if self.latent == "posterior":
             mask = self.rule.mask.expand(env.num_envs, -1)
@@ -102,7 +103,7 @@ class BFMPolicy:
 
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
         """Joint targets for the env's clip reference as the goal."""
-        return self.act(env, env.control_goal())
+        return self.act(env, env.control_goal(rate=self.model.config.goal_rate))
 
     def save(self, path: str | Path, card: dict | None = None, half: bool = False,
              kind: str = CHECKPOINT_KIND) -> Path:

@@ -160,7 +160,7 @@ class TrackingEnv:
             return library.state(clip_ids, times)
 
         ops = {"privileged": privileged, "history": history_push, "reward": reward, "state": state,
-               "goal": self.interface.goal_from_reference}
+               "goal": self.interface.goal_from_reference, "goal_rate": self.interface.goal_rate_from_reference}
         if compile_ops:
             # The privileged observation's innermost dimensions are 3 and 2 (vector and rotation components),
             # which inductor's vectorised C++ pads to 16 lanes with gathers; its scalar loops are faster there
@@ -493,9 +493,13 @@ class TrackingEnv:
         """s^{p,real}: the last ``history_length`` frames, flattened (N, H * frame_dim)."""
         return self.history.reshape(self.num_envs, -1)
 
-    def control_goal(self) -> torch.Tensor:
-        """The full control-interface goal (N, goal_dim) for the next reference frame."""
-        return self._ops["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
+    def control_goal(self, rate: bool = False) -> torch.Tensor:
+        """The full control-interface goal (N, goal_dim) for the next reference frame; with ``rate``, its rate
+        of change beside it (N, 2 * goal_dim: ``ControlInterface.goal_rate_from_reference``)."""
+        goal = self._ops["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
+        if not rate:
+            return goal
+        return torch.cat((goal, self._ops["goal_rate"](self.ref_next, self.robot.root_quat)), dim=-1)
 
     @property
     def privileged_dim(self) -> int:
