@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from bfm.robot import G1, short_body_name
-from bfm.rotations import quat_rotate_inverse, quat_to_rpy, wrap_angle, yaw_quat
+from bfm.rotations import quat_rotate_inverse, quat_to_rpy, wrap_angle, yaw_cross, yaw_quat
 
 _AXES = "xyz"
 
@@ -200,21 +200,37 @@ class ControlInterface:
             keypoints.reshape(n, -1), ref.joint_pos,
         ), dim=-1)
 
-    def goal_rate_from_reference(self, ref, robot_root_quat: torch.Tensor) -> torch.Tensor:
-        """(N, goal_dim) how fast each element of ``goal_from_reference`` changes as the reference moves (per
-        second), the robot held where it is: the reference's root velocity (root.pos), its root's angular
-        velocity in its heading frame (root.rpy, to first order), zero for the velocity elements, its links'
-        velocities in the robot's heading frame (keypoints) and its joint velocities (joints). A goal tells
-        where the reference is; its rate tells where it is going, which one frame of targets cannot."""
+    def goal_rate_from_reference(self, ref, robot_root_quat: torch.Tensor, robot=None) -> torch.Tensor:
+        """(N, goal_dim) how fast each element of ``goal_from_reference`` changes (per second).
+
+        Without ``robot``, as the reference moves and the robot stays where it is: the reference's root
+        velocity (root.pos), its root's angular velocity in its heading frame (root.rpy, to first order), zero for
+        the velocity elements, its links' velocities in the robot's heading frame (keypoints), its joint
+        velocities (joints). A goal tells where the reference is; its rate where it is going, which one frame of
+        targets cannot. With ``robot`` (a state with root_pos, root_lin_vel, root_ang_vel), as the goal is seen
+        while both move (its time derivative): the robot's own root motion taken out of the elements measured
+        from it (root.pos x, y, the yaw, keypoints), d/dt R^T (p - p_r) = R^T (v - v_r) - w_z x R^T (p - p_r).
+        That is what differencing two goals gives, the localisation that places the robot doing the rest."""
         n = ref.root_pos.shape[0]
         robot_heading = yaw_quat(robot_root_quat)
         links = ref.body_lin_vel[:, 1:]
+        root_rate = quat_rotate_inverse(yaw_quat(ref.root_quat), ref.root_ang_vel)
+        if robot is None:
+            root_vel = quat_rotate_inverse(robot_heading, ref.root_lin_vel)
+            link_vel = quat_rotate_inverse(robot_heading[:, None].expand(-1, links.shape[1], -1), links)
+        else:
+            yaw_rate = robot.root_ang_vel[:, 2:3]
+            root_vel = quat_rotate_inverse(robot_heading, ref.root_lin_vel - robot.root_lin_vel)
+            root_vel = root_vel - yaw_cross(yaw_rate, quat_rotate_inverse(robot_heading, ref.root_pos - robot.root_pos))
+            root_vel = torch.cat((root_vel[:, :2], ref.root_lin_vel[:, 2:3]), -1)  # the height is absolute
+            root_rate = torch.cat((root_rate[:, :2], root_rate[:, 2:3] - yaw_rate), -1)  # the yaw is relative
+            heading = robot_heading[:, None].expand(-1, links.shape[1], -1)
+            offsets = quat_rotate_inverse(heading, ref.body_pos[:, 1:] - robot.root_pos[:, None])
+            link_vel = quat_rotate_inverse(heading, links - robot.root_lin_vel[:, None])
+            link_vel = link_vel - yaw_cross(yaw_rate[:, None], offsets)
         return torch.cat((
-            quat_rotate_inverse(robot_heading, ref.root_lin_vel),
-            quat_rotate_inverse(yaw_quat(ref.root_quat), ref.root_ang_vel),
-            torch.zeros(n, 6, dtype=ref.root_pos.dtype, device=ref.root_pos.device),
-            quat_rotate_inverse(robot_heading[:, None].expand(-1, links.shape[1], -1), links).reshape(n, -1),
-            ref.joint_vel,
+            root_vel, root_rate, torch.zeros(n, 6, dtype=ref.root_pos.dtype, device=ref.root_pos.device),
+            link_vel.reshape(n, -1), ref.joint_vel,
         ), dim=-1)
 
     def masked(self, goal: torch.Tensor, element_mask: torch.Tensor) -> torch.Tensor:

@@ -80,7 +80,7 @@ class ResidualVecEnv(ProxyVecEnv):
     @torch.no_grad()
     def get_observations(self) -> TensorDict:
         proprio = self.env.real_proprio()
-        goal = self.env.control_goal(rate=self.bfm is not None and self.bfm.model.config.goal_rate)
+        goal = self.env.control_goal(rate=None if self.bfm is None else self.bfm.model.config.goal_rate_kind)
         if self.bfm is None:
             self._base_action = torch.zeros(self.num_envs, G1.num_joints)
             actor_input = torch.cat((proprio, goal), -1)
@@ -196,7 +196,7 @@ class ResidualPolicy:
     @torch.no_grad()
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
         proprio = env.real_proprio()
-        goal = env.control_goal(rate=self.bfm is not None and self.bfm.model.config.goal_rate)
+        goal = env.control_goal(rate=None if self.bfm is None else self.bfm.model.config.goal_rate_kind)
         if self.bfm is None:
             return env.action_to_target(self.delta(proprio, goal), ACTION_ANCHOR)
         mask = torch.as_tensor(mode_mask("tracking")).expand(env.num_envs, -1)

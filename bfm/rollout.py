@@ -19,10 +19,10 @@ from bfm.sim.env import TrackingEnv
 GoalSource = Callable[[TrackingEnv, int], torch.Tensor]
 
 
-def clip_goal(env: TrackingEnv, step: int) -> torch.Tensor:
-    """The clip's reference as a full goal with its rate (a BFM that reads no rate takes the goal alone); the
+def clip_goal(env: TrackingEnv, step: int, rate: str | None = None) -> torch.Tensor:
+    """The clip's reference as a full goal (with its rate of the given kind, ``TrackingEnv.control_goal``); the
     rule's mask picks what the BFM sees."""
-    return env.control_goal(rate=True)
+    return env.control_goal(rate=rate)
 
 
 def command_goal(commands: torch.Tensor) -> GoalSource:
@@ -62,15 +62,16 @@ class RolloutRecord:
 
 @torch.no_grad()
 def run_rollout(model: BFMCVAE, env: TrackingEnv, rule: LatentRule, steps: int,
-                goal_source: GoalSource = clip_goal,
+                goal_source: GoalSource | None = None,
                 residual: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> RolloutRecord:
-    """Step ``env`` (already reset where wanted) for ``steps`` control steps without resets."""
+    """Step ``env`` (already reset where wanted) for ``steps`` control steps without resets. The goals come
+    from ``goal_source``, by default the clip's (``clip_goal``, with the rate the model reads)."""
     frames: dict[str, list[torch.Tensor]] = {k: [] for k in ("root_pos", "root_lin_vel", "root_ang_vel",
                                                             "joint_pos", "actions", "latents", "terminated")}
     errors: dict[str, list[torch.Tensor]] = {name: [] for name in METRIC_NAMES}
     for step in range(steps):
         proprio = env.real_proprio()
-        goal = goal_source(env, step)
+        goal = clip_goal(env, step, model.config.goal_rate_kind) if goal_source is None else goal_source(env, step)
         action, z = latent_action(model, rule, proprio, goal)
         if residual is not None:
             action = action + residual(proprio, z)

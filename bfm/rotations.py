@@ -136,6 +136,13 @@ def angular_velocity_from_quats(q0: Tensor, q1: Tensor, dt: float) -> Tensor:
     return quat_to_axis_angle(quat_mul(q1, quat_conj(q0))) / dt
 
 
+def yaw_cross(yaw_rate: Tensor, v: Tensor) -> Tensor:
+    """w_z z x v for yaw rates (..., 1) and vectors (..., 3): how fast a vector fixed in the world moves in a frame
+    turning about the vertical at w_z is minus this."""
+    x, y = v[..., 0:1], v[..., 1:2]
+    return torch.cat((-yaw_rate * y, yaw_rate * x, torch.zeros_like(x)), -1)
+
+
 def wrap_angle(a: Tensor) -> Tensor:
     return torch.remainder(a + torch.pi, 2.0 * torch.pi) - torch.pi
 

@@ -24,7 +24,7 @@ from bfm.goals import velocity_goal, vr_goal
 from bfm.interface import INTERFACE
 from bfm.metrics import MetricAccumulator, command_errors, frame_errors, link_errors
 from bfm.robot import G1
-from bfm.rotations import projected_gravity
+from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_cross, yaw_quat
 from bfm.sim.env import TrackingEnv
 from studio.policy import LoadedPolicy
 
@@ -64,30 +64,40 @@ _VR_DIMS = INTERFACE.expand(torch.as_tensor(MODES["vr"]))
 _LOCOMOTION_DIMS = INTERFACE.expand(torch.as_tensor(MODES["locomotion"]))
 
 
-def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True, rate: bool = False) -> torch.Tensor:
+def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True, rate: str | None = None) -> torch.Tensor:
     """The full goal (N, goal_dim) for the env's next reference, with the live overrides applied: VR targets
     (``bfm.goals.vr_goal``) and the velocity command (``bfm.goals.velocity_goal``) replace their elements.
     When the overrides supply every element in use, the reference's goal is not computed (zeros instead):
     driving and VR have no clip to read, and the loop's budget is tight. With ``rate`` (a model that reads the
-    goal's rate), (N, 2 * goal_dim): the clip's rate beside it, zero on the overridden elements (targets as
-    they are now, a steady command)."""
+    goal's rate: "reference" or "observed", ``TrackingEnv.control_goal``), (N, 2 * goal_dim): the clip's rate
+    beside it; on the overridden elements a steady command's (zero) and targets held where they are (zero, or
+    as the moving robot sees them move, "observed")."""
     g = INTERFACE.goal_dim
     if not overrides:
         return env.control_goal(rate=rate)
     goal = (env.control_goal(rate=rate) if uses_clip(controls)
-            else torch.zeros(env.num_envs, 2 * g if rate else g))
+            else torch.zeros(env.num_envs, g if rate is None else 2 * g))
     robot = env.robot
     if controls.vr_enabled:
         vr, _ = vr_goal(robot.root_pos, robot.root_quat, *tracked_vr_points(controls.vr_targets, robot.root_quat[0]))
         goal[:, :g][:, _VR_DIMS] = vr[:, _VR_DIMS]
-        if rate:
-            goal[:, g:][:, _VR_DIMS] = 0.0
+        if rate is not None:
+            goal[:, g:][:, _VR_DIMS] = 0.0 if rate == "reference" else still_targets_rate(vr[:, _VR_DIMS], robot)
     if controls.velocity_enabled:
         vel, _ = velocity_goal(goal.shape[0], *map(float, controls.velocity))
         goal[:, :g][:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
-        if rate:
+        if rate is not None:
             goal[:, g:][:, _LOCOMOTION_DIMS] = 0.0
     return goal
+
+
+def still_targets_rate(local: torch.Tensor, robot) -> torch.Tensor:
+    """(N, 3K) how targets fixed in the world, at ``local`` (N, 3K: relative to the robot's root, its heading
+    frame), move as the robot sees them while it moves: -R^T v_r - w_z x local."""
+    n = local.shape[0]
+    points = local.reshape(n, -1, 3)
+    velocity = quat_rotate_inverse(yaw_quat(robot.root_quat), -robot.root_lin_vel)[:, None]
+    return (velocity - yaw_cross(robot.root_ang_vel[:, None, 2:3], points)).reshape(n, -1)
 
 
 def heading_rotation(root_quat) -> np.ndarray:
@@ -187,7 +197,7 @@ def decide(env: TrackingEnv, policy: LoadedPolicy, controls: Controls, overrides
            previous: tuple[Controls, float] | None = None) -> Decision:
     """The action for the env's next step. ``previous`` (controls, w): a blend-in from other controls,
     z = (1 - w) z(previous) + w z(controls), for a latent model."""
-    rate = policy.is_latent and getattr(policy.model, "goal_rate", False)
+    rate = getattr(policy.model, "goal_rate_kind", None) if policy.is_latent else None
     goal = build_goal(env, controls, overrides, rate)
     if policy.is_latent:
         proprio = env.real_proprio()

@@ -96,7 +96,8 @@ class BFMLatent:
         self.model = model
         self.action_anchor = action_anchor
         self.action_scale = action_scale
-        self.goal_rate = bool(getattr(model, "goal_rate", False))  # does it read the goal's rate beside the goal
+        # the rate of the goal it reads beside the goal (None: none; CVAEConfig.goal_rate_kind)
+        self.goal_rate_kind = model.config.goal_rate_kind if hasattr(model, "config") else None
 
     def encode_prior(self, proprio, goal, mask):
         return self.model.encode_prior(proprio, goal, mask)

@@ -26,7 +26,7 @@ from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.policy import ProxyPolicy
 from bfm.proxy.trainer import ProxyTrainer
 from bfm.robot import JOINT_NAMES_29
-from bfm.rotations import quat_to_rpy, wrap_angle
+from bfm.rotations import quat_from_yaw, quat_mul, quat_to_rpy, wrap_angle
 from bfm.sim.env import EnvConfig
 from bfm.sim.randomization import RandomizationConfig
 
@@ -1176,6 +1176,20 @@ def test_the_goal_rate_is_how_fast_the_goal_moves_with_its_reference(tiny_lib):
     # at 0.3 m/s, turn at 0.2 rad/s and swing an arm: the tolerance is a tenth of that)
     torch.testing.assert_close(rate[:, moves], ((after - before) / (2 * dt))[:, moves], atol=0.03, rtol=0.05)
     assert rate[:2, moves].abs().max() > 0.2
+    # as the robot sees it while it moves too (walking at v, turning at w): the goal's finite difference with
+    # both moving
+    v = torch.tensor([[0.5, -0.2, 0.05], [0.0, 0.3, 0.0], [-0.4, 0.0, 0.0]])
+    w = torch.tensor([[0.0, 0.0, 0.6], [0.0, 0.0, -0.3], [0.0, 0.0, 0.0]])
+    robot = types.SimpleNamespace(root_pos=robot_pos, root_lin_vel=v, root_ang_vel=w)
+
+    def moved(sign: float):
+        turn = quat_from_yaw(sign * dt * w[:, 2])
+        return INTERFACE.goal_from_reference(tiny_lib.state(ids, times + sign * dt), robot_pos + sign * dt * v,
+                                             quat_mul(turn, robot_quat))
+
+    seen = INTERFACE.goal_rate_from_reference(tiny_lib.state(ids, times), robot_quat, robot)
+    torch.testing.assert_close(seen[:, moves], ((moved(1.0) - moved(-1.0)) / (2 * dt))[:, moves], atol=0.03, rtol=0.05)
+    assert torch.all(seen[:, velocities] == 0) and (seen - rate)[:, moves].abs().max() > 0.3
 
 
 def test_a_run_with_the_goal_rate_trains_its_branch_and_a_run_without_continues_with_one(
@@ -1187,7 +1201,7 @@ def test_a_run_with_the_goal_rate_trains_its_branch_and_a_run_without_continues_
     assert rated.resume_latest() and rated.iteration == 2  # the same weights, a branch at zero beside them
     assert rated.optimizer.param_groups[2]["lr"] == rated_config.dagger.goal_rate_learning_rate
     env = plain.env
-    goal = env.control_goal(rate=True)
+    goal = env.control_goal(rate="reference")
     assert goal.shape[1] == 2 * INTERFACE.goal_dim
     mask = torch.ones(env.num_envs, INTERFACE.num_elements, dtype=torch.bool)
     torch.testing.assert_close(rated.model.act(env.real_proprio(), goal, mask),
@@ -1205,8 +1219,14 @@ def test_a_run_with_the_goal_rate_trains_its_branch_and_a_run_without_continues_
     loaded = BFMPolicy.load(path)
     assert loaded.model.config.goal_rate
     torch.testing.assert_close(loaded(env), rated.policy()(env))
+    observed = dataclasses.replace(rated_config, cvae=dataclasses.replace(rated_config.cvae, goal_rate_observed=True))
+    assert observed.cvae.goal_rate_kind == "observed" and rated_config.cvae.goal_rate_kind == "reference"
+    seen = DAggerTrainer(observed, proxy_checkpoint, tmp_path / "seen", library=MotionLibrary(tiny_lib.clips))
+    torch.testing.assert_close(seen._goals(), seen.env.control_goal(rate="observed"))
+    with pytest.raises(ValueError, match="rate must be"):
+        env.control_goal(rate="sideways")
     onnx_path = export_onnx(loaded.model, tmp_path / "rated.onnx")
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    proprio, goal = env.real_proprio(), env.control_goal(rate=True)
+    proprio, goal = env.real_proprio(), env.control_goal(rate="reference")
     got = session.run(None, {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()})[0]
     np.testing.assert_allclose(got, loaded.model.act(proprio, goal, mask).numpy(), atol=1e-5, rtol=0)

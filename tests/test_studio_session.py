@@ -13,7 +13,7 @@ import torch
 
 from bfm.interface import INTERFACE, MaskError
 from bfm.robot import G1
-from bfm.rotations import quat_rotate_inverse, yaw_quat
+from bfm.rotations import quat_rotate_inverse, yaw_cross, yaw_quat
 from studio import control
 from studio.control import MODES, VR_TARGETS, Controls
 from studio.job_kinds import JobKindError, validate_params
@@ -94,12 +94,18 @@ def test_vr_and_velocity_overrides_replace_their_goal_elements(session):
     untouched = next(e for e in INTERFACE.elements if e.name == "joints.left_knee").slice
     torch.testing.assert_close(goal[:, untouched], plain[:, untouched])
     # for a model that reads the goal's rate: the clip's rate beside it, zero where the overrides hold still
-    with_rate = control.build_goal(env, c, rate=True)
+    with_rate = control.build_goal(env, c, rate="reference")
     g = INTERFACE.goal_dim
     torch.testing.assert_close(with_rate[:, :g], goal)
-    clip_rate = env.control_goal(rate=True)[:, g:]
+    clip_rate = env.control_goal(rate="reference")[:, g:]
     assert torch.all(with_rate[:, g:][:, torso] == 0)
     torch.testing.assert_close(with_rate[:, g:][:, untouched], clip_rate[:, untouched])
+    # seen from the moving robot, still targets move against its own motion
+    seen = control.build_goal(env, c, rate="observed")
+    robot = env.robot
+    expected_rate = (quat_rotate_inverse(yaw_quat(robot.root_quat), -robot.root_lin_vel)
+                     - yaw_cross(robot.root_ang_vel[:, 2:3], expected))
+    torch.testing.assert_close(seen[:, g:][:, torso], expected_rate)
     assert clip_rate.abs().sum() > 0  # the session's clip moves
 
 

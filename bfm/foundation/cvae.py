@@ -54,6 +54,16 @@ class CVAEConfig:
     # 105.8 mm, the deployed path's own level (106.2). Not in the paper, whose interface has positions only;
     # MaskedMimic's goals are several future frames, which carry the same.
     goal_rate: bool = False
+    # Which rate (with goal_rate): False, the reference's own motion ("reference"); True, the goal's motion as the
+    # robot sees it while it moves too ("observed": its own root velocity taken out, as differencing two
+    # goals would give). The encoder's path given its root velocity as the velocity head estimates it tracked
+    # the test takes at 79.5 mm (the walk forward at 96.0 where the true velocity gives 45.6).
+    goal_rate_observed: bool = False
+
+    @property
+    def goal_rate_kind(self) -> str | None:
+        """What ``TrackingEnv.control_goal(rate=...)`` gives this model: None, "reference" or "observed"."""
+        return None if not self.goal_rate else "observed" if self.goal_rate_observed else "reference"
 
 
 def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:

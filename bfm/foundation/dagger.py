@@ -265,7 +265,7 @@ class DAggerTrainer(RunFolder):
         tilt swing with the gait phase, a clock that no user's command carries). On an entry from standing
         the command rises from zero about half a window before the clip moves: a standing robot told to go.
         With ``CVAEConfig.goal_rate`` each goal has its rate beside it, a command's zero (it is steady)."""
-        goal = self.env.control_goal(rate=self.config.cvae.goal_rate)
+        goal = self.env.control_goal(rate=self.config.cvae.goal_rate_kind)
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
             commands = command_goals(self.commands(worlds), interface=self.env.interface)

@@ -54,7 +54,7 @@ def _drive(env, student, teacher, library: MotionLibrary, limit: int) -> list[Cl
         privileged = env.privileged_observation()
         raw = teacher.act(privileged)
         label = env.target_to_action(env.action_to_target(raw))
-        proprio, goal = env.real_proprio(), env.control_goal(rate=model.config.goal_rate)
+        proprio, goal = env.real_proprio(), env.control_goal(rate=model.config.goal_rate_kind)
         z_prior = rule.latent(model, proprio, goal)
         mu_p, _ = model.encode_prior(proprio, goal, mask)
         z_post, _ = model.encode_posterior(privileged, mask, mu_p)

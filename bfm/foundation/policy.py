@@ -103,7 +103,7 @@ class BFMPolicy:
 
     def __call__(self, env: TrackingEnv) -> torch.Tensor:
         """Joint targets for the env's clip reference as the goal."""
-        return self.act(env, env.control_goal(rate=self.model.config.goal_rate))
+        return self.act(env, env.control_goal(rate=self.model.config.goal_rate_kind))
 
     def save(self, path: str | Path, card: dict | None = None, half: bool = False,
              kind: str = CHECKPOINT_KIND) -> Path:

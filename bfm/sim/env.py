@@ -493,13 +493,17 @@ class TrackingEnv:
         """s^{p,real}: the last ``history_length`` frames, flattened (N, H * frame_dim)."""
         return self.history.reshape(self.num_envs, -1)
 
-    def control_goal(self, rate: bool = False) -> torch.Tensor:
+    def control_goal(self, rate: str | None = None) -> torch.Tensor:
         """The full control-interface goal (N, goal_dim) for the next reference frame; with ``rate``, its rate
-        of change beside it (N, 2 * goal_dim: ``ControlInterface.goal_rate_from_reference``)."""
+        of change beside it (N, 2 * goal_dim: ``ControlInterface.goal_rate_from_reference``), "reference": as
+        the reference moves, "observed": as the robot sees it move while it moves too."""
         goal = self._ops["goal"](self.ref_next, self.robot.root_pos, self.robot.root_quat)
-        if not rate:
+        if rate is None:
             return goal
-        return torch.cat((goal, self._ops["goal_rate"](self.ref_next, self.robot.root_quat)), dim=-1)
+        if rate not in ("reference", "observed"):
+            raise ValueError(f"rate must be None, 'reference' or 'observed', got {rate!r}")
+        robot = self.robot if rate == "observed" else None
+        return torch.cat((goal, self._ops["goal_rate"](self.ref_next, self.robot.root_quat, robot)), dim=-1)
 
     @property
     def privileged_dim(self) -> int:
