@@ -56,8 +56,10 @@ class CVAEConfig:
     goal_rate: bool = False
     # Which rate (with goal_rate): False, the reference's own motion ("reference"); True, the goal's motion as the
     # robot sees it while it moves too ("observed": its own root velocity taken out, as differencing two
-    # goals would give). The encoder's path given its root velocity as the velocity head estimates it tracked
-    # the test takes at 79.5 mm (the walk forward at 96.0 where the true velocity gives 45.6).
+    # goals would give). What the encoder's path needs is the links' velocity errors, not the robot's own
+    # velocity: given that velocity as the velocity head estimates it (errors and all) it tracked the test takes
+    # at 79.5 mm, the walk forward at 96.0; with the errors true but its own velocity the reference root's,
+    # at 73.8 mm, the walk forward at 46.0 (iteration 27000, randomisation off).
     goal_rate_observed: bool = False
 
     @property
