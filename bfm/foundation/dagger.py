@@ -81,8 +81,10 @@ class DAggerTrainer(RunFolder):
         # The velocity head in a group of its own at a fixed rate: a two-output read-out that starts at zero
         # learns in hundreds of steps there, where the networks' late rate (1e-4) would take thousands.
         head = set(self.model.velocity_head.parameters())
-        # The goal-rate branch too, when there is one: it comes in at zero beside trained layers (goal_rate_learning_rate).
-        branch = {p for m in (self.model.goal_rate_in, self.model.goal_rate_skip) if m is not None for p in m.parameters()}
+        # The goal-rate branch too, when there is one: it comes in at zero beside trained layers
+        # (goal_rate_learning_rate).
+        branch = {p for m in (self.model.goal_rate_in, self.model.goal_rate_skip) if m is not None
+                  for p in m.parameters()}
         groups = [{"params": [p for p in self.model.parameters() if p not in head | branch]},
                   {"params": list(head), "lr": config.dagger.velocity_learning_rate}]
         if branch:
@@ -269,7 +271,9 @@ class DAggerTrainer(RunFolder):
         worlds = torch.nonzero(self.command_worlds).squeeze(-1)
         if len(worlds):
             commands = command_goals(self.commands(worlds), interface=self.env.interface)
-            goal[worlds] = torch.cat((commands, torch.zeros_like(commands)), -1) if self.config.cvae.goal_rate else commands
+            if self.config.cvae.goal_rate:
+                commands = torch.cat((commands, torch.zeros_like(commands)), -1)
+            goal[worlds] = commands
         return goal
 
     def commands(self, worlds: torch.Tensor) -> torch.Tensor:
