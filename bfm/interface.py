@@ -37,6 +37,16 @@ from bfm.rotations import quat_rotate_inverse, quat_to_rpy, wrap_angle, yaw_cros
 _AXES = "xyz"
 
 
+def seen_velocity(points_w: torch.Tensor, velocities_w: torch.Tensor, robot) -> torch.Tensor:
+    """(N, K, 3) how world points (N, K, 3) moving at velocities (N, K, 3) move as a goal gives them (relative
+    to the robot's root, in its heading frame) while the robot moves too (``robot``: root_pos, root_quat,
+    root_lin_vel, root_ang_vel): d/dt R^T (p - p_r) = R^T (v - v_r) - w_z x R^T (p - p_r)."""
+    heading = yaw_quat(robot.root_quat)[:, None].expand(-1, points_w.shape[1], -1)
+    offsets = quat_rotate_inverse(heading, points_w - robot.root_pos[:, None])
+    relative = quat_rotate_inverse(heading, velocities_w - robot.root_lin_vel[:, None])
+    return relative - yaw_cross(robot.root_ang_vel[:, None, 2:3], offsets)
+
+
 class MaskError(ValueError):
     """A mask of the wrong shape or type, or a name that is not an element of the interface."""
 
@@ -207,9 +217,9 @@ class ControlInterface:
         velocity (root.pos), its root's angular velocity in its heading frame (root.rpy, to first order), zero for
         the velocity elements, its links' velocities in the robot's heading frame (keypoints), its joint
         velocities (joints). A goal tells where the reference is; its rate where it is going, which one frame of
-        targets cannot. With ``robot`` (a state with root_pos, root_lin_vel, root_ang_vel), as the goal is seen
+        targets cannot. With ``robot`` (a state with the root's pose and velocities), as the goal is seen
         while both move (its time derivative): the robot's own root motion taken out of the elements measured
-        from it (root.pos x, y, the yaw, keypoints), d/dt R^T (p - p_r) = R^T (v - v_r) - w_z x R^T (p - p_r).
+        from it (root.pos x, y, the yaw, keypoints: ``seen_velocity``).
         That is what differencing two goals gives, the localisation that places the robot doing the rest."""
         n = ref.root_pos.shape[0]
         robot_heading = yaw_quat(robot_root_quat)
@@ -219,15 +229,11 @@ class ControlInterface:
             root_vel = quat_rotate_inverse(robot_heading, ref.root_lin_vel)
             link_vel = quat_rotate_inverse(robot_heading[:, None].expand(-1, links.shape[1], -1), links)
         else:
-            yaw_rate = robot.root_ang_vel[:, 2:3]
-            root_vel = quat_rotate_inverse(robot_heading, ref.root_lin_vel - robot.root_lin_vel)
-            root_vel = root_vel - yaw_cross(yaw_rate, quat_rotate_inverse(robot_heading, ref.root_pos - robot.root_pos))
+            root_vel = seen_velocity(ref.root_pos[:, None], ref.root_lin_vel[:, None], robot)[:, 0]
             root_vel = torch.cat((root_vel[:, :2], ref.root_lin_vel[:, 2:3]), -1)  # the height is absolute
+            yaw_rate = robot.root_ang_vel[:, 2:3]
             root_rate = torch.cat((root_rate[:, :2], root_rate[:, 2:3] - yaw_rate), -1)  # the yaw is relative
-            heading = robot_heading[:, None].expand(-1, links.shape[1], -1)
-            offsets = quat_rotate_inverse(heading, ref.body_pos[:, 1:] - robot.root_pos[:, None])
-            link_vel = quat_rotate_inverse(heading, links - robot.root_lin_vel[:, None])
-            link_vel = link_vel - yaw_cross(yaw_rate[:, None], offsets)
+            link_vel = seen_velocity(ref.body_pos[:, 1:], links, robot)
         return torch.cat((
             root_vel, root_rate, torch.zeros(n, 6, dtype=ref.root_pos.dtype, device=ref.root_pos.device),
             link_vel.reshape(n, -1), ref.joint_vel,

@@ -21,10 +21,10 @@ from bfm.foundation.latent import LatentRule
 from bfm.foundation.modes import MODES as MODE_PATTERNS
 from bfm.foundation.modes import mode_mask, mode_of
 from bfm.goals import velocity_goal, vr_goal
-from bfm.interface import INTERFACE
+from bfm.interface import INTERFACE, seen_velocity
 from bfm.metrics import MetricAccumulator, command_errors, frame_errors, link_errors
 from bfm.robot import G1
-from bfm.rotations import projected_gravity, quat_rotate_inverse, yaw_cross, yaw_quat
+from bfm.rotations import projected_gravity
 from bfm.sim.env import TrackingEnv
 from studio.policy import LoadedPolicy
 
@@ -82,7 +82,7 @@ def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True, rat
         vr, _ = vr_goal(robot.root_pos, robot.root_quat, *tracked_vr_points(controls.vr_targets, robot.root_quat[0]))
         goal[:, :g][:, _VR_DIMS] = vr[:, _VR_DIMS]
         if rate is not None:
-            goal[:, g:][:, _VR_DIMS] = 0.0 if rate == "reference" else still_targets_rate(vr[:, _VR_DIMS], robot)
+            goal[:, g:][:, _VR_DIMS] = 0.0 if rate == "reference" else _still_targets_rate(controls, robot)
     if controls.velocity_enabled:
         vel, _ = velocity_goal(goal.shape[0], *map(float, controls.velocity))
         goal[:, :g][:, _LOCOMOTION_DIMS] = vel[:, _LOCOMOTION_DIMS]
@@ -91,13 +91,11 @@ def build_goal(env: TrackingEnv, controls: Controls, overrides: bool = True, rat
     return goal
 
 
-def still_targets_rate(local: torch.Tensor, robot) -> torch.Tensor:
-    """(N, 3K) how targets fixed in the world, at ``local`` (N, 3K: relative to the robot's root, its heading
-    frame), move as the robot sees them while it moves: -R^T v_r - w_z x local."""
-    n = local.shape[0]
-    points = local.reshape(n, -1, 3)
-    velocity = quat_rotate_inverse(yaw_quat(robot.root_quat), -robot.root_lin_vel)[:, None]
-    return (velocity - yaw_cross(robot.root_ang_vel[:, None, 2:3], points)).reshape(n, -1)
+def _still_targets_rate(controls: Controls, robot) -> torch.Tensor:
+    """(N, 9) the VR targets, held where they are in the world, as the moving robot sees them move."""
+    points = torch.as_tensor(tracked_vr_points(controls.vr_targets, robot.root_quat[0]), dtype=torch.float32)
+    points = points[None].expand(robot.root_pos.shape[0], -1, -1)
+    return seen_velocity(points, torch.zeros_like(points), robot).reshape(points.shape[0], -1)
 
 
 def heading_rotation(root_quat) -> np.ndarray:

@@ -1180,7 +1180,7 @@ def test_the_goal_rate_is_how_fast_the_goal_moves_with_its_reference(tiny_lib):
     # both moving
     v = torch.tensor([[0.5, -0.2, 0.05], [0.0, 0.3, 0.0], [-0.4, 0.0, 0.0]])
     w = torch.tensor([[0.0, 0.0, 0.6], [0.0, 0.0, -0.3], [0.0, 0.0, 0.0]])
-    robot = types.SimpleNamespace(root_pos=robot_pos, root_lin_vel=v, root_ang_vel=w)
+    robot = types.SimpleNamespace(root_pos=robot_pos, root_quat=robot_quat, root_lin_vel=v, root_ang_vel=w)
 
     def moved(sign: float):
         turn = quat_from_yaw(sign * dt * w[:, 2])

@@ -290,6 +290,9 @@ class FoldedBFM(nn.Module):
                 columns.append(w_r)
                 constant = constant - w_r * norm.mean
             self.register_buffer("goal_weight", torch.cat((*columns, constant @ per_element), 1).contiguous())
+            # a still goal's (rate 0): the rate's columns left out, its mean's share kept in C
+            self.register_buffer("still_goal_weight", None if len(columns) == 1 else
+                                 torch.cat((w_g, constant @ per_element), 1).contiguous())
             self.register_buffer("latent_weight", d_z.contiguous())
             self.register_buffer("decoder_skip_weight", None if model.decoder_skip is None
                                  else model.decoder_skip.weight.detach().clone().contiguous())
@@ -297,7 +300,7 @@ class FoldedBFM(nn.Module):
         self.prior_rest, self.decoder_rest = copy.deepcopy(model.prior[1:]), copy.deepcopy(model.decoder[1:])
         self.skip_width = 0 if skip is None else skip.out_features
         self.prior_width, self.config, self.proprio_dim = h, model.config, p
-        self.goal_dim, self.goal_rate = g, model.goal_rate_in is not None
+        self.goal_dim, self.goal_rate = g, self.still_goal_weight is not None
         self.requires_grad_(False)
 
     def shared(self, proprio: torch.Tensor) -> torch.Tensor:
@@ -310,13 +313,12 @@ class FoldedBFM(nn.Module):
         dims = e.index_select(-1, self.element_of_dim)
         g = self.goal_dim
         weight = self.goal_weight
-        if not self.goal_rate:
-            x = torch.cat((goal[..., :g] * dims, e), dim=-1)
-        elif goal.shape[-1] == 2 * g:
+        if self.goal_rate and goal.shape[-1] == 2 * g:
             x = torch.cat((goal[..., :g] * dims, goal[..., g:] * dims, e), dim=-1)
-        else:  # a still goal: its rate's columns see zeros, so they are left out
-            x = torch.cat((goal * dims, e), dim=-1)
-            weight = torch.cat((weight[:, :g], weight[:, 2 * g:]), 1)
+        else:
+            x = torch.cat((goal[..., :g] * dims, e), dim=-1)
+            if self.goal_rate:
+                weight = self.still_goal_weight
         h, s = self.prior_width, self.skip_width
         pre = shared[..., :h + s] + F.linear(x, weight)
         out = self.prior_rest(pre[..., :h])
