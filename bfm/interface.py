@@ -112,6 +112,17 @@ class ControlInterface:
         return (element_mask.bool() & placing).any(-1)
 
     @cached_property
+    def posing_elements(self) -> np.ndarray:
+        """Element mask of the goals that say where the robot should be or which pose it should take (the
+        placing elements and the joints): each of them tells where in its motion the clip is."""
+        return self.placing_elements | self.select(["joints"])
+
+    def poses(self, element_mask: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: whether each mask (N, E) turns on any posing element."""
+        posing = torch.as_tensor(self.posing_elements, device=element_mask.device)
+        return (element_mask.bool() & posing).any(-1)
+
+    @cached_property
     def element_of_dim(self) -> torch.Tensor:
         """For each goal dimension, the index of its element."""
         return torch.as_tensor(np.repeat(np.arange(self.num_elements), [e.width for e in self.elements]))

@@ -117,6 +117,9 @@ class G1Description:
     hip_joints: tuple[str, ...] = (
         "left_hip_roll_joint", "left_hip_yaw_joint", "right_hip_roll_joint", "right_hip_yaw_joint"
     )
+    # The gait's joints: their pose and velocity tell where in its stride a walk is (TrackingEnv.rephase_reference)
+    leg_joints: tuple[str, ...] = tuple(j for j in JOINT_NAMES if j.startswith(("left_hip", "left_knee", "left_ankle",
+                                                                                "right_hip", "right_knee", "right_ankle")))
     root_body: str = "pelvis"
 
     @property

@@ -25,8 +25,9 @@ def kinematics(assets):
 
 
 def synthetic_clip(name: str = "synthetic_sway", seconds: float = 2.0, fps: float = 50.0,
-                   speed: float = 0.3, yaw_rate: float = 0.2) -> MotionClip:
-    """A small clip built in code: the standing pose walking its root forward while turning, arms swaying."""
+                   speed: float = 0.3, yaw_rate: float = 0.2, leg_swing: float = 0.0) -> MotionClip:
+    """A small clip built in code: the standing pose walking its root forward while turning, arms swaying;
+    with ``leg_swing`` (rad) the hips swing too, one stride a second, the legs in opposition."""
     t = np.arange(int(seconds * fps) + 1) / fps
     yaw = yaw_rate * t
     root_pos = np.stack((speed * t, np.zeros_like(t), np.full_like(t, STAND_ROOT_HEIGHT)), 1)
@@ -35,6 +36,8 @@ def synthetic_clip(name: str = "synthetic_sway", seconds: float = 2.0, fps: floa
     joints[:, G1.controlled_in_29] = G1.default_joint_pos
     shoulder = JOINT_NAMES_29.index("left_shoulder_pitch_joint")
     joints[:, shoulder] += 0.3 * np.sin(2 * np.pi * t)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        joints[:, JOINT_NAMES_29.index(f"{side}_hip_pitch_joint")] += sign * leg_swing * np.sin(2 * np.pi * t)
     return MotionClip(name=name, fps=fps, root_pos=root_pos, root_quat=root_quat, joint_pos=joints,
                       source="synthetic")
 

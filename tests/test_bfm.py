@@ -855,6 +855,29 @@ def test_placeless_masks_play_their_clip_from_the_robot(tiny_lib, proxy_checkpoi
     assert shifts("locomotion", False).max() == 0.0
 
 
+def test_rephasing_moves_the_clocks_of_worlds_whose_goal_shows_no_pose_only(tiny_lib, proxy_checkpoint, tmp_path):
+    """The locomotion mode's and the empty mask's clips keep in step with the robot's stride; tracking's and
+    the joints' play on their own clocks, which their goals show."""
+    striding = MotionLibrary([synthetic_clip("walk", seconds=3.0, leg_swing=0.4)])
+
+    def offsets(mode: str, rephase_s: float) -> torch.Tensor:
+        cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode=mode), standing_share=0.0)
+        cfg = dataclasses.replace(cfg, dagger=dataclasses.replace(cfg.dagger, reference_rephase_s=rephase_s,
+                                                                  reference_rephase_max_s=0.3))
+        trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / f"{mode}{rephase_s}", library=striding)
+        trainer.collect()
+        return trainer.env.clock_offset.abs()
+
+    moved = offsets("locomotion", 0.04)
+    assert moved.max() > 0.0 and moved.max() <= 0.3 + 1e-6
+    assert offsets("none", 0.04).max() > 0.0
+    for mode in ("tracking", "joints_only"):
+        assert offsets(mode, 0.04).max() == 0.0
+    assert offsets("locomotion", 0.0).max() == 0.0
+    with pytest.raises(ValueError, match="reference_rephase_s"):
+        offsets("locomotion", -0.1)
+
+
 def test_reference_kicks_move_only_the_clips_of_worlds_told_where_to_be(tiny_lib, proxy_checkpoint, tmp_path):
     def kicked(mode: str) -> DAggerTrainer:
         cfg = tiny_config(masks=MaskCurriculumConfig(strategy="fixed", mode=mode), standing_share=0.0)

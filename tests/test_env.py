@@ -477,3 +477,26 @@ def test_a_leashed_reference_keeps_its_lead_up_to_the_leash(small_lib):
     assert heading[:2].abs().max() < 1e-3 and float(heading[2].abs()) == pytest.approx(0.25, abs=1e-3)
     assert torch.allclose(now.joint_pos, ref.joint_pos)
     env.close()
+
+
+def test_a_rephased_reference_steps_its_clock_to_the_robots_stride_within_its_bounds(assets):
+    lib = MotionLibrary([synthetic_clip("stride", seconds=3.0, leg_swing=0.4)])
+    env = make_env(lib, n=2)
+    ids = torch.arange(2)
+    env.reset_to(ids, torch.zeros(2, dtype=torch.long), torch.tensor([1.0, 1.0]))
+    # the robots in the clip's pose of 1.2 s and 0.9 s, where their clips are at 1.0 s
+    ahead = lib.state(torch.zeros(2, dtype=torch.long), torch.tensor([1.2, 0.9]))
+    qvel = np.zeros((2, env.backend.model.nv))
+    qvel[:, 6:] = ahead.joint_vel.numpy()
+    env.place(ids, torch.cat((ahead.root_pos, ahead.root_quat, ahead.joint_pos), -1).double().numpy(), qvel)
+    env.rephase_reference(ids, 0.1, 0.15)
+    torch.testing.assert_close(env.times, torch.tensor([1.1, 0.9]), atol=1e-5, rtol=0)
+    env.rephase_reference(ids, 0.1, 0.15)  # the first world's clock is held at its bound
+    torch.testing.assert_close(env.times, torch.tensor([1.15, 0.9]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(env.clock_offset, torch.tensor([0.15, -0.1]), atol=1e-5, rtol=0)
+    # the next reference is the moved clock's, placed where the clip was
+    torch.testing.assert_close(env.ref_next.joint_pos, lib.state(env.clip_ids, env.times + env.dt).joint_pos)
+    torch.testing.assert_close(env.ref_shift, torch.zeros(2, 3))
+    env.reset_to(ids[:1], torch.zeros(1, dtype=torch.long), torch.tensor([0.5]))
+    assert env.clock_offset.tolist() == pytest.approx([0.0, -0.1], abs=1e-6)
+    env.close()

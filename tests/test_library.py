@@ -83,3 +83,25 @@ def test_a_library_with_mirrors_adds_the_reflected_clips(lib):
     assert lib.with_mirrors(["all"]).num_clips == 2 * lib.num_clips
     with pytest.raises(KeyError, match="cannot mirror unknown clips"):
         lib.with_mirrors(["nope"])
+
+
+def test_the_matching_time_is_the_frame_of_the_pose_within_its_window(assets):
+    from bfm.robot import G1
+
+    lib = MotionLibrary([synthetic_clip("stride", seconds=3.0, leg_swing=0.4)])
+    legs = torch.as_tensor(G1.joint_index(G1.leg_joints))
+    ids, times = torch.zeros(3, dtype=torch.long), torch.tensor([1.0, 1.0, 2.98])
+    later = lib.state(ids, torch.tensor([1.1, 0.9, 3.0]))
+    wide = lib.matching_times(ids, times, later.joint_pos, later.joint_vel, 0.2, legs)
+    torch.testing.assert_close(wide, torch.tensor([1.1, 0.9, 3.0]), atol=1e-5, rtol=0)
+    narrow = lib.matching_times(ids, times, later.joint_pos, later.joint_vel, 0.04, legs)
+    torch.testing.assert_close(narrow, torch.tensor([1.04, 0.96, 3.0]), atol=1e-5, rtol=0)
+    # the pose of the time itself keeps it, between frames too
+    now = lib.state(ids, torch.tensor([1.0, 1.01, 1.25]))
+    same = lib.matching_times(ids, torch.tensor([1.0, 1.01, 1.25]), now.joint_pos, now.joint_vel, 0.1, legs)
+    torch.testing.assert_close(same, torch.tensor([1.0, 1.01, 1.25]), atol=1e-6, rtol=0)
+    # at 1.1 s and 1.4 s the hips stand at the same angles, swinging opposite ways: the velocity tells them apart
+    ids = torch.zeros(2, dtype=torch.long)
+    pose = lib.state(ids, torch.tensor([1.1, 1.4]))
+    found = lib.matching_times(ids, torch.tensor([1.25, 1.25]), pose.joint_pos.flip(0), pose.joint_vel, 0.2, legs)
+    torch.testing.assert_close(found, torch.tensor([1.1, 1.4]), atol=1e-5, rtol=0)

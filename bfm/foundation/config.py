@@ -116,6 +116,18 @@ class DAggerConfig:
     # from 0.2 to 0.6 m/s (1.7 and 2.9 under the leash), but 47 from 1.3 to 2 m/s, the encoder's path 5.8.
     # 0.15 m is the leash within which the teacher walked these commands.
     reference_lead_max: tuple[float, float] = (0.15, 0.25)
+    # Worlds whose mask shows neither place nor pose (no keypoints, root place or joints: a velocity command,
+    # the locomotion mode, the empty mask) move their clip's clock before every step, by at most this (s), to
+    # the frame whose leg pose and velocity are nearest the robot's (TrackingEnv.rephase_reference). Such a
+    # goal does not say where in its stride the clip is, so the student walks a stride of its own: in
+    # locomotion mode under the clips' command tracks the learner of iteration 30025 drifted 0.1-0.3 s from
+    # its clip's stride within a few seconds (the teacher on the full reference: within 0.05 s), and the
+    # teacher's labels then ask for the clip's stride, which the student cannot see. Kept in step, the label
+    # is the teacher's continuation of the student's own stride. Not in the paper. 0: the clip's own clock.
+    reference_rephase_s: float = 0.0
+    # At most this far (s) from the clip's own clock in all, about half the jogs' stride: a robot standing
+    # at the start of a walk holds its clip back by no more, and then the label asks it to walk.
+    reference_rephase_max_s: float = 0.3
     # What the lead multiplies: "velocity_error", the goal's velocity less the robot's (heading frame and yaw
     # rate, averaged over reference_velocity_smoothing_s), so the clip leads only while the robot is slower
     # than asked; "goal_velocity", the goal's velocity itself. The teacher, led by the goal's velocity from

@@ -119,6 +119,9 @@ class DAggerTrainer(RunFolder):
                 or config.dagger.reference_velocity_smoothing_s < 0):
             raise ValueError("reference_lead_s, reference_yaw_lead_s, reference_lead_max and "
                              "reference_velocity_smoothing_s must be at least 0")
+        rephase = (config.dagger.reference_rephase_s, config.dagger.reference_rephase_max_s)
+        if not all(math.isfinite(t) and t >= 0 for t in rephase):
+            raise ValueError(f"reference_rephase_s and reference_rephase_max_s must be finite times >= 0, got {rephase}")
         if config.dagger.reference_lead_from not in ("velocity_error", "goal_velocity"):
             raise ValueError("reference_lead_from must be 'velocity_error' or 'goal_velocity', got "
                              f"{config.dagger.reference_lead_from!r}")
@@ -163,6 +166,10 @@ class DAggerTrainer(RunFolder):
                 self._kick_references()
             if self.config.command_switch_rate > 0:
                 self._switch_commands()
+            if self.config.dagger.reference_rephase_s > 0:
+                worlds = torch.nonzero(~env.interface.poses(self.masks)).squeeze(-1)
+                env.rephase_reference(worlds, self.config.dagger.reference_rephase_s,
+                                      self.config.dagger.reference_rephase_max_s)
             if self.config.dagger.place_reference:
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()

@@ -230,6 +230,33 @@ class MotionLibrary:
             out[key] = part.reshape(n, *self._shapes[key])
         return ReferenceState(**out)
 
+    def matching_times(self, clip_ids: torch.Tensor, times: torch.Tensor, joint_pos: torch.Tensor,
+                       joint_vel: torch.Tensor, window_s: float, joints: torch.Tensor,
+                       velocity_weight: float = 0.01) -> torch.Tensor:
+        """(N,) for each clip and time, the time within ``window_s`` of it (whole frames, inside the clip) whose
+        pose of ``joints`` is nearest the given one (N, num_joints): the squared angle error plus
+        ``velocity_weight`` times the squared velocity error, which tells a leg swinging forward from one
+        swinging back through the same angle. The current time wins ties."""
+        fps = self.fps[clip_ids]
+        reach = int(np.ceil(window_s * float(fps.max())))
+        steps = torch.arange(-reach, reach + 1, device=self.device)
+        now = torch.round(times * fps).long()
+        frames = now[:, None] + steps[None]
+        last = (self.num_frames[clip_ids] - 1)[:, None]
+        inside = (frames >= 0) & (frames <= last) & (steps[None].abs() <= window_s * fps[:, None] + 1e-6)
+        rows = self.start[clip_ids][:, None] + frames.clamp(min=0).minimum(last)
+        sizes = dict(zip(_LINEAR_FIELDS, self._linear_sizes, strict=True))
+        first = sum(sizes[k] for k in _LINEAR_FIELDS[:_LINEAR_FIELDS.index("joint_pos")])
+        table = self._linear[rows]  # (N, K, linear width)
+        pos = table[..., first:first + sizes["joint_pos"]][..., joints]
+        vel = table[..., first + sizes["joint_pos"]:first + 2 * sizes["joint_pos"]][..., joints]
+        cost = ((pos - joint_pos[:, None, joints]) ** 2).sum(-1)
+        cost = cost + velocity_weight * ((vel - joint_vel[:, None, joints]) ** 2).sum(-1)
+        cost = torch.where(inside, cost, torch.inf)
+        cost[:, reach] -= 1e-6  # ties stay where they are
+        best = frames.gather(1, cost.argmin(-1, keepdim=True)).squeeze(-1)
+        return torch.where(best == now, times, best.to(times.dtype) / fps)
+
     def ended(self, clip_ids: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
         return times >= self.duration[clip_ids]
 

@@ -118,6 +118,8 @@ class TrackingEnv:
         n, nj = self.num_envs, G1.num_joints
         self.clip_ids = torch.zeros(n, dtype=torch.long, device=self.device)
         self.times = torch.zeros(n, **f32)
+        # How far rephase_reference has moved each world's clip clock since its episode or clip began (s)
+        self.clock_offset = torch.zeros(n, **f32)
         self.episode_steps = torch.zeros(n, dtype=torch.long, device=self.device)
         self.action = torch.zeros(n, nj, **f32)
         self.last_action = torch.zeros(n, nj, **f32)
@@ -277,6 +279,24 @@ class TrackingEnv:
         shift[:, 2] = 0.0
         self._set_placement(env_ids, yaw + offset[:, 2], shift)
 
+    def rephase_reference(self, env_ids: torch.Tensor, step_s: float, max_offset_s: float) -> None:
+        """Move these worlds' clip clocks, by at most ``step_s`` now and ``max_offset_s`` in all since the
+        episode (or clip) began, to the frame whose leg pose is nearest the robot's (``MotionLibrary.
+        matching_times`` over G1.leg_joints): the clip's stride in step with the robot's own, its placement
+        kept. The bound keeps the clip going: a robot standing at the start of a walk holds it back by at
+        most that much. The robot stays as it is."""
+        env_ids = torch.as_tensor(env_ids, device=self.device).long()
+        if len(env_ids) == 0 or step_s <= 0:
+            return
+        legs = torch.as_tensor(G1.joint_index(G1.leg_joints), device=self.device)
+        times = self.times[env_ids]
+        matched = self.library.matching_times(self.clip_ids[env_ids], times, self.robot.joint_pos[env_ids],
+                                              self.robot.joint_vel[env_ids], step_s, legs)
+        offset = (self.clock_offset[env_ids] + matched - times).clamp(-max_offset_s, max_offset_s)
+        self.times[env_ids] = (times + offset - self.clock_offset[env_ids]).clamp_min(0.0)
+        self.clock_offset[env_ids] = offset
+        self._set_placement(env_ids, self.ref_yaw[env_ids], self.ref_shift[env_ids])
+
     def set_library(self, library: MotionLibrary, clip_ids: torch.Tensor | None = None) -> None:
         """Swap in another library. Without ``clip_ids`` it must extend the current one (a clip upload) and
         worlds keep their clips; with it (a clip removed), each world plays the clip it names."""
@@ -307,6 +327,7 @@ class TrackingEnv:
             raise ValueError(f"clip_ids must name one clip of the library for each of the {len(env_ids)} worlds")
         self.clip_ids[env_ids] = clip_ids
         self.times[env_ids] = torch.as_tensor(times, dtype=torch.float32, device=self.device)
+        self.clock_offset[env_ids] = 0.0
         self.keep_reference_near_robot(env_ids)
 
     def advance_time(self, seconds: float | torch.Tensor) -> None:
@@ -336,6 +357,7 @@ class TrackingEnv:
         env_ids = torch.as_tensor(env_ids, device=self.device).long()
         self.clip_ids[env_ids] = torch.as_tensor(clip_ids, device=self.device).long()
         self.times[env_ids] = torch.as_tensor(times, device=self.device, dtype=torch.float32)
+        self.clock_offset[env_ids] = 0.0
         self.ref_yaw[env_ids] = 0.0  # a reset plays the clip where it is
         self.ref_shift[env_ids] = 0.0
         # A few worlds, a different number each step: eager (a shape-generic compiled graph took ~10 s to compile
