@@ -118,8 +118,9 @@ class G1Description:
         "left_hip_roll_joint", "left_hip_yaw_joint", "right_hip_roll_joint", "right_hip_yaw_joint"
     )
     # The gait's joints: their pose and velocity tell where in its stride a walk is (TrackingEnv.rephase_reference)
-    leg_joints: tuple[str, ...] = tuple(j for j in JOINT_NAMES if j.startswith(("left_hip", "left_knee", "left_ankle",
-                                                                                "right_hip", "right_knee", "right_ankle")))
+    leg_joints: tuple[str, ...] = tuple(
+        j for j in JOINT_NAMES if j.startswith(tuple(f"{side}_{part}" for side in ("left", "right")
+                                                     for part in ("hip", "knee", "ankle"))))
     root_body: str = "pelvis"
 
     @property

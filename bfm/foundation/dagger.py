@@ -121,7 +121,8 @@ class DAggerTrainer(RunFolder):
                              "reference_velocity_smoothing_s must be at least 0")
         rephase = (config.dagger.reference_rephase_s, config.dagger.reference_rephase_max_s)
         if not all(math.isfinite(t) and t >= 0 for t in rephase):
-            raise ValueError(f"reference_rephase_s and reference_rephase_max_s must be finite times >= 0, got {rephase}")
+            raise ValueError(f"reference_rephase_s and reference_rephase_max_s must be finite times >= 0, "
+                             f"got {rephase}")
         if config.dagger.reference_lead_from not in ("velocity_error", "goal_velocity"):
             raise ValueError("reference_lead_from must be 'velocity_error' or 'goal_velocity', got "
                              f"{config.dagger.reference_lead_from!r}")
