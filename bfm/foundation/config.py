@@ -124,8 +124,9 @@ class DAggerConfig:
     # its clip's stride within a few seconds (the teacher on the full reference: within 0.05 s), and the
     # teacher's labels then ask for the clip's stride, which the student cannot see. Kept in step, the label
     # is the teacher's continuation of the student's own stride. Not in the paper. 0: the clip's own clock.
-    # Measured, 0.04 s from iteration 30600 to 31500: the locomotion mode (randomisation on, 4 worlds a clip)
-    # walked 0.57 of the train clips without a fall, as the run without it did at 31400, E_ang,z 0.67 both.
+    # Measured, 0.04 s from iteration 30600 to 31500 (termination at 0.5 m from 31050): the locomotion mode
+    # (randomisation on, 4 worlds a clip) walked 0.57 of the train clips without a fall, as the run without
+    # either did at 31400, E_ang,z 0.67 both.
     reference_rephase_s: float = 0.0
     # At most this far (s) from the clip's own clock in all, about half the jogs' stride: a robot standing
     # at the start of a walk holds its clip back by no more, and then the label asks it to walk.
