@@ -21,6 +21,7 @@ from bfm.goals import command_track
 from bfm.interface import INTERFACE
 from bfm.metrics import planar_velocity
 from bfm.motion.library import MotionLibrary
+from bfm.motion.styles import STYLED_MARK
 from bfm.onnx_export import export_onnx
 from bfm.proxy.config import MiningConfig, PPOConfig, ProxyTrainConfig
 from bfm.proxy.policy import ProxyPolicy
@@ -729,6 +730,12 @@ def test_standing_and_standing_starts_get_their_shares_of_episode_starts(tiny_li
     assert [c.name for c in bent] == [c.name for c in plain]
     for b, p in zip(bent, plain, strict=True):
         np.testing.assert_allclose(b.joint_pos[:, knee] - p.joint_pos[:, knee], 0.1, atol=1e-6)
+    # with styles_mirrored each variant's mirror comes too, a style of the same clip
+    mirrored = styled_clips(tiny_config(styled_category="all", styles_per_clip=2, styled_share=0.2,
+                                        styles_mirrored=True), MotionLibrary(tiny_lib.clips))
+    assert [c.name for c in mirrored] == [c.name for c in plain] + [f"{c.name}__mirror" for c in plain]
+    assert all(take_base_name(c.name) in ("walk", "stand") and STYLED_MARK in c.name for c in mirrored)
+    np.testing.assert_allclose(mirrored[4].root_pos[:, 1], -plain[0].root_pos[:, 1], atol=1e-6)
     # named walks with shorter strides, each take also entered from standing, share theirs
     short = DAggerTrainer(tiny_config(standing_start_share=0.0, strided_clips=("walk",), stride_factors=(0.5,),
                                       strided_share=0.1),

@@ -388,6 +388,12 @@ class BFMTrainConfig:
     # randomisation off), on which that error was 1.8-7.3. 0: none.
     styled_category: str = "locomotion+turning"
     styles_per_clip: int = 6  # style variants of each of those clips
+    # Each style variant also left-right mirrored (bfm.motion.mirror), the share split over twice the takes. The
+    # fetched takes drift to one side as they go (the train backward jog 0.07-0.16 m/s to its left at speed,
+    # the test take 0.13-0.17 to its right); the mirrors are of the recorded takes only, at their own pace.
+    # At iteration 31800 the BFM tracked the train backward jog x1.17 and 0.14 rad bent (137 mm), not its
+    # mirror (lost at step 118), nor the test take (107), where the teacher tracks all three (94, 103, 113 mm).
+    styles_mirrored: bool = False
     # Range (rad) of the extra knee bend drawn per style variant, hips and ankles pitched back by half of it each
     # and the root lowered by what the feet rose (bfm.motion.styles.leg_bent). The test split's backward jog
     # stands 0.14 rad deeper in the knees than the train take; the teacher tracks the walks, jogs and sidestep

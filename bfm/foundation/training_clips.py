@@ -175,15 +175,17 @@ def reversed_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
 
 
 def styled_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
-    """``styles_per_clip`` style variants (``bfm.motion.styles``) of each clip of ``styled_category``."""
+    """``styles_per_clip`` style variants (``bfm.motion.styles``) of each clip of ``styled_category``, and with
+    ``styles_mirrored`` their mirrors."""
     if config.styled_share <= 0 or not config.styled_category:
         return []
     if config.styles_per_clip < 1:
         raise ValueError(f"styles_per_clip must be >= 1 where styled_share > 0, got {config.styles_per_clip}")
     names = category_names(config.styled_category, split)
-    return [v for c in split.clips if c.name in names
-            for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend),
-                                      retime=tuple(config.style_retime))]
+    variants = [v for c in split.clips if c.name in names
+                for v in style_variants(c, config.styles_per_clip, leg_bend=tuple(config.style_leg_bend),
+                                        retime=tuple(config.style_retime))]
+    return variants + [mirror_clip(v) for v in variants] if config.styles_mirrored else variants
 
 
 def strided_clips(config: BFMTrainConfig, split: MotionLibrary) -> list:
