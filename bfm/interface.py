@@ -47,6 +47,11 @@ def seen_velocity(points_w: torch.Tensor, velocities_w: torch.Tensor, robot) -> 
     return relative - yaw_cross(robot.root_ang_vel[:, None, 2:3], offsets)
 
 
+def _turns_on_any(element_mask: torch.Tensor, elements: np.ndarray) -> torch.Tensor:
+    """(N,) bool: whether each element mask (N, E) turns on any of ``elements`` (E,)."""
+    return (element_mask.bool() & torch.as_tensor(elements, device=element_mask.device)).any(-1)
+
+
 class MaskError(ValueError):
     """A mask of the wrong shape or type, or a name that is not an element of the interface."""
 
@@ -108,8 +113,7 @@ class ControlInterface:
 
     def places(self, element_mask: torch.Tensor) -> torch.Tensor:
         """(N,) bool: whether each mask (N, E) turns on any goal that says where the robot should be."""
-        placing = torch.as_tensor(self.placing_elements, device=element_mask.device)
-        return (element_mask.bool() & placing).any(-1)
+        return _turns_on_any(element_mask, self.placing_elements)
 
     @cached_property
     def posing_elements(self) -> np.ndarray:
@@ -119,8 +123,7 @@ class ControlInterface:
 
     def poses(self, element_mask: torch.Tensor) -> torch.Tensor:
         """(N,) bool: whether each mask (N, E) turns on any posing element."""
-        posing = torch.as_tensor(self.posing_elements, device=element_mask.device)
-        return (element_mask.bool() & posing).any(-1)
+        return _turns_on_any(element_mask, self.posing_elements)
 
     @cached_property
     def element_of_dim(self) -> torch.Tensor:

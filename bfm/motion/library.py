@@ -245,11 +245,11 @@ class MotionLibrary:
         last = (self.num_frames[clip_ids] - 1)[:, None]
         inside = (frames >= 0) & (frames <= last) & (steps[None].abs() <= window_s * fps[:, None] + 1e-6)
         rows = self.start[clip_ids][:, None] + frames.clamp(min=0).minimum(last)
+        # joint_pos and joint_vel lie side by side in the linear table: gather only their columns
         sizes = dict(zip(_LINEAR_FIELDS, self._linear_sizes, strict=True))
-        first = sum(sizes[k] for k in _LINEAR_FIELDS[:_LINEAR_FIELDS.index("joint_pos")])
-        table = self._linear[rows]  # (N, K, linear width)
-        pos = table[..., first:first + sizes["joint_pos"]][..., joints]
-        vel = table[..., first + sizes["joint_pos"]:first + 2 * sizes["joint_pos"]][..., joints]
+        first, nj = sum(sizes[k] for k in _LINEAR_FIELDS[:_LINEAR_FIELDS.index("joint_pos")]), sizes["joint_pos"]
+        table = self._linear[:, first:first + 2 * nj][rows]  # (N, K, 2 * num_joints)
+        pos, vel = table[..., :nj][..., joints], table[..., nj:][..., joints]
         cost = ((pos - joint_pos[:, None, joints]) ** 2).sum(-1)
         cost = cost + velocity_weight * ((vel - joint_vel[:, None, joints]) ** 2).sum(-1)
         cost = torch.where(inside, cost, torch.inf)

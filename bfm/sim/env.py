@@ -120,6 +120,7 @@ class TrackingEnv:
         self.times = torch.zeros(n, **f32)
         # How far rephase_reference has moved each world's clip clock since its episode or clip began (s)
         self.clock_offset = torch.zeros(n, **f32)
+        self._leg_joints = torch.as_tensor(G1.joint_index(G1.leg_joints), device=self.device)
         self.episode_steps = torch.zeros(n, dtype=torch.long, device=self.device)
         self.action = torch.zeros(n, nj, **f32)
         self.last_action = torch.zeros(n, nj, **f32)
@@ -288,10 +289,9 @@ class TrackingEnv:
         env_ids = torch.as_tensor(env_ids, device=self.device).long()
         if len(env_ids) == 0 or step_s <= 0:
             return
-        legs = torch.as_tensor(G1.joint_index(G1.leg_joints), device=self.device)
         times = self.times[env_ids]
         matched = self.library.matching_times(self.clip_ids[env_ids], times, self.robot.joint_pos[env_ids],
-                                              self.robot.joint_vel[env_ids], step_s, legs)
+                                              self.robot.joint_vel[env_ids], step_s, self._leg_joints)
         offset = (self.clock_offset[env_ids] + matched - times).clamp(-max_offset_s, max_offset_s)
         self.times[env_ids] = (times + offset - self.clock_offset[env_ids]).clamp_min(0.0)
         self.clock_offset[env_ids] = offset
