@@ -75,7 +75,7 @@ def env_steps(env: TrackingEnv, steps: int) -> float:
 
 
 def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 3, randomize: bool = False,
-         no_compile: bool = False, torch_threads: int = 1) -> None:
+         no_compile: bool = False, torch_threads: int = 1, nthread: int | None = None) -> None:
     """Control steps per second of the env against raw mujoco.rollout, for each world count.
 
     Args:
@@ -86,6 +86,7 @@ def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 
         randomize: Domain randomisation on in the env.
         no_compile: Measure the eager env only.
         torch_threads: Threads of the env's tensor work (between physics calls, whose threads then wait).
+        nthread: Physics threads of the env and of the raw replay (default: one per core).
     """
     torch.set_num_threads(torch_threads)
     lib = MotionLibrary.from_split("train")
@@ -95,7 +96,7 @@ def main(num_envs: tuple[int, ...] = (64, 256), steps: int = 200, rounds: int = 
           f"{'compiled env steps/s':>21s} {'ratio':>6s}")
     default_ratio = {}
     for n in num_envs:
-        cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=randomize))
+        cfg = EnvConfig(num_envs=n, randomization=RandomizationConfig(enabled=randomize), nthread=nthread)
         env = TrackingEnv(cfg, lib)
         recorder = RecordingBackend(env)
         env.backend.step = recorder

@@ -3,9 +3,13 @@ settings every trainer shares."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import typing
+from collections.abc import Iterator
 from typing import Any, TypeVar
+
+import torch
 
 T = TypeVar("T")
 
@@ -21,10 +25,28 @@ class RunConfig:
     save_interval: int = 25  # iterations between checkpoints (latest.pt and a numbered model_*.pt)
     torch_threads: int = 1  # while collecting
     update_threads: int = 2  # during the update nothing else runs, so the matmuls get every core
+    # The rollouts' network passes, between physics steps (whose threads wait then); None: update_threads.
+    # Two threads take the BFM's and its teacher's passes at N=256 from 18 to 12 ms (measured, 2 cores).
+    inference_threads: int | None = None
     seed: int = 0
 
     def out_of_time(self, wall_time: float) -> bool:
         return self.max_wall_s is not None and wall_time >= self.max_wall_s
+
+    def inference(self) -> contextlib.AbstractContextManager:
+        """Torch's thread count for a rollout's network pass, the collection's count again after it."""
+        return torch_threads(self.update_threads if self.inference_threads is None else self.inference_threads)
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Torch's intra-op thread count set to ``count`` inside the block (switching costs well under 1 us)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def to_dict(config: Any) -> dict:

@@ -11,7 +11,7 @@ from conftest import synthetic_clip
 
 from bfm.configs import RunConfig
 from bfm.foundation.config import BFMTrainConfig, DAggerConfig, MaskCurriculumConfig
-from bfm.foundation.cvae import BFMCVAE, CVAEConfig, gaussian_kl, load_cvae_weights
+from bfm.foundation.cvae import BFMCVAE, CVAEConfig, RunningNorm, gaussian_kl, load_cvae_weights
 from bfm.foundation.dagger import DAggerTrainer
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import MODES, mode_mask
@@ -1260,3 +1260,16 @@ def test_a_run_with_the_goal_rate_trains_its_branch_and_a_run_without_continues_
     proprio, goal = env.real_proprio(), env.control_goal(rate="reference")
     got = session.run(None, {"proprio": proprio.numpy(), "goal": goal.numpy(), "mask": mask.float().numpy()})[0]
     np.testing.assert_allclose(got, loaded.model.act(proprio, goal, mask).numpy(), atol=1e-5, rtol=0)
+
+
+def test_running_norm_keeps_the_moments_of_everything_it_saw():
+    # batches of uneven sizes, one larger than a variance block, with a large mean and a small spread
+    generator = torch.Generator().manual_seed(3)
+    batches = [0.75 + 0.01 * torch.randn(rows, 7, generator=generator) for rows in (600, 37, 1)]
+    norm = RunningNorm(7)
+    for batch in batches:
+        norm.update(batch)
+    everything = torch.cat(batches).double()
+    assert norm.count.item() == 638
+    torch.testing.assert_close(norm.mean.double(), everything.mean(0), rtol=0, atol=1e-6)
+    torch.testing.assert_close(norm.var.double(), everything.var(0, unbiased=False), rtol=1e-3, atol=1e-9)

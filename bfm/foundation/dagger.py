@@ -174,7 +174,7 @@ class DAggerTrainer(RunFolder):
             if self.config.dagger.place_reference:
                 self._place_references()
             proprio, goal, privileged = env.real_proprio(), self._goals(), env.privileged_observation()
-            with self._rollout_precision():
+            with self.config.run.inference(), self._rollout_precision():
                 teacher = self.proxy.act(privileged).float()
                 shared = folded.shared(proprio)
                 z, _ = folded.prior_from(shared, goal, self.masks)
@@ -183,7 +183,7 @@ class DAggerTrainer(RunFolder):
             velocity = planar_velocity(env.robot.root_quat, env.robot.root_lin_vel)  # the velocity head's label
             z = z.float()
             z[sampled] = mu_q.float() + sigma_q.float() * torch.randn(mu_q.shape, generator=self.generator)
-            with self._rollout_precision():
+            with self.config.run.inference(), self._rollout_precision():
                 action = folded.decode_from(shared, z).float()
             for key, value in zip(keys, (proprio, goal, self.masks.clone(), privileged, teacher, velocity),
                                  strict=True):

@@ -198,7 +198,8 @@ class ProxyTrainer(RunFolder):
         # no_grad rather than inference_mode: tensors the env creates here stay usable outside it.
         with torch.no_grad():
             for _ in range(steps):
-                actions = self.alg.act(obs)
+                with self.config.run.inference():
+                    actions = self.alg.act(obs)
                 t0 = time.perf_counter()
                 obs, rewards, dones, extras = self.vec.step(actions)
                 t_env += time.perf_counter() - t0
