@@ -1273,3 +1273,25 @@ def test_running_norm_keeps_the_moments_of_everything_it_saw():
     assert norm.count.item() == 638
     torch.testing.assert_close(norm.mean.double(), everything.mean(0), rtol=0, atol=1e-6)
     torch.testing.assert_close(norm.var.double(), everything.var(0, unbiased=False), rtol=1e-3, atol=1e-9)
+
+
+def test_rollout_network_passes_run_on_the_inference_threads(tiny_lib, proxy_checkpoint, tmp_path):
+    # the physics' threads wait during the passes, so they take inference_threads; the env's work keeps torch_threads
+    config = tiny_config(run=RunConfig(update_threads=1, torch_threads=1, inference_threads=2))
+    trainer = DAggerTrainer(config, proxy_checkpoint, tmp_path, library=tiny_lib)
+    seen = {"teacher": [], "env": []}
+    act, step = trainer.proxy.act, trainer.env.step_targets
+
+    def counting_act(*args, **kwargs):
+        seen["teacher"].append(torch.get_num_threads())
+        return act(*args, **kwargs)
+
+    def counting_step(*args, **kwargs):
+        seen["env"].append(torch.get_num_threads())
+        return step(*args, **kwargs)
+
+    trainer.proxy.act, trainer.env.step_targets = counting_act, counting_step
+    torch.set_num_threads(1)
+    trainer.collect()
+    assert seen["teacher"] == [2] * 4 and seen["env"] == [1] * 4
+    assert torch.get_num_threads() == 1
