@@ -637,6 +637,13 @@ def test_eval_bfm_judges_vr_and_locomotion_by_falling(tiny_lib, proxy_checkpoint
         assert ("judged by falling" in capsys.readouterr().out) == by_falling
         mean = json.loads(out.read_text())["off"]["mean"]
         assert 0 < mean["mpkpe_vr"] < 1e4 and np.isfinite(mean["mpkpe"])
+    # behaviour modulation acts on another latent, so the tracking differs; a negative lambda is refused
+    plain = json.loads((tmp_path / "tracking.json").read_text())["off"]["mean"]["mpkpe"]
+    assert eval_bfm(path, mode="tracking", split="all", motion_dir=clips, output=tmp_path / "m.json", modulation=1.5) == 0
+    assert "lambda 1.5" in capsys.readouterr().out
+    assert json.loads((tmp_path / "m.json").read_text())["off"]["mean"]["mpkpe"] != plain
+    with pytest.raises(SystemExit, match="--modulation"):
+        eval_bfm(path, mode="tracking", split="all", motion_dir=clips, modulation=-0.5)
 
 
 def test_learning_rate_ramp():

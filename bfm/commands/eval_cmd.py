@@ -100,7 +100,8 @@ def _category_line(groups: dict) -> str:
 def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Literal["train", "test", "all"] = "train",
              randomize: Literal["off", "on", "both"] = "off", repeats: int = 1, output: Path | None = None,
              motion_dir: Path | None = None, latent: Literal["prior", "posterior"] = "prior",
-             judge: Literal["auto", "distance", "falling"] = "auto", windows: tuple[float, float] | None = None) -> int:
+             judge: Literal["auto", "distance", "falling"] = "auto", windows: tuple[float, float] | None = None,
+             modulation: float = 0.0) -> int:
     """Track every clip of a split with the BFM in a control mode; print success and the paper's metrics.
 
     Args:
@@ -119,12 +120,17 @@ def eval_bfm(checkpoint: Positional[Path], mode: str = "tracking", split: Litera
             the place free, distance otherwise.
         windows: SECONDS STRIDE: judge every window of SECONDS starting each STRIDE s of each clip, each from
             its reference state, instead of whole clips (success: the share of windows tracked to their end).
+        modulation: Behaviour modulation lambda >= 0 (paper V.C): z = (1 + lambda) mu(s, g) - lambda mu(s, empty
+            goal); 0 is the plain prior mean.
     """
     from bfm.foundation.policy import BFMPolicy
 
+    if not (modulation >= 0):  # also NaN
+        raise SystemExit(f"--modulation must be a number >= 0, got {modulation}")
     by_falling = judge == "falling" or (judge == "auto" and mode in ("vr", "locomotion"))
-    policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent)
-    label = f"BFM ({mode}, {latent}{', judged by falling' if by_falling else ''})"
+    policy = BFMPolicy.load(checkpoint).with_mode(mode).with_latent(latent).with_modulation(modulation)
+    label = (f"BFM ({mode}, {latent}{f', lambda {modulation:g}' if modulation else ''}"
+             f"{', judged by falling' if by_falling else ''})")
     return _evaluate_and_report(policy, label, split, motion_dir, randomize, repeats, output, by_falling=by_falling,
                                 windows=windows)
 
