@@ -1090,6 +1090,26 @@ def test_mining_also_judges_a_masked_mode_by_falling(tiny_lib, proxy_checkpoint,
         assert set(r["failed"]) == {n for n in tiny_lib.names if min(masked[n], tracked[n]) < 0.5}
 
 
+def test_mining_follows_the_velocity_commands_every_few_evaluations(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.velocity_eval import COMMANDS
+
+    cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2),
+                              mining_commands_every=2, mining_commands_s=0.4)
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
+    trainer.train(3, progress=False)
+    records = [json.loads(line) for line in (tmp_path / "mining.jsonl").read_text().splitlines()]
+    assert [("commands" in r) for r in records] == [False, True, False]  # iterations 1, 2, 3: every second
+    logged = records[1]["commands"]
+    assert set(logged["commands"]) == set(COMMANDS)
+    for rates in logged["commands"].values():
+        assert rates["world_minutes"] == pytest.approx(0.4 / 60) and rates["falls"] >= 0
+        assert np.isfinite(rates["speed_err"])
+    assert np.isfinite(logged["all"]["falls_per_min"])
+    # a specialist of another mode is not asked to walk on command
+    fixed = dataclasses.replace(cfg, masks=dataclasses.replace(cfg.masks, strategy="fixed", mode="vr"))
+    assert DAggerTrainer(fixed, proxy_checkpoint, tmp_path / "vr", library=tiny_lib)._follow_commands() is None
+
+
 def test_worst_of_two_evaluations():
     from bfm.evaluation import ClipResult, EvalResult
 

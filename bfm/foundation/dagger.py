@@ -23,6 +23,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from bfm import velocity_eval
 from bfm.checkpoints import RunFolder, load_checkpoint, save_rotating
 from bfm.configs import to_dict
 from bfm.evaluation import evaluate, fallen, make_eval_env
@@ -505,6 +506,7 @@ class DAggerTrainer(RunFolder):
         masked = None
         if masked_mode is not None:
             masked = evaluate(self.policy(masked_mode), self.falling_eval_env, max_seconds=seconds, failure=fallen)
+        commands = self._follow_commands()
         self.model.train()
         self.miner.update(result if masked is None else result.worst_of(masked), self.iteration)
         self._sync_weights()
@@ -517,13 +519,32 @@ class DAggerTrainer(RunFolder):
         if masked is not None:
             self.writer.add_scalar(f"mining/{masked_mode}_no_fall", masked.success_rate, self.iteration)
             extra = {"masked_mode": masked_mode, "eval_masked": masked.to_dict()}
+        commands_text = ""
+        if commands is not None:
+            per_command, overall = commands
+            self.writer.add_scalar("mining/commands_falls_per_min", overall.falls_per_minute, self.iteration)
+            self.writer.add_scalar("mining/commands_speed_err", overall.speed_error, self.iteration)
+            extra["commands"] = velocity_eval.to_dict(per_command, overall)
+            commands_text = (f"; commands: {overall.falls_per_minute:.1f} falls/min, speed error "
+                             f"{overall.speed_error:.3f} m/s")
         with open(self.log_dir / "mining.jsonl", "a") as f:
             f.write(json.dumps({**record, "eval": result.to_dict(), "eval_posterior": posterior.to_dict(),
                                 **extra}) + "\n")
         masked_text = "" if masked is None else f"; {masked_mode}: no fall {masked.success_rate:.2f}"
         tqdm.write(f"[mining it {self.iteration}] prior: success {result.success_rate:.2f}, MPKPE "
                    f"{result.mean('mpkpe'):.1f} mm; posterior: success {posterior.success_rate:.2f}, "
-                   f"MPKPE {posterior.mean('mpkpe'):.1f} mm{masked_text}")
+                   f"MPKPE {posterior.mean('mpkpe'):.1f} mm{masked_text}{commands_text}")
+
+    def _follow_commands(self) -> tuple[list, object] | None:
+        """Every mining_commands_every-th mining evaluation: the deployed BFM on the studio's velocity
+        commands from standing (one world each, randomisation off), else None."""
+        every = self.config.mining_commands_every
+        if every <= 0 or (self.config.masks.strategy == "fixed" and self.config.masks.mode != "locomotion"):
+            return None
+        if (self.iteration // max(self.config.mining.interval, 1)) % every:
+            return None
+        return velocity_eval.follow_commands(self.policy("locomotion"), self.env.cfg, worlds=1,
+                                             seconds=self.config.mining_commands_s)
 
     # --- checkpoints ------------------------------------------------------------------------------
     def save(self) -> Path:
