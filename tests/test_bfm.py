@@ -639,9 +639,10 @@ def test_eval_bfm_judges_vr_and_locomotion_by_falling(tiny_lib, proxy_checkpoint
         assert 0 < mean["mpkpe_vr"] < 1e4 and np.isfinite(mean["mpkpe"])
     # behaviour modulation acts on another latent, so the tracking differs; a negative lambda is refused
     plain = json.loads((tmp_path / "tracking.json").read_text())["off"]["mean"]["mpkpe"]
-    assert eval_bfm(path, mode="tracking", split="all", motion_dir=clips, output=tmp_path / "m.json", modulation=1.5) == 0
+    modulated = tmp_path / "m.json"
+    assert eval_bfm(path, mode="tracking", split="all", motion_dir=clips, output=modulated, modulation=1.5) == 0
     assert "lambda 1.5" in capsys.readouterr().out
-    assert json.loads((tmp_path / "m.json").read_text())["off"]["mean"]["mpkpe"] != plain
+    assert json.loads(modulated.read_text())["off"]["mean"]["mpkpe"] != plain
     with pytest.raises(SystemExit, match="--modulation"):
         eval_bfm(path, mode="tracking", split="all", motion_dir=clips, modulation=-0.5)
 

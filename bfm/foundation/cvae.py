@@ -110,7 +110,8 @@ class RunningNorm(nn.Module):
         batch_mean = x.mean(0)
         delta = batch_mean - self.mean
         self.mean += (rate * delta).to(self.mean.dtype)
-        self.var += (rate * (batch_variance(x, batch_mean) - self.var + delta * (batch_mean - self.mean))).to(self.var.dtype)
+        spread = batch_variance(x, batch_mean) - self.var + delta * (batch_mean - self.mean)
+        self.var += (rate * spread).to(self.var.dtype)
         self.count.copy_(total)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
