@@ -1323,3 +1323,41 @@ def test_rollout_network_passes_run_on_the_inference_threads(tiny_lib, proxy_che
     trainer.collect()
     assert seen["teacher"] == [2] * 4 and seen["env"] == [1] * 4
     assert torch.get_num_threads() == 1
+
+
+def test_command_mining_moves_the_strided_takes_shares_by_their_falls(tiny_lib, proxy_checkpoint, tmp_path):
+    from bfm.commands.train_cmd import export_bfm
+
+    cfg = dataclasses.replace(tiny_config(), mining=MiningConfig(interval=1, max_eval_seconds=0.2),
+                              mining_commands_every=1, mining_commands_s=0.6, command_mining=True,
+                              strided_clips=("walk",), stride_factors=(0.5, 0.75), slow_strided_clips=(),
+                              strided_share=0.2)
+    trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
+    names = trainer._command_weights_state()["clip_names"]
+    assert len(names) == 4 and all(n.startswith("walk@s") for n in names)  # two takes, each with its entry
+    rows = trainer.command_mined + trainer.mined.num_clips
+    trainer.train(1, progress=False)
+    record = json.loads((tmp_path / "mining.jsonl").read_text().splitlines()[-1])
+    falls = record["command_mining"]["falls"]
+    assert list(falls) == names
+    mining = cfg.mining
+    expected = torch.tensor([mining.up if falls[n] > 0 else mining.down for n in names])
+    torch.testing.assert_close(trainer.command_weights, expected)
+    # the shares follow the weights and the strided takes' share of episode starts stays as configured
+    shares = trainer.library.weights[rows]
+    torch.testing.assert_close(shares / shares.sum(), expected / expected.sum())
+    assert float(shares.sum() / trainer.library.weights.sum()) == pytest.approx(cfg.strided_share, rel=1e-5)
+    # a resumed run and a run continued from the exported file go on with the same weights
+    trainer.command_weights = torch.tensor([3.0, 0.5, 1.0, 2.0])
+    trainer._sync_weights()
+    shares = trainer.library.weights[rows]
+    torch.testing.assert_close(shares / shares.sum(), trainer.command_weights / 6.5)  # equal configured shares
+    saved = trainer.save()
+    resumed = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / "resumed", library=tiny_lib)
+    resumed.load(saved)
+    torch.testing.assert_close(resumed.command_weights, trainer.command_weights)
+    torch.testing.assert_close(resumed.library.weights, trainer.library.weights)
+    assert export_bfm(saved, tmp_path / "b.pt") == 0
+    continued = DAggerTrainer(cfg, proxy_checkpoint, tmp_path / "continued", library=tiny_lib)
+    assert "command-mining weights" in continued.init_from_policy(tmp_path / "b.pt")
+    torch.testing.assert_close(continued.command_weights, trainer.command_weights)

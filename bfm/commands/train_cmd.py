@@ -227,6 +227,8 @@ def export_bfm(run: Positional[Path], output: Path = Path("checkpoints/bfm/bfm.p
             if key in state}
     if "miner" in state:
         card["miner"] = {key: state["miner"][key] for key in ("clip_names", "weights", "consecutive_failures")}
+    if state.get("command_weights", {}).get("clip_names"):
+        card["command_weights"] = state["command_weights"]
     if state.get("teacher"):
         card["teacher"] = state["teacher"]
     policy.save(output, card=card, half=half, kind=LEARNER_KIND if learner else CHECKPOINT_KIND)

@@ -433,4 +433,10 @@ class BFMTrainConfig:
     # strided sidestep takes' own goals without a fall). Logged only, it moves no sampling weight.
     mining_commands_every: int = 4
     mining_commands_s: float = 10.0
+    # Hard-negative mining of that use: each such evaluation the deployed BFM also follows, from standing, the
+    # steady command (mid-clip) of each strided take and entry (strided_clips: the slow walks that the
+    # studio's slowest commands ask for), one world each. A take it fell on has its share of episode starts
+    # raised by mining.up, one it did not lowered by mining.down, within [mining.min_weight,
+    # mining.max_weight] times its configured share; the strided takes' total share stays strided_share.
+    command_mining: bool = False
     run: RunConfig = RunConfig()

@@ -32,7 +32,7 @@ from bfm.foundation.cvae import BFMCVAE, FoldedBFM, gaussian_kl, load_cvae_weigh
 from bfm.foundation.masks import MaskCurriculum
 from bfm.foundation.modes import mode_mask
 from bfm.foundation.policy import ACTION_ANCHOR, CHECKPOINT_KIND, LEARNER_KIND, BFMPolicy, model_dims
-from bfm.foundation.training_clips import added_clips, command_tracks
+from bfm.foundation.training_clips import added_clips, command_tracks, strided_clips
 from bfm.goals import command_goals
 from bfm.metrics import planar_velocity
 from bfm.motion.clip import REACHING_MARK, TURNING_MARK
@@ -145,6 +145,14 @@ class DAggerTrainer(RunFolder):
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.mined)
+        # command mining (BFMTrainConfig.command_mining): the strided takes' places among the added clips, and
+        # each one's factor on its configured share
+        self.configured_shares = self.pinned_shares.clone()
+        strided = {c.name for c in strided_clips(config, self.mined)} if config.command_mining else set()
+        k = self.mined.num_clips
+        self.command_mined = torch.tensor([i - k for i, name in enumerate(self.library.names) if name in strided],
+                                          dtype=torch.long)
+        self.command_weights = torch.ones(len(self.command_mined))
         self._sync_weights()
         self._eval_env: TrackingEnv | None = None
         self._falling_eval_env: TrackingEnv | None = None
@@ -418,9 +426,14 @@ class DAggerTrainer(RunFolder):
         return self.ema if self.ema is not None else self.model
 
     def _sync_weights(self) -> None:
-        """The env's sampling weights: the mined clips' own, and each added clip its fixed share."""
+        """The env's sampling weights: the mined clips' own, and each added clip its share (the configured one;
+        a command-mined take's scaled by its weight, the group's total kept)."""
         if self.library is self.mined:
             return
+        if len(self.command_mined):
+            configured = self.configured_shares[self.command_mined]
+            scaled = configured * self.command_weights
+            self.pinned_shares[self.command_mined] = scaled * (configured.sum() / scaled.sum())
         mined = self.mined.weights
         k = self.mined.num_clips
         self.library.weights[:k] = mined
@@ -521,12 +534,18 @@ class DAggerTrainer(RunFolder):
             extra = {"masked_mode": masked_mode, "eval_masked": masked.to_dict()}
         commands_text = ""
         if commands is not None:
-            per_command, overall = commands
+            per_command, overall, takes = commands
+            if takes is not None:
+                extra["command_mining"] = {"falls": takes,
+                                           "weights": dict(zip(takes, self.command_weights.tolist(), strict=True))}
+                failed = sum(falls > 0 for falls in takes.values())
+                self.writer.add_scalar("mining/command_takes_failed", failed, self.iteration)
+                commands_text = f"; strided takes fallen on: {failed} of {len(takes)}"
             self.writer.add_scalar("mining/commands_falls_per_min", overall.falls_per_minute, self.iteration)
             self.writer.add_scalar("mining/commands_speed_err", overall.speed_error, self.iteration)
             extra["commands"] = velocity_eval.to_dict(per_command, overall)
             commands_text = (f"; commands: {overall.falls_per_minute:.1f} falls/min, speed error "
-                             f"{overall.speed_error:.3f} m/s")
+                             f"{overall.speed_error:.3f} m/s" + commands_text)
         with open(self.log_dir / "mining.jsonl", "a") as f:
             f.write(json.dumps({**record, "eval": result.to_dict(), "eval_posterior": posterior.to_dict(),
                                 **extra}) + "\n")
@@ -535,16 +554,46 @@ class DAggerTrainer(RunFolder):
                    f"{result.mean('mpkpe'):.1f} mm; posterior: success {posterior.success_rate:.2f}, "
                    f"MPKPE {posterior.mean('mpkpe'):.1f} mm{masked_text}{commands_text}")
 
-    def _follow_commands(self) -> tuple[list, object] | None:
+    def _follow_commands(self) -> tuple[list, object, dict[str, int] | None] | None:
         """Every mining_commands_every-th mining evaluation: the deployed BFM on the studio's velocity
-        commands from standing (one world each, randomisation off), else None."""
+        commands from standing (one world each, randomisation off), and with command_mining on the strided
+        takes' steady commands, whose falls then move those takes' weights; else None."""
         every = self.config.mining_commands_every
         if every <= 0 or (self.config.masks.strategy == "fixed" and self.config.masks.mode != "locomotion"):
             return None
         if (self.iteration // max(self.config.mining.interval, 1)) % every:
             return None
-        return velocity_eval.follow_commands(self.policy("locomotion"), self.env.cfg, worlds=1,
-                                             seconds=self.config.mining_commands_s)
+        policy, seconds = self.policy("locomotion"), self.config.mining_commands_s
+        per_command, overall = velocity_eval.follow_commands(policy, self.env.cfg, worlds=1, seconds=seconds)
+        takes = None
+        if len(self.command_mined):
+            rows = self.command_mined + self.mined.num_clips
+            lib = self.library
+            middle = self.command_table[lib.start[rows] + lib.num_frames[rows] // 2]
+            steady = {lib.names[int(r)]: tuple(float(v) for v in c) for r, c in zip(rows, middle, strict=True)}
+            results, _ = velocity_eval.follow_commands(policy, self.env.cfg, worlds=1, seconds=seconds,
+                                                       commands=steady)
+            takes = {r.name: r.falls for r in results}
+            mining = self.config.mining
+            fell = torch.tensor([takes[name] > 0 for name in steady])
+            self.command_weights = torch.where(fell, self.command_weights * mining.up,
+                                               self.command_weights * mining.down)
+            self.command_weights.clamp_(mining.min_weight, mining.max_weight)
+            self._sync_weights()
+        return per_command, overall, takes
+
+    def _command_weights_state(self) -> dict:
+        names = [self.library.names[int(i) + self.mined.num_clips] for i in self.command_mined]
+        return {"clip_names": names, "weights": self.command_weights.tolist()}
+
+    def _restore_command_weights(self, state: dict | None) -> None:
+        """Command-mining weights saved by clip name (takes no longer mined are left out, new ones start at 1)."""
+        if not state or not len(self.command_mined):
+            return
+        saved = dict(zip(state["clip_names"], state["weights"], strict=True))
+        names = self._command_weights_state()["clip_names"]
+        self.command_weights = torch.tensor([float(saved.get(name, 1.0)) for name in names])
+        self._sync_weights()
 
     # --- checkpoints ------------------------------------------------------------------------------
     def save(self) -> Path:
@@ -554,6 +603,7 @@ class DAggerTrainer(RunFolder):
             **({"ema": self.ema.state_dict()} if self.ema is not None else {}),
             "iteration": self.iteration, "env_steps": self.env_steps, "wall_time": self.wall_time,
             "mask_p": self.masks_curriculum.p, "masks": self.masks, "miner": self.miner.state_dict(),
+            "command_weights": self._command_weights_state(),
             "curriculum_scale": self.env.curriculum.scale, "proxy_checkpoint": self.proxy_checkpoint,
             "teacher": self.teacher,
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
@@ -597,6 +647,7 @@ class DAggerTrainer(RunFolder):
         self._fresh_velocity[:] = True
         self.miner.load_state_dict(mined_clips_only(state["miner"], self.mined.names))
         self._sync_weights()
+        self._restore_command_weights(state.get("command_weights"))
         self.env.curriculum.scale = state["curriculum_scale"]
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
@@ -625,6 +676,9 @@ class DAggerTrainer(RunFolder):
             self.miner.restore_weights(mined_clips_only(card["miner"], self.mined.names))
             self._sync_weights()
             restored.append("mining weights")
+        if card.get("command_weights") and len(self.command_mined):
+            self._restore_command_weights(card["command_weights"])
+            restored.append("command-mining weights")
         if "curriculum_scale" in card:
             self.env.curriculum.scale = float(card["curriculum_scale"])
             restored.append("curriculum scale")
