@@ -28,7 +28,7 @@ class RunConfig:
     # The rollouts' network passes, between physics steps (whose threads wait then); None: update_threads.
     # Two threads take the BFM's and its teacher's passes at N=256 from 18 to 12 ms (measured, 2 cores).
     inference_threads: int | None = None
-    seed: int = 0
+    seed: int = 0  # seeds the networks' initialisation, the trainer's own draws and the mining evaluation's worlds
 
     def out_of_time(self, wall_time: float) -> bool:
         return self.max_wall_s is not None and wall_time >= self.max_wall_s

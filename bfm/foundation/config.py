@@ -427,12 +427,11 @@ class BFMTrainConfig:
     # straight walks in VR and locomotion), which all tracked with the full mask. "" entries or (): none.
     mining_masked_modes: tuple[str, ...] = ("vr", "locomotion")
     # Every this many mining evaluations (0: never) the deployed BFM also follows the studio's velocity
-    # commands from standing (bfm.velocity_eval.COMMANDS, one world each, randomisation off) for
-    # mining_commands_s, and the run logs its falls a minute and speed error: the locomotion use the
-    # clips' own goals do not show (told a steady 0.30-0.34 m/s left it falls every 3.5 s, where it walks the
-    # strided sidestep takes' own goals without a fall). Logged only, it moves no sampling weight.
+    # commands from standing (bfm.velocity_eval.COMMANDS, one world each, randomisation off) and the run logs
+    # its falls a minute and speed error: the locomotion use that the clips' own goals do not show (told a
+    # steady 0.30-0.34 m/s left it fell every 3.5 s, where it walked the strided sidestep takes' own goals).
     mining_commands_every: int = 4
-    mining_commands_s: float = 10.0
+    mining_commands_s: float = 10.0  # seconds each command is followed for, in those evaluations
     # Hard-negative mining of that use: each such evaluation the deployed BFM also follows, from standing, the
     # steady command (mid-clip) of each strided take and entry (strided_clips: the slow walks that the
     # studio's slowest commands ask for), one world each. A take it fell on has its share of episode starts
