@@ -48,6 +48,7 @@ class CommandResult:
     # mean (vx, vy, yaw rate) over the upright frames from settle_s after each (re)start: the gait's own
     # swing averages out, so this says whether the robot goes too fast, too slow or the wrong way
     velocity: tuple[float, float, float] = (float("nan"),) * 3
+    upright_frames: float = 0.0  # world-frames upright: what pooling weighs the errors by
 
     @property
     def falls_per_minute(self) -> float:
@@ -60,13 +61,14 @@ class CommandResult:
                 "velocity": [v if math.isfinite(v) else None for v in self.velocity]}
 
 
-def _pooled(name: str, results: list[CommandResult], frames: list[float]) -> CommandResult:
+def pooled(name: str, results: list[CommandResult]) -> CommandResult:
     """Several commands' results as one: falls over all world-minutes, errors over all upright frames."""
-    total = max(sum(frames), 1.0)
-    speed = sum(r.speed_error * f for r, f in zip(results, frames, strict=True)) / total
-    yaw = sum(r.yaw_error * f for r, f in zip(results, frames, strict=True)) / total
-    return CommandResult(name, (float("nan"),) * 3, sum(r.falls for r in results),
-                         sum(r.world_minutes for r in results), speed, yaw)  # no one velocity for all commands
+    frames = sum(r.upright_frames for r in results)
+    total = max(frames, 1.0)
+    speed = sum(r.speed_error * r.upright_frames for r in results) / total
+    yaw = sum(r.yaw_error * r.upright_frames for r in results) / total
+    return CommandResult(name, (float("nan"),) * 3, sum(r.falls for r in results),  # no one velocity for all
+                         sum(r.world_minutes for r in results), speed, yaw, upright_frames=frames)
 
 
 @torch.no_grad()
@@ -113,7 +115,7 @@ def follow_commands(policy, env_config: EnvConfig, worlds: int = 4, seconds: flo
                 since_start[idx] = 0.0
     finally:
         env.close()
-    results, frames = [], []
+    results = []
     for k, (name, values) in enumerate(commands.items()):
         part = slice(k * worlds, (k + 1) * worlds)
         count = float(upright[part].sum())
@@ -122,9 +124,8 @@ def follow_commands(policy, env_config: EnvConfig, worlds: int = 4, seconds: flo
         results.append(CommandResult(name, values, int(falls[part].sum()), worlds * seconds / 60.0,
                                      float(sums["speed"][part].sum()) / max(count, 1.0),
                                      float(sums["yaw_rate"][part].sum()) / max(count, 1.0),
-                                     tuple(float(v) for v in mean)))
-        frames.append(count)
-    return results, _pooled("commands", results, frames)
+                                     tuple(float(v) for v in mean), upright_frames=count))
+    return results, pooled("commands", results)
 
 
 def table(results: list[CommandResult], overall: CommandResult, title: str = "") -> str:

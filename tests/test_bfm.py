@@ -1335,7 +1335,7 @@ def test_command_mining_moves_the_strided_takes_shares_by_their_falls(tiny_lib, 
     trainer = DAggerTrainer(cfg, proxy_checkpoint, tmp_path, library=tiny_lib)
     names = trainer._command_weights_state()["clip_names"]
     assert len(names) == 4 and all(n.startswith("walk@s") for n in names)  # two takes, each with its entry
-    rows = trainer.command_mined + trainer.mined.num_clips
+    rows = trainer.command_mined  # the strided takes' rows of the library
     trainer.train(1, progress=False)
     record = json.loads((tmp_path / "mining.jsonl").read_text().splitlines()[-1])
     falls = record["command_mining"]["falls"]

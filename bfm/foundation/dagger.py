@@ -36,7 +36,7 @@ from bfm.foundation.training_clips import added_clips, command_tracks, strided_c
 from bfm.goals import command_goals
 from bfm.metrics import planar_velocity
 from bfm.motion.clip import REACHING_MARK, TURNING_MARK
-from bfm.motion.library import MotionLibrary
+from bfm.motion.library import MotionLibrary, mined_weights
 from bfm.motion.styles import STYLED_MARK
 from bfm.motion.transitions import ENTRY_SUFFIX
 from bfm.proxy.config import mixed_precision_enabled
@@ -145,12 +145,11 @@ class DAggerTrainer(RunFolder):
         n_prior = int(round(config.dagger.prior_rollout_fraction * self.env.num_envs))
         self.prior_worlds = torch.arange(self.env.num_envs) < n_prior
         self.miner = HardNegativeMiner(config.mining, self.mined)
-        # command mining (BFMTrainConfig.command_mining): the strided takes' places among the added clips, and
-        # each one's factor on its configured share
+        # command mining (BFMTrainConfig.command_mining): the strided takes' rows of the library, and each one's
+        # factor on its configured share
         self.configured_shares = self.pinned_shares.clone()
         strided = {c.name for c in strided_clips(config, self.mined)} if config.command_mining else set()
-        k = self.mined.num_clips
-        self.command_mined = torch.tensor([i - k for i, name in enumerate(self.library.names) if name in strided],
+        self.command_mined = torch.tensor([i for i, name in enumerate(self.library.names) if name in strided],
                                           dtype=torch.long)
         self.command_weights = torch.ones(len(self.command_mined))
         self._sync_weights()
@@ -430,12 +429,12 @@ class DAggerTrainer(RunFolder):
         a command-mined take's scaled by its weight, the group's total kept)."""
         if self.library is self.mined:
             return
-        if len(self.command_mined):
-            configured = self.configured_shares[self.command_mined]
-            scaled = configured * self.command_weights
-            self.pinned_shares[self.command_mined] = scaled * (configured.sum() / scaled.sum())
         mined = self.mined.weights
         k = self.mined.num_clips
+        if len(self.command_mined):
+            configured = self.configured_shares[self.command_mined - k]
+            scaled = configured * self.command_weights
+            self.pinned_shares[self.command_mined - k] = scaled * (configured.sum() / scaled.sum())
         self.library.weights[:k] = mined
         rest = 1.0 - float(self.pinned_shares.sum())
         self.library.weights[k:] = self.pinned_shares / rest * mined.sum()
@@ -563,27 +562,27 @@ class DAggerTrainer(RunFolder):
             return None
         if (self.iteration // max(self.config.mining.interval, 1)) % every:
             return None
-        policy, seconds = self.policy("locomotion"), self.config.mining_commands_s
-        per_command, overall = velocity_eval.follow_commands(policy, self.env.cfg, worlds=1, seconds=seconds)
-        takes = None
-        if len(self.command_mined):
-            rows = self.command_mined + self.mined.num_clips
-            lib = self.library
-            middle = self.command_table[lib.start[rows] + lib.num_frames[rows] // 2]
-            steady = {lib.names[int(r)]: tuple(float(v) for v in c) for r, c in zip(rows, middle, strict=True)}
-            results, _ = velocity_eval.follow_commands(policy, self.env.cfg, worlds=1, seconds=seconds,
-                                                       commands=steady)
-            takes = {r.name: r.falls for r in results}
-            mining = self.config.mining
-            fell = torch.tensor([takes[name] > 0 for name in steady])
-            self.command_weights = torch.where(fell, self.command_weights * mining.up,
-                                               self.command_weights * mining.down)
-            self.command_weights.clamp_(mining.min_weight, mining.max_weight)
-            self._sync_weights()
+        lib, rows = self.library, self.command_mined
+        middle = self.command_table[lib.start[rows] + lib.num_frames[rows] // 2]
+        steady = {lib.names[int(r)]: tuple(float(v) for v in c) for r, c in zip(rows, middle, strict=True)}
+        # the studio's commands and the takes' in one batch of worlds (clip names and command names differ)
+        results, _ = velocity_eval.follow_commands(self.policy("locomotion"), self.env.cfg, worlds=1,
+                                                   seconds=self.config.mining_commands_s,
+                                                   commands={**velocity_eval.COMMANDS, **steady})
+        per_command = [r for r in results if r.name in velocity_eval.COMMANDS]
+        overall = velocity_eval.pooled("commands", per_command)
+        if not steady:
+            return per_command, overall, None
+        takes = {r.name: r.falls for r in results if r.name in steady}
+        mining = self.config.mining
+        fell = torch.tensor([takes[name] > 0 for name in steady])
+        self.command_weights = mined_weights(self.command_weights, fell, mining.up, mining.down,
+                                             mining.min_weight, mining.max_weight)
+        self._sync_weights()
         return per_command, overall, takes
 
     def _command_weights_state(self) -> dict:
-        names = [self.library.names[int(i) + self.mined.num_clips] for i in self.command_mined]
+        names = [self.library.names[int(i)] for i in self.command_mined]
         return {"clip_names": names, "weights": self.command_weights.tolist()}
 
     def _restore_command_weights(self, state: dict | None) -> None:

@@ -267,17 +267,24 @@ class MotionLibrary:
 
         ``failed`` is a bool per clip, or the share of its evaluated worlds that failed: the factor is then
         up^share x down^(1 - share), the geometric mean of the factors its worlds would give one by one."""
-        share = failed.to(self.device, torch.float32)
-        if ((share < 0) | (share > 1)).any():
-            raise ValueError("failed shares must lie in [0, 1]")
-        factor = torch.pow(up, share) * torch.pow(down, 1.0 - share)
-        self.weights = (self.weights * factor).clamp(floor, ceiling)
+        self.weights = mined_weights(self.weights, failed.to(self.device), up, down, floor, ceiling)
 
     def set_enabled(self, enabled: torch.Tensor) -> None:
         """Filtered clips get weight zero (they stay in the library and in the record)."""
         self.weights = torch.where(enabled.to(self.device, torch.bool), self.weights, torch.zeros_like(self.weights))
         if self.weights.sum() <= 0:
             raise ValueError("every clip has been filtered out; nothing left to sample")
+
+
+def mined_weights(weights: torch.Tensor, failed: torch.Tensor, up: float, down: float, floor: float,
+                  ceiling: float) -> torch.Tensor:
+    """Hard-negative mining's step (``MotionLibrary.update_weights``): each weight times up^share x
+    down^(1 - share), ``failed`` its failed share (or bool), clamped to [floor, ceiling]."""
+    share = failed.to(weights.dtype)
+    if ((share < 0) | (share > 1)).any():
+        raise ValueError("failed shares must lie in [0, 1]")
+    factor = torch.pow(up, share) * torch.pow(down, 1.0 - share)
+    return (weights * factor).clamp(floor, ceiling)
 
 
 def load_splits(path: Path = SPLITS_FILE) -> dict:
