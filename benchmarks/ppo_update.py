@@ -1,9 +1,10 @@
 """One PPO minibatch step of the proxy's networks, eager beside ``torch.compile``, in one run.
 
-The step is what rsl-rl's update does per minibatch: actor and critic forward on the 1104-dim privileged
-observation (MLPs of ``PPOConfig``'s widths, ELU), the Gaussian log-probability, the clipped surrogate and
-the value loss, backward and an Adam step, under bf16 autocast where the CPU has it (as ``mixed_precision``
-"auto" trains). Rounds of eager and compiled steps alternate, so both see the same machine; medians.
+The step is what rsl-rl's update does per minibatch: the proxy's actor and critic (``bfm.proxy.policy``,
+``PPOConfig``'s widths, input normalisers) forward on the 1104-dim privileged observation, the Gaussian log-
+probability, the clipped surrogate and the value loss, backward and an Adam step, under bf16 autocast where
+the CPU has it (as ``mixed_precision`` "auto" trains). Rounds of eager and compiled steps alternate, so both
+see the same machine; medians.
 
     python benchmarks/ppo_update.py [--rows 1536 6144] [--threads 1] [--steps 12]
 """
@@ -15,19 +16,13 @@ import time
 
 import torch
 import tyro
-from torch import nn
+from tensordict import TensorDict
 
 from bfm.proxy.config import PPOConfig, mixed_precision_enabled
+from bfm.proxy.policy import build_actor, build_critic
+from bfm.robot import G1
 
-OBS_DIM, ACTIONS = 1104, 23  # the proxy's privileged observation and the G1's controlled joints
-
-
-def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [nn.Linear(inputs, width), nn.ELU()]
-        inputs = width
-    return nn.Sequential(*layers, nn.Linear(inputs, outputs))
+OBS_DIM = 1104  # the proxy's privileged observation
 
 
 def main(rows: tuple[int, ...] = (1536, 6144), threads: int = 1, steps: int = 12, rounds: int = 2) -> None:
@@ -41,11 +36,12 @@ def main(rows: tuple[int, ...] = (1536, 6144), threads: int = 1, steps: int = 12
     """
     torch.set_num_threads(threads)
     ppo = PPOConfig()
-    actor, critic = mlp(OBS_DIM, ACTIONS, ppo.actor_hidden_dims), mlp(OBS_DIM, 1, ppo.critic_hidden_dims)
+    actor, critic = build_actor(OBS_DIM, ppo), build_critic(OBS_DIM, ppo)
     optimizer = torch.optim.Adam([*actor.parameters(), *critic.parameters()], lr=1e-5)
     bf16 = mixed_precision_enabled("auto")
 
     def loss_of(obs, actions, old_log_prob, advantages, returns, std):
+        obs = TensorDict({"policy": obs}, batch_size=[obs.shape[0]])
         mean, value = actor(obs), critic(obs).squeeze(-1)
         log_prob = torch.distributions.Normal(mean, std).log_prob(actions).sum(-1)
         ratio = torch.exp(log_prob - old_log_prob)
@@ -56,8 +52,8 @@ def main(rows: tuple[int, ...] = (1536, 6144), threads: int = 1, steps: int = 12
     modes = {"eager": loss_of, "compiled": torch.compile(loss_of)}
     print(f"bf16 autocast: {'on' if bf16 else 'off (no bf16 on this CPU)'}; {threads} thread(s)")
     for n in rows:
-        batch = (torch.randn(n, OBS_DIM), torch.randn(n, ACTIONS), torch.randn(n), torch.randn(n), torch.randn(n),
-                 torch.full((ACTIONS,), ppo.init_noise_std))
+        batch = (torch.randn(n, OBS_DIM), torch.randn(n, G1.num_joints), torch.randn(n), torch.randn(n), torch.randn(n),
+                 torch.full((G1.num_joints,), ppo.init_noise_std))
         times: dict[str, list[float]] = {name: [] for name in modes}
         for _ in range(rounds):
             for name, loss_fn in modes.items():

@@ -76,10 +76,10 @@ def main(num_envs: tuple[int, ...] = (256,), iterations: int = 2, rounds: int = 
     if "on" in precision and not mixed_precision_enabled("auto"):
         print("this CPU reports no bf16 support: measuring fp32 only")
         precision = ("off",)
+    measure_one = measure if trainer == "ppo" else measure_dagger
     fps, ratios = {}, {}
     for n in num_envs:
         for p in precision:
-            measure_one = measure if trainer == "ppo" else measure_dagger
             fps[n, p], ratios[n, p] = measure_one(n, iterations, rounds, p, epochs)
     for n in num_envs:
         if (n, "off") in fps and (n, "on") in fps:
@@ -118,10 +118,13 @@ class Rounds:
     fps: float
     sim_fps: float
     raw_fps: float
-    ratio: float  # the median of the rounds' training / raw, each from measurements seconds apart
-    ratios: list[float]
+    ratios: list[float]  # each round's training / raw, from measurements seconds apart
     totals: collections.Counter  # the timers' seconds over all rounds' training
     seconds: float  # all rounds' training time
+
+    @property
+    def ratio(self) -> float:
+        return statistics.median(self.ratios)
 
 
 def timed_rounds(trainer, timers: Timers, rounds: int, iterations: int, samples_per_iteration: int) -> Rounds:
@@ -141,8 +144,7 @@ def timed_rounds(trainer, timers: Timers, rounds: int, iterations: int, samples_
         sims.append(sim_fps)
         raws.append(raw_fps)
     ratios = [rate / raw for rate, raw in zip(rates, raws, strict=True)]
-    return Rounds(statistics.median(rates), statistics.median(sims), statistics.median(raws),
-                  statistics.median(ratios), ratios, totals, seconds)
+    return Rounds(statistics.median(rates), statistics.median(sims), statistics.median(raws), ratios, totals, seconds)
 
 
 def print_rates(label: str, r: Rounds) -> None:
